@@ -85,9 +85,9 @@ def test_structured3d_summary_and_reference_routes(tmp_path, capsys):
     report = check_json(tmp_path, SCENES / "structured3d.toml")
     routes = np.array([s["route_length_m"] for s in report["starts"]])
     np.testing.assert_allclose(routes, reference_routes(SCENES / "structured3d.toml"), rtol=1e-12)
-    assert 10.0 <= routes.min() and routes.max() <= 15.0
+    assert 9.5 <= routes.min() and routes.max() <= 15.0
     assert report["grid"]["shape"] == [150, 75, 38] and report["resolution"] == 0.08
-    assert report["obstacles"] == 24 and report["passages"] == ["gate-neg-y", "gate-pos-y"]
+    assert report["obstacles"] == 25 and report["passages"] == ["gate-neg-y", "gate-pos-y"]
     assert report["goal"] == {"center": [11.0, 0.0, 1.2], "radius": 0.3}
     assert report["free_volume_m3"] == pytest.approx(report["voxels"]["omega"] * 0.08 ** 3)
     assert report["warnings"] == []

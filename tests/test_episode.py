@@ -62,6 +62,16 @@ def test_harmonic_guidance_keeps_more_clearance_than_dijkstra(structured):
     assert np.median([r["rms_jerk"] for r in reports["hf"]]) < np.median([r["rms_jerk"] for r in reports["dijkstra"]])
 
 
+def test_guidance_decides_the_gate_from_a_positive_y_start(structured):
+    """The scene's purpose (paper, passage choice): from a +y start the shortest route takes the small gate-pos-y,
+    while the harmonic field, whose flux mostly passes the larger gate-neg-y, takes the other opening."""
+    scene, fields = structured
+    index = 45
+    passages = {m: run_episode(scene, fields[m].directions, scene.starts[index], method=m).report["passage"]
+                for m in ("hf", "dijkstra")}
+    assert passages == {"hf": "gate-neg-y", "dijkstra": "gate-pos-y"}
+
+
 def test_arena_cli_writes_the_json_and_traj_contract(tmp_path):
     out, traj_path = tmp_path / "arena.json", tmp_path / "arena.npz"
     assert main(["sim", str(SCENES / "arena.toml"), "--method", "hf", "--json", str(out), "--traj",

@@ -309,6 +309,17 @@ def test_structured3d_forces_climbing_or_descending():
     assert mid_height_starts >= 10
 
 
+def test_structured3d_baffle_keeps_the_side_of_the_window():
+    """Zone C's baffle is open only at both sides: no free lane through it at |y| < 0.9."""
+    s = load_scene(SCENES / "structured3d.toml")
+    d = build_domain(s)
+    g = d.grid
+    baffle = (g.axis_centers(0) > 6.8) & (g.axis_centers(0) < 7.0)
+    open_y = g.axis_centers(1)[d.omega[baffle].any(axis=(0, 2))]
+    assert open_y.min() < -1.5 and open_y.max() > 1.5
+    assert not np.any(np.abs(open_y) < 0.9)
+
+
 def test_arena_has_boxes_that_force_a_detour():
     s = load_scene(SCENES / "arena.toml")
     assert 3 <= len(s.obstacles_lo) <= 4
