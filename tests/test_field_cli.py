@@ -9,29 +9,8 @@ import pytest
 
 from services.cli import main
 from services.field.fieldfile import load_field
+from scene_texts import TINY_SCENE
 
-# 1.6 × 1.2 × 0.8 m, h = 0.1: a wall across x = 0.7..0.9 leaves a gap at y > 0.7, so the route bends through +y
-TINY_SCENE = """\
-schema = 1
-name = "tiny"
-[workspace]
-min = [0.0, 0.0, 0.0]
-max = [1.6, 1.2, 0.8]
-[vehicle]
-body_radius = 0.05
-safety_margin = 0.02
-[grid]
-resolution = 0.1
-[goal]
-center = [1.3, 0.3, 0.4]
-radius = 0.2
-[[obstacle]]
-name = "wall"
-min = [0.7, 0.0, 0.0]
-max = [0.9, 0.7, 0.8]
-[[start]]
-position = [0.3, 0.3, 0.4]
-"""
 START = [0.3, 0.3, 0.4]
 
 

@@ -25,31 +25,10 @@ from services.field.client import FieldClient, FieldQueryError
 from services.field.fieldfile import Field, load_field, save_field
 from services.field.service import FieldServer, load_fields, parse_field_spec
 from loopback import free_endpoint, listening_session
+from scene_texts import TINY_SCENE
 
 REPO = Path(__file__).resolve().parents[1]
 
-# 1.6 × 1.2 × 0.8 m, h = 0.1: a wall across x = 0.7..0.9 leaves a gap at y > 0.7; goal near +x.
-TINY_SCENE = """\
-schema = 1
-name = "tiny-service"
-[workspace]
-min = [0.0, 0.0, 0.0]
-max = [1.6, 1.2, 0.8]
-[vehicle]
-body_radius = 0.05
-safety_margin = 0.02
-[grid]
-resolution = 0.1
-[goal]
-center = [1.3, 0.3, 0.4]
-radius = 0.2
-[[obstacle]]
-name = "wall"
-min = [0.7, 0.0, 0.0]
-max = [0.9, 0.7, 0.8]
-[[start]]
-position = [0.3, 0.3, 0.4]
-"""
 
 
 @pytest.fixture(scope="module")

@@ -17,40 +17,16 @@ from common.mcap_log import channels, is_complete, read_messages, topic_rates
 from common.scene import load_scene
 from services.recorder import foxglove_schemas as fx
 from services.recorder.recorder import MAX_KEYED_COUNTERS, McapRecorder
+from scene_texts import UNIT_SCENE
 
 T0_NS = 1_700_000_000_000_000_000   # a wall-clock epoch for the synthetic flights
 
-SCENE = """\
-schema = 1
-name = "recorder-test"
-[workspace]
-min = [0.0, -1.0, 0.0]
-max = [4.0, 1.0, 2.0]
-[vehicle]
-body_radius = 0.1
-safety_margin = 0.05
-[grid]
-resolution = 0.1
-[goal]
-center = [3.5, 0.0, 1.0]
-radius = 0.25
-[[obstacle]]
-name = "wall"
-min = [1.5, -1.0, 0.0]
-max = [1.7, 0.3, 2.0]
-[[obstacle]]
-name = "post"
-min = [2.5, 0.4, 0.0]
-max = [2.8, 0.7, 1.2]
-[[start]]
-position = [0.5, 0.0, 1.0]
-"""
 
 
 @pytest.fixture
 def scene(tmp_path):
     path = tmp_path / "scene.toml"
-    path.write_text(SCENE)
+    path.write_text(UNIT_SCENE)
     return load_scene(path)
 
 
@@ -233,7 +209,8 @@ def test_the_scene_is_written_once_at_start(tmp_path, scene):
         assert [cube["size"][a] for a in "xyz"] == pytest.approx(hi - lo)
     sphere = entities["goal"]["spheres"][0]
     assert [sphere["pose"]["position"][a] for a in "xyz"] == pytest.approx(scene.goal.center)
-    assert sphere["size"] == {"x": 0.5, "y": 0.5, "z": 0.5}
+    diameter = 2 * scene.goal.radius
+    assert sphere["size"] == pytest.approx({"x": diameter, "y": diameter, "z": diameter})
     with open(path, "rb") as f:
         meta = list(make_reader(f).iter_metadata())
     assert meta[0].name == "hfmpc.scene" and meta[0].metadata["content_hash"] == scene.content_hash

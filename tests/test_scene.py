@@ -11,39 +11,11 @@ from common.errors import InputError
 from common.grid import build_domain
 from common.png import write_png
 from common.scene import load_scene
+from scene_texts import UNIT_SCENE
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
-BASE = """\
-schema = 1
-name = "unit"
-[workspace]
-min = [0.0, -1.0, 0.0]
-max = [4.0, 1.0, 2.0]
-[vehicle]
-body_radius = 0.1
-safety_margin = 0.05
-[grid]
-resolution = 0.1
-[goal]
-center = [3.5, 0.0, 1.0]
-radius = 0.3
-[[obstacle]]
-name = "block"
-min = [1.5, -1.0, 0.0]
-max = [2.0, 0.2, 2.0]
-[[obstacle]]
-min = [2.5, 0.4, 0.0]
-max = [2.8, 1.0, 1.2]
-[[start]]
-position = [0.5, 0.0, 1.0]
-[[start]]
-position = [0.5, 0.5, 0.5]
-[[passage]]
-name = "gap"
-box_min = [1.5, 0.2, 0.0]
-box_max = [2.0, 1.0, 2.0]
-"""
+BASE = UNIT_SCENE
 
 
 def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
