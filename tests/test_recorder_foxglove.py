@@ -16,7 +16,8 @@ from common.scene import load_scene
 from services.recorder import foxglove_schemas as fx
 from services.recorder import viz
 from services.recorder.recorder import McapRecorder
-from test_recorder import SCENE, T0_NS, flight_schedule, plan, pose
+from scene_texts import UNIT_SCENE as SCENE
+from test_recorder import T0_NS, flight_schedule, plan, pose
 
 ROUNDING_M = 5.01e-5     # JSON coordinates are rounded to 4 decimals
 

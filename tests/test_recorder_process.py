@@ -14,7 +14,8 @@ import zenoh
 from common import messages as m
 from common.mcap_log import channels, is_complete, read_messages, topic_rates
 from common.runtime import RateLoop
-from test_recorder import SCENE, goal, plan, pose, setpoint, status, verdict
+from scene_texts import UNIT_SCENE as SCENE
+from test_recorder import goal, plan, pose, setpoint, status, verdict
 from loopback import free_endpoint, listening_session
 
 REPO = Path(__file__).resolve().parents[1]
