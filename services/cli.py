@@ -16,7 +16,14 @@ HANDLERS = {
     ("field", "build"): "services.field.cli:run_build",
     ("field", "info"): "services.field.cli:run_info",
     ("field", "query"): "services.field.cli:run_query",
-    ("sim",): "services.cli_sim:run_sim",
+    ("sim",): "services.cli_sim:run",
+    ("plot",): "services.viz.plot_cli:run",
+}
+
+# subcommands whose flags live beside their handler: command -> (module with add_arguments, help)
+EXTENSIONS = {
+    "sim": ("services.cli_sim", "one in-process episode (hf, dijkstra or ipc)"),
+    "plot": ("services.viz.plot_cli", "PNG figures of a recorded flight (MCAP)"),
 }
 
 
@@ -45,15 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("--points", required=True, help="(K,3) float64 .npy of positions")
     query.add_argument("--out", required=True, help="(K,3) float64 .npy of unit directions (zero rows: none)")
 
-    sim = top.add_parser("sim", help="one in-process episode")
-    sim.add_argument("scene")
-    sim.add_argument("--method", choices=["hf", "dijkstra", "ipc"], required=True)
-    where = sim.add_mutually_exclusive_group()
-    where.add_argument("--start", type=int, help="index of the scene's start (default 0)")
-    where.add_argument("--from", dest="from_xyz", help="start position x,y,z")
-    sim.add_argument("--field", help="field file (default: built in memory from the scene)")
-    sim.add_argument("--json", required=True, metavar="OUT")
-    sim.add_argument("--traj", metavar="OUT.npz")
+    for command, (module_name, help_text) in EXTENSIONS.items():
+        importlib.import_module(module_name).add_arguments(top.add_parser(command, help=help_text))
     return parser
 
 

@@ -1,4 +1,7 @@
-"""`hfmpc sim SCENE --method hf|dijkstra ...`: one in-process episode, written as SPEC §7 `--json` / `--traj`."""
+"""`hfmpc sim SCENE --method hf|dijkstra|ipc ...`: one in-process episode, written as SPEC §7 `--json` / `--traj`.
+
+Top-level imports stay light (`hfmpc --help` builds every parser); the planners load inside `run`.
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,28 +9,48 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from common.errors import InputError
-from common.grid import build_domain
-from common.scene import Scene, load_scene
-from services.field.build import build_field
-from services.field.fieldfile import Field, load_field
-from services.planner.episode import run_episode
 
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}
+METHODS = (*FIELD_METHOD, "ipc")
 
 
-def run_sim(args: argparse.Namespace) -> int:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene")
+    parser.add_argument("--method", choices=METHODS, required=True)
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--start", type=int, help="index of the scene's start (default 0)")
+    where.add_argument("--from", dest="from_xyz", help="start position x,y,z")
+    parser.add_argument("--field", help="field file for hf/dijkstra (default: built in memory from the scene)")
+    parser.add_argument("--json", required=True, metavar="OUT")
+    parser.add_argument("--traj", metavar="OUT.npz")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from common.grid import build_domain
+    from common.scene import load_scene
+
     scene = load_scene(args.scene)
-    if args.method not in FIELD_METHOD:
-        raise InputError("--method", args.method, "only hf and dijkstra episodes exist so far")
-    field = _field_for(scene, args.method, args.field)
+    if args.method not in METHODS:
+        raise InputError("--method", args.method, f"must be one of {', '.join(METHODS)}")
+    if args.method == "ipc" and args.field is not None:
+        raise InputError("--field", args.field, "Adapted IPC plans on the scene's own map; it takes no field")
     start, start_index = _start_of(scene, args)
-    build_domain(scene, field.h).require_in_omega(start[None, :], "start" if start_index is None
-                                                  else f"start[{start_index}]")
-    result = run_episode(scene, field.directions, start, method=args.method, start_index=start_index,
-                         progress=_progress_printer(scene.timeout_s))
+    progress = _progress_printer(scene.timeout_s)
+    if args.method == "ipc":
+        from services.planner.ipc.episode import run_ipc_episode
+
+        build_domain(scene).require_in_omega(start, _start_name(start_index))
+        result = run_ipc_episode(scene, start, start_index=start_index, progress=progress)
+    else:
+        from services.planner.episode import run_episode
+
+        field = _field_for(scene, args.method, args.field)
+        build_domain(scene, field.h).require_in_omega(start, _start_name(start_index))
+        result = run_episode(scene, field.directions, start, method=args.method, start_index=start_index,
+                             progress=progress)
     print(file=sys.stderr)
     _write_json(args.json, result.report)
     if args.traj:
@@ -36,11 +59,18 @@ def run_sim(args: argparse.Namespace) -> int:
     print(f"{scene.name} {args.method} start {start_index if start_index is not None else start.tolist()}: "
           f"{r['outcome']} in {r['duration_s']:.2f} s, path {r['path_length_m']:.2f} m, clearance "
           f"{r['min_clearance_m']:.3f} m, RMS jerk {r['rms_jerk']:.3f}, rejected {r['rejected']}, "
-          f"QP median {r['qp_ms']['median']:.2f} ms")
+          f"failed solves {r['failed_solves']}, QP median {r['qp_ms']['median']:.2f} ms")
     return 0 if r["success"] else 1
 
 
-def _field_for(scene: Scene, method: str, path: str | None) -> Field:
+def _start_name(start_index: int | None) -> str:
+    return "start" if start_index is None else f"start[{start_index}]"
+
+
+def _field_for(scene, method: str, path: str | None):
+    from services.field.build import build_field
+    from services.field.fieldfile import load_field
+
     want = FIELD_METHOD[method]
     if path is None:
         return build_field(scene, want)
@@ -53,7 +83,9 @@ def _field_for(scene: Scene, method: str, path: str | None) -> Field:
     return field
 
 
-def _start_of(scene: Scene, args: argparse.Namespace) -> tuple[np.ndarray, int | None]:
+def _start_of(scene, args: argparse.Namespace):
+    import numpy as np
+
     if args.from_xyz is not None:
         try:
             values = [float(v) for v in args.from_xyz.split(",")]
@@ -78,6 +110,6 @@ def _write_json(path: str, report: dict) -> None:
 
 def _progress_printer(timeout_s: float):
     def show(t_s: float) -> None:
-        if round(t_s * 10) % 10 == 0:
+        if round(t_s * 100) % 100 == 0:
             print(f"\rsim t = {t_s:6.1f} s / {timeout_s:.0f} s", end="", file=sys.stderr, flush=True)
     return show

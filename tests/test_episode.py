@@ -15,7 +15,9 @@ from common.trajectory import Trajectory
 from services.cli import main
 from services.field.build import build_field
 from services.field.fieldfile import save_field
-from services.planner.episode import run_episode
+from common.limits import VehicleLimits
+from services.planner.episode import EpisodeConfig, run_episode
+from services.validator.validate import ValidatorConfig
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 STRUCTURED_SAMPLE = (0, 21, 49)
@@ -70,6 +72,18 @@ def test_guidance_decides_the_gate_from_a_positive_y_start(structured):
     passages = {m: run_episode(scene, fields[m].directions, scene.starts[index], method=m).report["passage"]
                 for m in ("hf", "dijkstra")}
     assert passages == {"hf": "gate-neg-y", "dijkstra": "gate-pos-y"}
+
+
+def test_a_plan_used_to_its_last_stage_ends_the_episode_as_horizon_exhausted():
+    """A validator stricter than the planner (v_max 0.7 m/s) accepts the first plan and rejects the rest: the
+    vehicle flies that plan's 12 stages, 2 per cycle, to their very end, and the cycle after sees an empty future."""
+    scene = load_scene(SCENES / "arena.toml")
+    strict = EpisodeConfig(validator=ValidatorConfig(limits=VehicleLimits(v_max_mps=0.7)))
+    result = run_episode(scene, build_field(scene, "harmonic").directions, scene.starts[0], method="hf",
+                         config=strict)
+    assert result.report["outcome"] == "horizon_exhausted"
+    assert result.cycle_log["accepted"].tolist() == [True] + [False] * 6
+    assert result.trajectory.duration_s == pytest.approx(12 * 0.05)
 
 
 def test_arena_cli_writes_the_json_and_traj_contract(tmp_path):

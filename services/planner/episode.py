@@ -61,7 +61,7 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
                 start_index: int | None = None, config: EpisodeConfig = EpisodeConfig(),
                 progress: Callable[[float], None] | None = None) -> EpisodeResult:
     """Fly from `start` (at rest) to the scene's goal with the given direction provider."""
-    start = _checked_start(start)
+    start = checked_start(start)
     pc = config.planner
     timeout_s = scene.timeout_s if config.timeout_s is None else float(config.timeout_s)
     n, dt, commit = pc.horizon_stages, pc.dt_s, pc.committed_stages
@@ -89,7 +89,9 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         cycles += 1
         tic = time.perf_counter()
         # The nominal is the executing plan's future aligned so that the core's shift by `commit` lands on x.
-        prev = None if executing is None else aligned_previous(executing.future(), n, commit)
+        # An executing plan used up exactly to its end leaves no future to shift: plan from a cold nominal.
+        future = None if executing is None else executing.future()
+        prev = None if future is None or len(future) == 0 else aligned_previous(future, n, commit)
         result = core.plan(x, prev, applied_jerk, directions_fn)
         qp_ms.append(result.update_solve_ms)
         iterations.append(result.iterations)
@@ -146,10 +148,10 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         "cycles": cycles,
         "rejected": rejected,
         "failed_solves": failed_solves,
-        "qp_ms": _stats(qp_ms),
-        "cycle_ms": _stats(cycle_ms),
+        "qp_ms": stats_ms(qp_ms),
+        "cycle_ms": stats_ms(cycle_ms),
         "qp_iterations": {"median": float(np.median(iterations)), "max": int(max(iterations))},
-        "passage": _passage_class(covered, scene),
+        "passage": passage_class(covered, scene),
     }
     log = {"qp_ms": np.array(qp_ms), "cycle_ms": np.array(cycle_ms), "iterations": np.array(iterations),
            "accepted": np.array(accepted)}
@@ -168,21 +170,21 @@ def _succeeded(segments: list[Trajectory], scene: Scene, rule: SuccessRule) -> b
                             rule=rule) is not None
 
 
-def _passage_class(traj: Trajectory, scene: Scene) -> str | None:
+def passage_class(traj: Trajectory, scene: Scene) -> str | None:
     if not scene.passages:
         return None
     crossed = passages_crossed(traj, scene.passages)
     return crossed[0] if crossed else "none"
 
 
-def _stats(values_ms: list[float]) -> dict[str, float]:
+def stats_ms(values_ms: list[float]) -> dict[str, float]:
     a = np.asarray(values_ms, dtype=np.float64)
     if len(a) == 0:
         return {"median": float("nan"), "p95": float("nan"), "max": float("nan")}
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
 
-def _checked_start(start: object) -> np.ndarray:
+def checked_start(start: object) -> np.ndarray:
     try:
         p = np.array(start, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):

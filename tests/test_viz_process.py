@@ -1,0 +1,270 @@
+"""`python -m services.viz` as a real process: real Zenoh on loopback (explicit endpoints, scouting off), a real
+field service, and a real WebSocket client speaking the Foxglove protocol (`foxglove.sdk.v1`, the name foxglove-sdk
+0.30 gives the `foxglove.websocket.v1` protocol): what the test publishes on the real keys comes back as decoded
+Foxglove JSON payloads; the slice arrows come from the field service; malformed input is counted; SIGTERM and
+SIGINT exit 0; bad flags exit 2 with one line."""
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import websockets
+from mcap.reader import make_reader
+from scipy.spatial.transform import Rotation
+
+from common import messages as m
+from common.scene import load_scene
+from common.topics import render
+from loopback import free_endpoint, listening_session
+from services.field.build import build_field
+from services.field.fieldfile import load_field, save_field
+from services.recorder import viz
+from services.viz.__main__ import main as viz_main
+from services.viz.server import SUBPROTOCOL
+
+REPO = Path(__file__).resolve().parents[1]
+ARENA = REPO / "scenes" / "arena.toml"
+SHORT_MCAP = REPO / "tests" / "data" / "arena_short.mcap"
+OP_MESSAGE_DATA = 1
+POSE_KEY = render("pose", vehicle="cf1")
+ACCEPTED_KEY = render("accepted", vehicle="cf1")
+
+
+def pose(i: int) -> m.Pose:
+    now = m.wall_clock_ns()
+    return m.Pose(stamp_ns=now, seq=i, capture_ns=now - 1_000_000, position_m=[-1.5 + 0.01 * i, -1.0, 1.0],
+                  orientation_xyzw=[0.0, 0.0, 0.0, 1.0], velocity_mps=[0.5, 0.0, 0.0])
+
+
+def accepted(i: int) -> m.Trajectory:
+    now = m.wall_clock_ns()
+    jerk = np.column_stack([np.linspace(-1.0, 1.0, 12), np.zeros(12), np.full(12, 0.3)])
+    return m.Trajectory(stamp_ns=now, seq=i, plan_id=100 + i, epoch_ns=now, t0_ns=now, dt_s=0.05,
+                        x0=np.array([-1.5, -1.0, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0]), jerk_mps3=jerk,
+                        committed_stages=2, method="hf", solve_ms=0.5, x0_source="reference")
+
+
+class Processes:
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str) -> subprocess.Popen:
+        proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+            proc.communicate()
+
+
+@pytest.fixture
+def processes():
+    procs = Processes()
+    yield procs
+    procs.close()
+
+
+@pytest.fixture
+def field_file(tmp_path) -> Path:
+    path = tmp_path / "arena.dijkstra.npz"
+    save_field(path, build_field(load_scene(ARENA), "dijkstra"))
+    return path
+
+
+def serving_port(proc: subprocess.Popen) -> int:
+    """The port of the `viz: serving ws://HOST:PORT` line (the viz has subscribed by then)."""
+    line = proc.stdout.readline()
+    assert line.startswith("viz: serving ws://"), (line, proc.poll(), proc.stderr.read() if proc.poll() else "")
+    return int(line.rsplit(":", 1)[1])
+
+
+async def collect(port: int, wanted: set[str], publish, enough, timeout_s: float = 20.0) -> dict[str, list]:
+    """Connect, subscribe the `wanted` topics, then alternate `next(publish)` (one batch of puts) with ~20 ms of
+    receiving until `enough(topic, payloads)` holds for every topic (or the generator and the time run out);
+    returns the decoded (log time ns, payload) per topic."""
+    received: dict[str, list] = {t: [] for t in wanted}
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL]) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        server_info = json.loads(await ws.recv())
+        assert server_info["op"] == "serverInfo"
+        advertised: dict[str, dict] = {}
+        while not wanted <= advertised.keys():
+            message = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+            assert message["op"] == "advertise"
+            advertised.update({c["topic"]: c for c in message["channels"]})
+        subscriptions = {i: topic for i, topic in enumerate(sorted(wanted), start=1)}
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": i, "channelId": advertised[topic]["id"]} for i, topic in subscriptions.items()]}))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not all(enough(t, received[t]) for t in wanted):
+            next(publish, None)
+            try:
+                while True:
+                    frame = await asyncio.wait_for(ws.recv(), 0.02)
+                    if isinstance(frame, bytes) and frame[0] == OP_MESSAGE_DATA:
+                        sub_id, log_time_ns = struct.unpack_from("<IQ", frame, 1)
+                        received[subscriptions[sub_id]].append((log_time_ns, json.loads(frame[13:])))
+            except asyncio.TimeoutError:
+                pass
+    return received
+
+
+def flight_traffic(session, published: dict[str, list]):
+    """Poses at ~50 Hz, an accepted plan every tenth, one malformed pose; what was put goes to `published`."""
+    for i in itertools.count():
+        p = pose(i)
+        session.put(POSE_KEY, m.encode(p))
+        published["pose"].append(p)
+        if i % 10 == 0:
+            plan = accepted(i)
+            session.put(ACCEPTED_KEY, m.encode(plan))
+            published["accepted"].append(plan)
+        if i == 5:
+            session.put(POSE_KEY, b"\xc1 not msgpack")
+        yield
+
+
+def _enough(topic: str, payloads: list) -> bool:
+    if topic == "viz/cf1/status":   # the viz's own status once it has counted the malformed pose
+        return any(p["service"] == "viz" and p["counters"].get("malformed", 0) >= 1 for _t, p in payloads)
+    if topic == "viz/cf1/field_slice":
+        return any(p["entities"][0]["arrows"] for _t, p in payloads)
+    return len(payloads) >= 3 if topic == "viz/cf1/vehicle" else len(payloads) >= 1
+
+
+@pytest.mark.process
+def test_published_traffic_reaches_a_foxglove_client(processes, field_file):
+    endpoint = free_endpoint()
+    session = listening_session(endpoint)
+    try:
+        processes.start("services.field", "--connect", endpoint, "--field", f"main={field_file}",
+                        "--log-level", "warning")
+        proc = processes.start("services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
+                               "--scene", str(ARENA), "--slice-period", "0.2", "--log-level", "warning")
+        port = serving_port(proc)
+        wanted = {"viz/cf1/vehicle", "viz/cf1/planned_path", "viz/scene", "viz/cf1/field_slice", "viz/cf1/status",
+                  "viz/cf1/executed_path"}
+        published: dict[str, list] = {"pose": [], "accepted": []}
+        received = asyncio.run(collect(port, wanted, flight_traffic(session, published), _enough))
+        missing = {t for t in wanted if not _enough(t, received[t])}
+        assert not missing, (missing, {t: len(v) for t, v in received.items()})
+
+        by_capture = {(p.capture_ns // 10**9, p.capture_ns % 10**9): p for p in published["pose"]}
+        for _log_ns, payload in received["viz/cf1/vehicle"]:
+            stamp = payload["timestamp"]
+            sent = by_capture[(stamp["sec"], stamp["nsec"])]
+            assert payload == viz.pose_in_frame(sent)
+            got = [payload["pose"]["position"][axis] for axis in "xyz"]
+            np.testing.assert_allclose(got, sent.position_m, atol=5.01e-5)
+            assert payload["frame_id"] == "world"
+
+        plans = {p.plan_id: p for p in published["accepted"]}
+        for _log_ns, payload in received["viz/cf1/planned_path"]:
+            (entity,) = payload["entities"]
+            meta = {kv["key"]: kv["value"] for kv in entity["metadata"]}
+            plan = plans[int(meta["plan_id"])]
+            assert entity == viz.planned_path_entity(plan, viz.VizConfig())
+
+        (scene_update,) = {json.dumps(p) for _t, p in received["viz/scene"]}    # replayed: the latched scene
+        obstacles = json.loads(scene_update)["entities"][0]
+        assert obstacles["id"] == "obstacles" and len(obstacles["cubes"]) == len(load_scene(ARENA).obstacles_lo)
+
+        slices = [p["entities"][0] for _t, p in received["viz/cf1/field_slice"] if p["entities"][0]["arrows"]]
+        meta = {kv["key"]: kv["value"] for kv in slices[-1]["metadata"]}
+        assert meta["field_id"] == "main" and abs(float(meta["z_m"]) - 1.0) < 0.05    # through the vehicle
+        arrows = slices[-1]["arrows"]
+        assert 20 <= len(arrows) <= int(meta["points"])
+        # each arrow points along the field's own direction at its tail (the served file, queried here)
+        tails = np.array([[a["pose"]["position"][k] for k in "xyz"] for a in arrows])
+        quats = np.array([[a["pose"]["orientation"][k] for k in "xyzw"] for a in arrows])
+        np.testing.assert_allclose(Rotation.from_quat(quats).apply([1.0, 0.0, 0.0]),
+                                   load_field(field_file).directions(tails), atol=1e-5)
+
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        session.close()
+
+
+def recorded_traffic(session, mcap: Path, batch: int = 40):
+    """The raw Zenoh payloads of a recorded flight put again on their keys, `batch` per step, in file order."""
+    with open(mcap, "rb") as f:
+        raw = [(channel.topic, bytes(message.data)) for _schema, channel, message
+               in make_reader(f).iter_messages(log_time_order=False) if channel.message_encoding == "msgpack"]
+    for start in range(0, len(raw), batch):
+        for key, payload in raw[start:start + batch]:
+            session.put(key, payload)
+        yield
+
+
+@pytest.mark.process
+def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(processes):
+    endpoint = free_endpoint()
+    session = listening_session(endpoint)
+    try:
+        proc = processes.start("services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
+                               "--log-level", "warning")
+        port = serving_port(proc)
+        streams = ("vehicle", "setpoint", "candidate", "planned_path", "executed_path", "status")
+        wanted = {f"viz/cf1/{s}" for s in streams}
+        services = {"planner", "validator", "field", "crazyflie", "mocap_sim", "recorder"}
+
+        def enough(topic: str, got: list) -> bool:
+            if topic == "viz/cf1/status":
+                return services <= {p["service"] for _t, p in got} and any(
+                    p["service"] == "viz" and p["counters"].get("received", 0) >= 1000 for _t, p in got)
+            return len(got) >= 2
+
+        received = asyncio.run(collect(port, wanted, recorded_traffic(session, SHORT_MCAP), enough))
+        assert all(enough(t, received[t]) for t in wanted), {t: len(v) for t, v in received.items()}
+        verdicts = {kv["value"] for _t, p in received["viz/cf1/candidate"]
+                    for kv in p["entities"][0]["metadata"] if kv["key"] == "verdict"}
+        assert "accepted" in verdicts                   # candidates recoloured by the recorded verdicts
+        (own,) = [p for _t, p in received["viz/cf1/status"] if p["service"] == "viz"][-1:]
+        assert own["counters"].get("malformed", 0) == 0 and own["counters"].get("unknown_key", 0) == 0
+        setpoint = received["viz/cf1/setpoint"][-1][1]
+        assert setpoint["frame_id"] == "world" and set(setpoint["pose"]["position"]) == {"x", "y", "z"}
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        session.close()
+
+
+@pytest.mark.process
+def test_sigint_exits_0_without_any_peer(processes):
+    proc = processes.start("services.viz", "--connect", free_endpoint(), "--host", "127.0.0.1", "--port", "0",
+                           "--log-level", "warning")
+    serving_port(proc)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=10) == 0
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--scene", "no/such/scene.toml"], "scene"),
+    (["--port", "70000"], "port"),
+    (["--slice-period", "0"], "--slice-period"),
+    (["--vehicle", "a/b"], "vehicle"),
+])
+def test_bad_flags_exit_2_with_one_line(capsys, flags, named):
+    try:
+        code = viz_main(["--connect", free_endpoint(), *flags])
+    except SystemExit as exc:       # argparse's own errors: usage + one error line
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 or "usage:" in err
+    assert named in err.splitlines()[-1]
