@@ -21,15 +21,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.scene import load_scene  # noqa: E402
+from services.experiments.stats import percentiles  # noqa: E402
 from services.field.build import build_field  # noqa: E402
 from services.planner.episode import run_episode  # noqa: E402
 
 METHODS = {"hf": "harmonic", "dijkstra": "dijkstra"}
-
-
-def _percentiles(values: np.ndarray) -> dict[str, float]:
-    return {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)),
-            "p99": float(np.percentile(values, 99)), "max": float(values.max())}
 
 
 def main() -> int:
@@ -63,9 +59,9 @@ def main() -> int:
             "successes": int(sum(e["success"] for e in episodes)),
             "collisions": int(sum(e["collision"] for e in episodes)),
             "cycles": int(len(qp)),
-            "qp_update_solve_ms": _percentiles(qp),
+            "qp_update_solve_ms": percentiles(qp),
             "qp_max_ms_per_episode_median": float(np.median(per_episode_max)),
-            "cycle_ms": _percentiles(cycle),
+            "cycle_ms": percentiles(cycle),
             "iterations": {"median": float(np.median(iterations)), "p95": float(np.percentile(iterations, 95)),
                            "max": int(iterations.max())},
             "episodes_wall_s": time.perf_counter() - tic,

@@ -1,28 +1,49 @@
 """Runtime benchmark of the distributed stack (issue 4, SPEC §10): one real flight on arena (every service its own
-process, loopback Zenoh) with a benchmark peer of its own attached to the running mesh.
+process, loopback Zenoh) with a benchmark peer of its own attached to the running mesh; and, separately, a small
+experiment on how fast a stalled or restarted Zenoh peer carries data again.
 
     .venv/bin/python bench/runtime.py [--log DIR] [--out FILE] [--field-queries N]
+    .venv/bin/python bench/runtime.py --reconnect [--out FILE]
 
 JSON on stdout (and in --out). Every time is a wall-clock stamp (`stamp_ns`, time.time_ns) of one host, so
-differences between processes are meaningful. Definitions:
+differences between processes are meaningful. Definitions (flight):
 - streamer period: differences of consecutive Setpoint.stamp_ns (the streamer's tick time) from the MCAP, while
-  the planner is planning in its own process (first to last candidate); |period − 10 ms| p50/p99/max.
-- pose → setpoint: for every setpoint tick, tick stamp − Pose.stamp_ns (mocap_sim's publish) of the newest pose
-  published before the tick: the age of the pose that tick drained and forwarded (RingChannel(1): only the newest
-  is used). A lower bound on the true path by the one-hop delivery time, which is reported too (pose publish →
-  receive by the benchmark peer).
+  the planner is planning in its own process (first to last candidate); |period − 10 ms| p50/p99/max. The same
+  for the arrivals of the full-state packets at the simulated vehicle (`vehicle_setpoint_period_jitter_ms`).
+- pose → vehicle (the SPEC's "pose → setpoint path"; `pose_to_vehicle_ms`): what actually reaches the vehicle.
+  The streamer forwards every mocap pose to the vehicle on arrival (extpos.send_extpose, over the same cflib UDP
+  link as the setpoints); mocap_sim matches each external-pose packet that reaches the simulated vehicle to the
+  frame it carries and logs (`--link-log`) its arrival time: arrival − Pose.stamp_ns of that frame (mocap_sim's
+  publish stamp). The setpoints themselves are sampled from the validated plan, not computed from poses, so no
+  pose → setpoint latency exists any more; `pose_delivery_ms` is the one Zenoh hop (publish → receive by the
+  benchmark peer) inside it. Frames never matched (dropped on the way) are counted.
 - field query round trip: FieldClient.directions with 12 points from the benchmark peer against the running field
   service during the flight, send → decoded reply.
-- planner cycle incl. validation: Verdict.stamp_ns (validator publish) − Trajectory.stamp_ns (the planner's cycle
-  start) for each candidate; it contains the field query over Zenoh, the QP, the candidate's trip to the validator
-  and the validation; the validator's own share is Verdict.check_ms, the QP's the candidates' solve_ms.
+- planner cycle incl. field query and validation (`planner_cycle_to_validation_end_ms`, the target): from
+  Trajectory.stamp_ns (the planner's cycle start) to the end of the validation (Verdict.stamp_ns, the validator's
+  receive time, + Verdict.check_ms), from the MCAP alone. It contains the field query over Zenoh, the QP, the
+  candidate's trip to the validator and the validation; not the verdict's one hop back. The validator's own share
+  is Verdict.check_ms, the QP's the candidates' solve_ms. `planner_cycle_round_trip_ms` runs to the verdict's
+  arrival at the benchmark peer instead: an upper bound, as that peer is an ordinary process the real-time
+  services preempt (its pose deliveries and field queries show the same).
+Reconnect (`--reconnect`): a publisher peer in a child process, the benchmark's session subscribing, linked
+either both ways (`mesh`: each listens and connects to the other, as the stack's services) or one way
+(`connect_only`: the subscriber connects, the publisher only listens, as a client of a router or of a peer on
+another host that cannot connect back). The child is stalled (SIGSTOP for longer than the lease, SIGCONT) and
+restarted on the same port (kill -9, down 1.5 s, started again); reported: time from SIGCONT / from the new
+process's session open to the first sample received, with Zenoh's default connect retry (1 s, doubling to 4 s)
+and with the runtime's (common.runtime.RETRY_PERIOD_MS).
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import os
 import platform
+import signal
 import socket
+import subprocess
 import sys
 import tempfile
 import threading
@@ -39,21 +60,31 @@ import zenoh  # noqa: E402
 from common.errors import InputError  # noqa: E402
 from common.mcap_log import messages_on  # noqa: E402
 from common.messages import Pose, Setpoint, Trajectory, Verdict, decode  # noqa: E402
-from common.runtime import zenoh_config  # noqa: E402
+from common.runtime import RETRY_PERIOD_MS, zenoh_config  # noqa: E402
 from common.scene import load_scene  # noqa: E402
 from common.topics import render  # noqa: E402
 from services.field.build import build_field  # noqa: E402
 from services.field.client import FieldClient, FieldQueryError  # noqa: E402
 from services.field.fieldfile import save_field  # noqa: E402
 from services.launch import run_flight  # noqa: E402
-from services.stack import FIELD_ID, StackConfig, endpoint  # noqa: E402
+from services.stack import FIELD_ID, StackConfig, endpoint, free_tcp_port  # noqa: E402
 
 ARENA = ROOT / "scenes" / "arena.toml"
 VEHICLE = "cf1"
 STREAM_PERIOD_NS = 10_000_000
 QUERY_POINTS = 12
 QUERY_PERIOD_S = 0.02
-TARGETS_MS = {"streamer_period_jitter_p99": 1.0, "pose_to_setpoint_p99": 5.0, "planner_cycle_p99": 10.0}
+TARGETS_MS = {"streamer_period_jitter_p99": 1.0, "pose_to_vehicle_p99": 5.0, "planner_cycle_p99": 10.0}
+LINK_LOG = "vehicle_link.csv"
+RECONNECT_KEY = "hfmpc/bench/reconnect"
+RECONNECT_PERIOD_S = 0.01
+RECONNECT_STALL_S = 3.0             # > the 1 s lease: the peers close the link
+RECONNECT_DOWN_S = 1.5
+RECONNECT_REPEATS = 3
+RECONNECT_WAIT_S = 20.0
+# Zenoh's own connect retry, written out: a --config that sets it keeps it (zenoh_config's defaults yield to it).
+ZENOH_DEFAULT_RETRY_JSON5 = "{ connect: { retry: { period_init_ms: 1000, period_max_ms: 4000, " \
+                            "period_increase_factor: 2 } } }\n"
 
 
 def _ms_stats(values_ns: np.ndarray) -> dict[str, float | int | None]:
@@ -65,12 +96,15 @@ def _ms_stats(values_ns: np.ndarray) -> dict[str, float | int | None]:
 
 
 class MeshProbe:
-    """The benchmark's own Zenoh peer: one-hop delivery times of the poses (its callback only records)."""
+    """The benchmark's own Zenoh peer: one-hop delivery times of the poses, arrival times of the verdicts (its
+    callbacks only record)."""
 
     def __init__(self, session: zenoh.Session):
         self._lock = threading.Lock()
         self.pose_delivery_ns: list[int] = []
-        self._sub = session.declare_subscriber(render("pose", vehicle=VEHICLE), self._on_pose)
+        self.verdict_arrival_ns: dict[int, int] = {}    # plan_id → wall clock of arrival here
+        self._subs = [session.declare_subscriber(render("pose", vehicle=VEHICLE), self._on_pose),
+                      session.declare_subscriber(render("verdict", vehicle=VEHICLE), self._on_verdict)]
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         now = time.time_ns()
@@ -80,6 +114,15 @@ class MeshProbe:
             return
         with self._lock:
             self.pose_delivery_ns.append(now - pose.stamp_ns)
+
+    def _on_verdict(self, sample: zenoh.Sample) -> None:
+        now = time.time_ns()
+        try:
+            verdict = decode(sample.payload.to_bytes(), Verdict)
+        except InputError:
+            return
+        with self._lock:
+            self.verdict_arrival_ns.setdefault(verdict.plan_id, now)
 
 
 def _wait_listening(ports: list[int], timeout_s: float, stop: threading.Event) -> bool:
@@ -114,7 +157,9 @@ def measure(log_dir: Path, field_queries: int) -> dict:
     log_dir.mkdir(parents=True, exist_ok=True)
     field_path = log_dir / "arena.harmonic.npz"
     save_field(field_path, build_field(scene, "harmonic"))
-    config = StackConfig(scene_path=ARENA, scene=scene, field_path=field_path, log_dir=log_dir)
+    link_log = log_dir / LINK_LOG
+    config = StackConfig(scene_path=ARENA, scene=scene, field_path=field_path, log_dir=log_dir,
+                         mocap_args=("--link-log", str(link_log)))
     stop, flight_done = threading.Event(), threading.Event()
     result: dict = {}
 
@@ -137,10 +182,27 @@ def measure(log_dir: Path, field_queries: int) -> dict:
             _query_field(session, points, flight_done, query_ns, query_failures, field_queries)
             flight.join()
     flight.join()
-    return _report(config.log_dir / "flight.mcap", result, probe, query_ns, query_failures)
+    return _report(config.log_dir / "flight.mcap", link_log, result, probe, query_ns, query_failures)
 
 
-def _report(mcap: Path, result: dict, probe: MeshProbe | None, query_ns: list[int], query_failures: list[str]) -> dict:
+def _read_link_log(path: Path) -> tuple[np.ndarray, np.ndarray, set[int], np.ndarray]:
+    """From mocap_sim's log: ext-pose arrival ns, the stamps and the seqs of the frames they carry, full-state
+    arrival ns."""
+    pose_arrival, pose_stamp, pose_seqs, setpoint_arrival = [], [], set(), []
+    with open(path, newline="", encoding="ascii") as f:
+        for row in csv.DictReader(f):
+            if row["kind"] == "ext_pose":
+                pose_arrival.append(int(row["arrival_wall_ns"]))
+                pose_stamp.append(int(row["pose_stamp_ns"]))
+                pose_seqs.add(int(row["pose_seq"]))
+            elif row["kind"] == "full_state":
+                setpoint_arrival.append(int(row["arrival_wall_ns"]))
+    return (np.array(pose_arrival, dtype=np.int64), np.array(pose_stamp, dtype=np.int64), pose_seqs,
+            np.array(setpoint_arrival, dtype=np.int64))
+
+
+def _report(mcap: Path, link_log: Path, result: dict, probe: MeshProbe | None, query_ns: list[int],
+            query_failures: list[str]) -> dict:
     setpoints = [m for _t, m in messages_on(mcap, render("setpoint", vehicle=VEHICLE), Setpoint)]
     poses = [m for _t, m in messages_on(mcap, render("pose", vehicle=VEHICLE), Pose)]
     candidates = [m for _t, m in messages_on(mcap, render("candidate", vehicle=VEHICLE), Trajectory)]
@@ -153,32 +215,43 @@ def _report(mcap: Path, result: dict, probe: MeshProbe | None, query_ns: list[in
     in_span = tick[(tick >= planning[0]) & (tick <= planning[1])]
     jitter = np.abs(np.diff(in_span) - STREAM_PERIOD_NS)
 
-    pose_stamp = np.array(sorted(p.stamp_ns for p in poses), dtype=np.int64)
-    newest = np.searchsorted(pose_stamp, in_span, side="right") - 1
-    has_pose = newest >= 0
-    pose_age = in_span[has_pose] - pose_stamp[newest[has_pose]]
+    pose_arrival, carried_stamp, carried_seqs, setpoint_arrival = _read_link_log(link_log)
+    in_flight = (carried_stamp >= planning[0]) & (carried_stamp <= planning[1])
+    pose_to_vehicle = pose_arrival[in_flight] - carried_stamp[in_flight]
+    published_in_flight = [p.seq for p in poses if planning[0] <= p.stamp_ns <= planning[1]]
+    arrivals = np.sort(setpoint_arrival[(setpoint_arrival >= planning[0]) & (setpoint_arrival <= planning[1])])
+    vehicle_jitter = np.abs(np.diff(arrivals) - STREAM_PERIOD_NS)
 
-    cycle = np.array([verdicts[c.plan_id].stamp_ns - c.stamp_ns for c in candidates if c.plan_id in verdicts])
+    to_validation_end = np.array([verdicts[c.plan_id].stamp_ns + round(verdicts[c.plan_id].check_ms * 1e6)
+                                  - c.stamp_ns for c in candidates if c.plan_id in verdicts])
+    arrived = probe.verdict_arrival_ns if probe else {}
+    round_trip = np.array([arrived[c.plan_id] - c.stamp_ns for c in candidates if c.plan_id in arrived])
     check_ns = np.array([v.check_ms * 1e6 for v in verdicts.values()])
     solve_ns = np.array([c.solve_ms * 1e6 for c in candidates])
 
     stats = {
         "streamer_period_jitter_ms": _ms_stats(jitter),
         "streamer_periods_over_15ms": int(np.sum(np.diff(in_span) > 1.5 * STREAM_PERIOD_NS)),
-        "pose_to_setpoint_ms": _ms_stats(pose_age),
+        "vehicle_setpoint_period_jitter_ms": _ms_stats(vehicle_jitter),
+        "pose_to_vehicle_ms": {**_ms_stats(pose_to_vehicle),
+                               "frames_published": len(published_in_flight),
+                               "frames_not_reaching_vehicle": sum(seq not in carried_seqs
+                                                                  for seq in published_in_flight)},
         "pose_delivery_ms": _ms_stats(np.array(probe.pose_delivery_ns if probe else [])),
         "field_query_round_trip_ms": {**_ms_stats(np.array(query_ns)), "points": QUERY_POINTS,
                                       "failures": len(query_failures)},
-        "planner_cycle_incl_validation_ms": _ms_stats(cycle),
+        "planner_cycle_round_trip_ms": _ms_stats(round_trip),
+        "planner_cycle_to_validation_end_ms": _ms_stats(to_validation_end),
         "validator_check_ms": _ms_stats(check_ns),
         "qp_update_solve_ms": _ms_stats(solve_ns),
     }
     measured = {"streamer_period_jitter_p99": stats["streamer_period_jitter_ms"]["p99"],
-                "pose_to_setpoint_p99": stats["pose_to_setpoint_ms"]["p99"],
-                "planner_cycle_p99": stats["planner_cycle_incl_validation_ms"]["p99"]}
+                "pose_to_vehicle_p99": stats["pose_to_vehicle_ms"]["p99"],
+                "planner_cycle_p99": stats["planner_cycle_to_validation_end_ms"]["p99"]}
     summary = result.get("summary", {})
     return {
         "bench": "runtime", "scene": "arena", "host": platform.node(), "python": platform.python_version(),
+        "load_average_1_5_15_min_at_end": [round(v, 2) for v in os.getloadavg()],
         "flight_ok": bool(result.get("ok")), "flight_failure": summary.get("failure"),
         "qp_ms": summary.get("qp_ms"), "missed_deadlines": summary.get("missed_deadlines"),
         "tracking_error_m": summary.get("tracking_error_m"),
@@ -190,24 +263,129 @@ def _report(mcap: Path, result: dict, probe: MeshProbe | None, query_ns: list[in
     }
 
 
+# ------------------------------------------------------------------------------------------------------------------
+# Reconnect experiment
+
+def _session_args(listen: list[str], connect: list[str], config: str | None) -> argparse.Namespace:
+    return argparse.Namespace(vehicle=VEHICLE, connect=connect, listen=listen, config=config, log_level="warning")
+
+
+def _reconnect_peer(listen: str, connect: str, config: str) -> int:
+    """The child: publish a counter every 10 ms; say `open <monotonic s>` once the session is open."""
+    args = _session_args([listen], [] if connect == "-" else [connect], None if config == "-" else config)
+    with zenoh.open(zenoh_config(args)) as session:
+        print("open", time.monotonic(), flush=True)
+        publisher = session.declare_publisher(RECONNECT_KEY)
+        k = 0
+        while True:
+            publisher.put(str(k).encode())
+            k += 1
+            time.sleep(RECONNECT_PERIOD_S)
+
+
+class _Arrivals:
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._times: list[float] = []
+
+    def on_sample(self, _sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._times.append(now)
+
+    def first_after(self, t_s: float) -> float | None:
+        """Seconds from t_s to the first sample received after it (None: none within RECONNECT_WAIT_S)."""
+        deadline = time.monotonic() + RECONNECT_WAIT_S
+        while time.monotonic() < deadline:
+            with self._lock:
+                later = [t for t in self._times if t > t_s]      # appended in time order
+            if later:
+                return round(later[0] - t_s, 4)
+            time.sleep(0.005)
+        return None
+
+
+def _reconnect_trial(topology: str, config: str | None) -> dict:
+    """Stalls and restarts of a publisher child; the seconds until this process receives again each time."""
+    child_at, own_at = endpoint(free_tcp_port()), endpoint(free_tcp_port())
+    mesh = topology == "mesh"
+    child_cmd = [sys.executable, str(Path(__file__).resolve()), "--reconnect-peer", child_at,
+                 own_at if mesh else "-", config or "-"]
+
+    def spawn() -> tuple[subprocess.Popen, float]:
+        proc = subprocess.Popen(child_cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        line = proc.stdout.readline().split()
+        if len(line) != 2 or line[0] != "open":
+            proc.kill()
+            raise RuntimeError(f"reconnect peer did not start: {line}")
+        return proc, float(line[1])
+
+    arrivals = _Arrivals()
+    child, opened_s = spawn()
+    result: dict = {"stall_resume_s": [], "restart_s": []}
+    try:
+        own = _session_args([own_at] if mesh else [], [child_at], config)
+        with zenoh.open(zenoh_config(own)) as session:
+            subscriber = session.declare_subscriber(RECONNECT_KEY, arrivals.on_sample)
+            result["first_data_s"] = arrivals.first_after(opened_s)
+            for _ in range(RECONNECT_REPEATS):
+                time.sleep(0.5)
+                child.send_signal(signal.SIGSTOP)
+                time.sleep(RECONNECT_STALL_S)
+                resumed_s = time.monotonic()
+                child.send_signal(signal.SIGCONT)
+                # what the child queued while stopped may come at once: wait for fresh samples (one period on)
+                result["stall_resume_s"].append(arrivals.first_after(resumed_s + 2 * RECONNECT_PERIOD_S))
+            for _ in range(RECONNECT_REPEATS):
+                child.kill()
+                child.wait()
+                time.sleep(RECONNECT_DOWN_S)
+                child, opened_s = spawn()
+                result["restart_s"].append(arrivals.first_after(opened_s))
+            subscriber.undeclare()
+    finally:
+        child.kill()
+        child.wait()
+    return result
+
+
+def reconnect_experiment(tmp: Path) -> dict:
+    default_retry = tmp / "zenoh-default-retry.json5"
+    default_retry.write_text(ZENOH_DEFAULT_RETRY_JSON5)
+    report: dict = {"bench": "runtime.reconnect", "host": platform.node(), "stall_s": RECONNECT_STALL_S,
+                    "down_s": RECONNECT_DOWN_S, "runtime_retry_period_ms": RETRY_PERIOD_MS}
+    for topology in ("mesh", "connect_only"):
+        report[topology] = {"zenoh_default_retry": _reconnect_trial(topology, str(default_retry)),
+                            "runtime_retry": _reconnect_trial(topology, None)}
+    report["load_average_1_5_15_min_at_end"] = [round(v, 2) for v in os.getloadavg()]
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--log", help="flight folder (default: a temporary one)")
     parser.add_argument("--out", help="also write the JSON here")
     parser.add_argument("--field-queries", type=int, default=300, help="field round trips to time (default 300)")
+    parser.add_argument("--reconnect", action="store_true", help="only the reconnect experiment (no flight)")
+    parser.add_argument("--reconnect-peer", nargs=3, help=argparse.SUPPRESS)   # the experiment's child process
     args = parser.parse_args(argv)
+    if args.reconnect_peer:
+        return _reconnect_peer(*args.reconnect_peer)
     if args.field_queries < 1:
         print(f"runtime: error: --field-queries {args.field_queries}: must be >= 1", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory(prefix="hfmpc-runtime-") as tmp:
-        report = measure(Path(args.log).resolve() if args.log else Path(tmp), args.field_queries)
-        if not args.log:
-            report["log"] = None
+        if args.reconnect:
+            report = reconnect_experiment(Path(tmp))
+        else:
+            report = measure(Path(args.log).resolve() if args.log else Path(tmp), args.field_queries)
+            if not args.log:
+                report["log"] = None
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
-    return 0 if report["flight_ok"] else 1
+    return 0 if report.get("flight_ok", True) else 1
 
 
 if __name__ == "__main__":

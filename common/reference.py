@@ -1,18 +1,21 @@
 """The executing reference (SPEC §8.4), as the planner and the validator rebuild it from accepted plans: each
-accepted plan from its t0 until the next accepted plan starts; past its horizon its end position at rest (the hover
-the streamer falls back to); exact at stage boundaries (the rolled-out state itself, so that a plan starting there
+accepted plan from its t0 until the next accepted plan starts; past its horizon the braking tail of its end state
+(`common.braking`, default limits: what the streamer's buffer flies), then the tail's end position at rest (the
+hover the streamer falls back to); exact at stage boundaries (the rolled-out state itself, so that a plan starting there
 continues its predecessor bit for bit). Times are wall clock ns.
 
 `plan_state_at` is that reference for one plan, `ReferenceHistory` for the sequence of plans accepted so far.
 """
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 
 import numpy as np
 
 from common import dynamics
+from common.braking import BrakingTail, braking_tail
 from common.errors import InputError
 from common.messages import Trajectory
 from common.trajectory import Trajectory as Segments
@@ -25,11 +28,22 @@ def at_rest(position_m: np.ndarray) -> np.ndarray:
     return np.concatenate([position_m, np.zeros(6)])
 
 
+@functools.lru_cache(maxsize=64)
+def _tail_of(end_state_bytes: bytes) -> BrakingTail:
+    """The braking tail of a plan's end state, computed once per plan (states are looked up every cycle)."""
+    return braking_tail(np.frombuffer(end_state_bytes, dtype=np.float64))
+
+
+def plan_tail(plan: Trajectory) -> BrakingTail:
+    """The braking tail the streamer flies after `plan`'s horizon."""
+    return _tail_of(dynamics.rollout(plan.x0, plan.jerk_mps3, plan.dt_s)[-1].tobytes())
+
+
 def plan_state_at(plan: Trajectory, t_ns: int) -> np.ndarray:
     """State [p, v, a] (9,) of the reference an accepted `plan` defines at wall time `t_ns` (not before its t0).
 
-    Exact at stage boundaries (the rolled-out state itself, as the planner's next x0); past the horizon the end
-    position at rest, which is what the streamer holds once a plan runs out.
+    Exact at stage boundaries (the rolled-out state itself, as the planner's next x0); past the horizon the braking
+    tail of the end state, then its end position at rest, which is what the streamer flies once a plan runs out.
     """
     if not isinstance(plan, Trajectory):
         raise InputError("plan", type(plan).__name__, "must be a common.messages.Trajectory")
@@ -43,9 +57,23 @@ def plan_state_at(plan: Trajectory, t_ns: int) -> np.ndarray:
     if boundary <= n and abs(tau - boundary * dt) <= _BOUNDARY_TOL_S:
         return dynamics.rollout(plan.x0, plan.jerk_mps3[:boundary], dt)[-1]
     if tau > n * dt:
-        return at_rest(dynamics.rollout(plan.x0, plan.jerk_mps3, dt)[-1, 0:3])
+        return _tail_state(plan_tail(plan), tau - n * dt)
     k = min(int(math.floor(tau / dt)), n - 1)
     return dynamics.step(dynamics.rollout(plan.x0, plan.jerk_mps3[:k], dt)[-1], plan.jerk_mps3[k], tau - k * dt)
+
+
+def _tail_state(tail: BrakingTail, tau: float) -> np.ndarray:
+    """The tail's state `tau` seconds after its start; at rest at its end position once it is over."""
+    if tau >= tail.duration_s:
+        return at_rest(tail.rest_position_m)
+    k = min(int(math.floor(tau / tail.stage_s)), len(tail.jerks) - 1)
+    return dynamics.step(tail.states[k], tail.jerks[k], tau - k * tail.stage_s)
+
+
+def _tail_jerk(tail: BrakingTail, tau: float) -> np.ndarray:
+    if tau >= tail.duration_s:
+        return np.zeros(3)
+    return tail.jerks[min(int(math.floor(tau / tail.stage_s)), len(tail.jerks) - 1)].copy()
 
 
 class ReferenceHistory:
@@ -114,8 +142,9 @@ class ReferenceHistory:
         if t_ns < self._plans[0].t0_ns:
             return np.zeros(3)
         plan = self._active(t_ns)
-        k = int(math.floor((t_ns - plan.t0_ns) * 1e-9 / plan.dt_s))
-        return plan.jerk_mps3[k].copy() if k < plan.stages else np.zeros(3)
+        tau = (t_ns - plan.t0_ns) * 1e-9
+        k = int(math.floor(tau / plan.dt_s))
+        return plan.jerk_mps3[k].copy() if k < plan.stages else _tail_jerk(plan_tail(plan), tau - plan.stages * plan.dt_s)
 
     def segments(self, t_a_ns: int, t_b_ns: int, epoch_ns: int) -> Segments:
         """The reference on [t_a_ns, t_b_ns] (inside the kept span) as constant-jerk segments, in seconds since
@@ -133,8 +162,12 @@ class ReferenceHistory:
             piece = Segments.from_plan(plan.x0, seconds(plan.t0_ns), plan.dt_s, plan.jerk_mps3)
             horizon_end_ns = plan.t0_ns + round(plan.stages * plan.dt_s * 1e9)
             if hi > horizon_end_ns:
-                hold = Segments(np.array([piece.end_s]), np.array([seconds(hi) - piece.end_s]),
-                                at_rest(piece.end_state()[0:3])[None, :], np.zeros((1, 3)))
-                piece = Segments.concatenate([piece, hold])
+                tail = plan_tail(plan)
+                fallback = [piece] if tail.empty else [piece, tail.trajectory(piece.end_s)]
+                if seconds(hi) > fallback[-1].end_s:
+                    fallback.append(Segments(np.array([fallback[-1].end_s]),
+                                             np.array([seconds(hi) - fallback[-1].end_s]),
+                                             at_rest(tail.rest_position_m)[None, :], np.zeros((1, 3))))
+                piece = Segments.concatenate(fallback)
             parts.append(piece.slice(seconds(lo), seconds(hi)))
         return Segments.concatenate(parts)

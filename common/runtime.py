@@ -12,6 +12,7 @@ import itertools
 import json
 import logging
 import math
+import os
 import queue
 import signal
 import sys
@@ -29,9 +30,26 @@ from common.messages import Message, Status, decode, encode, wall_clock_ns
 from common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
 
 LEASE_MS = 1000     # a stalled peer is detected after ~lease (SPEC §8.4); Zenoh's own default is 10 s
+# A link closed by the lease (a stalled peer) or by a peer's death is re-established by the side that connects,
+# retrying at this period. Zenoh's default backs off 1 s → 4 s: where only one side connects (a client of a router,
+# a peer on another host that cannot connect back) a restarted peer carried data again only 0.45-1.2 s after it
+# was up (up to 4 s after a longer outage); with 100 ms, 11-100 ms (bench/runtime.py --reconnect). In the local
+# full mesh both sides connect and the restarted one connects at once: there it was fast either way.
+RETRY_PERIOD_MS = 100
 LOG_LEVELS = ("debug", "info", "warning", "error")
+REALTIME_MODES = ("fifo", "nice", "off")
+# SCHED_FIFO priority of each service whose latency matters (the others run as ordinary processes): the streamer's
+# 100 Hz tick is what the vehicle feels; mocap_sim stands for the vehicle and its motion capture; field, planner and
+# validator make up the planning cycle (a few ms of CPU per 100 ms: its latency is what counts). The recorder and
+# viz are not among them: writing and drawing must never delay those.
+FIFO_PRIORITIES = {"crazyflie": 50, "mocap_sim": 30, "field": 20, "planner": 20, "validator": 20}
 # Applied where the --config file leaves Zenoh's built-in default in place (json5 values).
-_RUNTIME_DEFAULTS = {"mode": '"peer"', "transport/link/tx/lease": str(LEASE_MS)}
+_RUNTIME_DEFAULTS = {
+    "mode": '"peer"',
+    "transport/link/tx/lease": str(LEASE_MS),
+    "connect/retry": json.dumps({"period_init_ms": RETRY_PERIOD_MS, "period_max_ms": RETRY_PERIOD_MS,
+                                 "period_increase_factor": 1.0}),
+}
 
 M = TypeVar("M", bound=Message)
 
@@ -60,10 +78,25 @@ def service_flags() -> argparse.ArgumentParser:
     return parent
 
 
+def default_scheduling(service: str) -> str:
+    return "fifo" if service in FIFO_PRIORITIES else "off"
+
+
+def add_realtime_flag(parser: argparse.ArgumentParser, service: str) -> None:
+    """`--realtime {fifo,nice,off}` of `service`; `service_session` applies it (see `apply_realtime`) before Zenoh
+    starts its threads, so that they inherit it. Its default is `default_scheduling(service)`. A session opened
+    without the flag (a test, a tool) leaves the scheduling alone."""
+    default = default_scheduling(validate_service(service))
+    parser.add_argument("--realtime", choices=REALTIME_MODES, default=default,
+                        help=f"scheduling of this process: SCHED_FIFO, a raised nice level, or normal "
+                             f"(default {default}); falls back (one log line) where not permitted")
+
+
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     """Zenoh config: the --config file (or Zenoh's defaults), then the runtime defaults, then the flags.
 
-    Runtime defaults (peer mode, 1 s lease) replace Zenoh's built-in values only where the file does not set them.
+    Runtime defaults (peer mode, 1 s lease, reconnect every 100 ms) replace Zenoh's built-in values only where the
+    file does not set them.
     Explicit --connect/--listen endpoints replace the file's and switch multicast scouting off: the topology is
     then exactly what the flags say.
     """
@@ -88,6 +121,42 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     if args.connect or args.listen:
         config.insert_json5("scouting/multicast/enabled", "false")
     return config
+
+
+NICE_LEVEL = -10    # the fallback when SCHED_FIFO is not permitted
+
+
+def apply_realtime(mode: str, fifo_priority: int, log: logging.Logger) -> str:
+    """Schedule the calling thread (and the threads it starts from now on) as `mode` asks; returns what was
+    applied: "fifo", "nice" or "off". Not permitted: fall back fifo → nice → off, saying so in one log line.
+
+    Why: on a loaded 2-core host an ordinary thread that wakes for a deadline or a message waits behind the other
+    processes' time slices (milliseconds); a SCHED_FIFO thread preempts them at once. Every such thread of ours
+    sleeps most of the time (the streamer spins at most ~1 ms of each 10 ms period), and the kernel's RT throttling
+    (sched_rt_runtime_us) bounds the rest.
+    """
+    if mode not in REALTIME_MODES:
+        raise InputError("--realtime", mode, f"must be one of {', '.join(REALTIME_MODES)}")
+    lowest, highest = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if isinstance(fifo_priority, bool) or not isinstance(fifo_priority, int) or not lowest <= fifo_priority <= highest:
+        raise InputError("fifo_priority", fifo_priority, "must be an integer in the SCHED_FIFO priority range")
+    refused = []
+    if mode == "fifo":
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            return "fifo"
+        except OSError as exc:
+            refused.append(f"SCHED_FIFO {fifo_priority} ({exc.strerror or exc})")
+    if mode in ("fifo", "nice"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, NICE_LEVEL)
+            if refused:
+                log.warning("real-time scheduling: %s not permitted; running at nice %d", refused[0], NICE_LEVEL)
+            return "nice"
+        except OSError as exc:
+            refused.append(f"nice {NICE_LEVEL} ({exc.strerror or exc})")
+        log.warning("real-time scheduling: %s not permitted; running at normal priority", " nor ".join(refused))
+    return "off"
 
 
 def _first_line(exc: BaseException) -> str:
@@ -168,6 +237,7 @@ class ServiceContext:
     stop: threading.Event            # set by SIGINT/SIGTERM; every loop of the service watches it
     counters: Counters
     log: logging.Logger
+    scheduling: str = "off"          # what apply_realtime could apply: fifo, nice or off
     _status_seq: Iterator[int] = field(default_factory=itertools.count)
     _alive_token: Any = None
 
@@ -200,12 +270,14 @@ def service_session(service: str, args: argparse.Namespace, *, alive: bool = Tru
     "ready" (the field service: its queryables) declares it once its own declarations are made.
     The session is closed on every way out (a process with declared callbacks hangs at exit otherwise), and the
     previous signal handlers are restored. Signal handlers can only be installed from the main thread; from any
-    other thread the caller sets `stop` itself.
+    other thread the caller sets `stop` itself. `args.realtime` (`add_realtime_flag`), when there, is applied
+    before the session opens.
     """
     validate_service(service)
     vehicle = validate_vehicle(args.vehicle)
     log = configure_logging(service, args.log_level)
     config = zenoh_config(args)
+    scheduling = apply_realtime(getattr(args, "realtime", "off"), FIFO_PRIORITIES.get(service, 1), log)
     stop = threading.Event()
     previous = _route_signals_to(stop) if threading.current_thread() is threading.main_thread() else {}
     try:
@@ -214,7 +286,7 @@ def service_session(service: str, args: argparse.Namespace, *, alive: bool = Tru
         except zenoh.ZError as exc:
             raise InputError("zenoh", {"connect": args.connect, "listen": args.listen}, _first_line(exc)) from None
         try:
-            ctx = ServiceContext(service, vehicle, session, stop, Counters(log), log)
+            ctx = ServiceContext(service, vehicle, session, stop, Counters(log), log, scheduling)
             if alive:
                 ctx.declare_alive()
             yield ctx
@@ -241,18 +313,29 @@ class RateLoop:
     `wait()` sleeps until the next deadline and returns True, or returns False as soon as `stop` is set. When the
     work since the last deadline overran one or more later deadlines, those slots are skipped (counted in
     `missed`) and the loop waits for the first future slot, so the schedule never shifts.
+
+    With `spin_s` > 0 the wait is hybrid: it sleeps until `spin_s` before the deadline (a timed sleep wakes up to a
+    few hundred µs late, more on a loaded host), then spins on the clock, yielding the GIL and the CPU on every turn
+    (`spin`, time.sleep(0) by default), so that the deadline is met to within microseconds. `late_s` is how late
+    the last deadline was met.
     """
 
     def __init__(self, period_s: float, *, stop: threading.Event | None = None,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] | None = None):
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] | None = None,
+                 spin_s: float = 0.0, spin: Callable[[], None] = lambda: time.sleep(0)):
         if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
             raise InputError("period_s", period_s, "must be a finite number > 0")
+        if isinstance(spin_s, bool) or not isinstance(spin_s, (int, float)) or not 0.0 <= spin_s < period_s:
+            raise InputError("spin_s", spin_s, f"must be a number in [0, period_s = {period_s})")
         self.period_s = float(period_s)
+        self.spin_s = float(spin_s)
         self.missed = 0             # deadlines passed while the work was still running
         self.ticks = 0              # deadlines reached
+        self.late_s = 0.0           # how late the last deadline was met
         self._stop = stop or threading.Event()
         self._clock = clock
         self._sleep = sleep or self._stop.wait
+        self._spin = spin
         self._start_s = clock()
         self._k = 0                 # index of the deadline last reached (0 = the start)
 
@@ -281,8 +364,12 @@ class RateLoop:
             remaining = deadline - self._clock()
             if remaining <= 0:
                 self.ticks += 1
+                self.late_s = -remaining
                 return True
-            self._sleep(remaining)
+            if remaining > self.spin_s:
+                self._sleep(remaining - self.spin_s)
+            else:
+                self._spin()
         return False
 
 

@@ -18,12 +18,16 @@ HANDLERS = {
     ("field", "query"): "services.field.cli:run_query",
     ("sim",): "services.cli_sim:run",
     ("plot",): "services.viz.plot_cli:run",
+    ("router",): "services.router.cli:run",
+    ("bench",): "services.experiments.cli:run",
 }
 
 # subcommands whose flags live beside their handler: command -> (module with add_arguments, help)
 EXTENSIONS = {
     "sim": ("services.cli_sim", "one in-process episode (hf, dijkstra or ipc)"),
     "plot": ("services.viz.plot_cli", "PNG figures of a recorded flight (MCAP)"),
+    "router": ("services.router.cli", "Zenoh router with usrpwd authentication and access control"),
+    "bench": ("services.experiments.cli", "the paper's experiments: results.json, report.md, figures"),
 }
 
 

@@ -1,8 +1,8 @@
 """`summary.json` of a distributed flight, computed from its MCAP log alone (SPEC §7 "Flight", issue 4).
 
 Everything comes from what the recorder wrote, so the summary can be recomputed from `flight.mcap` by anyone:
-- reference: the accepted plans (validator/accepted), each from its t0 until the next one starts, held at rest past
-  its horizon (common.reference.ReferenceHistory: the rule the streamer flies);
+- reference: the accepted plans (validator/accepted), each from its t0 until the next one starts, past its horizon
+  its braking tail and then rest (common.reference.ReferenceHistory: the rule the streamer flies);
 - tracking error: |measured position − reference position at the pose's capture time| over the streamed span;
 - minimum planned clearance: exact body clearance of that reference (common.metrics.min_clearance_m);
 - success: the reference completes the goal dwell (common.metrics) and the last measured pose lies in the goal ball,
@@ -18,7 +18,7 @@ from common.geometry import clearance
 from common.mcap_log import accepted_plans, messages_on, poses
 from common.messages import Status, Trajectory, Verdict
 from common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
-from common.reference import ReferenceHistory
+from common.reference import ReferenceHistory, plan_tail
 from common.scene import Scene
 from common.topics import render, status_key
 
@@ -63,7 +63,8 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
         reference.accept(plan)
     epoch_ns = int(plans.messages[0].epoch_ns)
     t_first = int(min(p.t0_ns for p in plans.messages))
-    t_last = int(max(p.t0_ns + round(p.stages * p.dt_s * 1e9) for p in plans.messages))
+    # The span ends where the last plan's braking tail comes to rest: a mission may end by braking into the goal.
+    t_last = int(max(p.t0_ns + round((p.stages * p.dt_s + plan_tail(p).duration_s) * 1e9) for p in plans.messages))
     ref_traj = reference.segments(t_first, t_last, epoch_ns)
 
     streamed = (pose_log.capture_ns >= t_first) & (pose_log.capture_ns <= t_last)

@@ -30,7 +30,7 @@ from common.scene import load_scene
 from services.field.build import build_field
 from services.field.fieldfile import load_field, save_field
 from services.flight_summary import flight_summary
-from services.stack import Stack, StackConfig, endpoint, wait_until
+from services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
@@ -128,6 +128,30 @@ class FaultScript:
         return self.error
 
 
+def monitor_args(config: StackConfig) -> argparse.Namespace:
+    """The launcher's own Zenoh flags: in the mesh, a peer every service connects to; through routers, a client
+    of role operator (it watches everything and may send goals)."""
+    if config.routing is None:
+        return argparse.Namespace(vehicle=config.vehicle, connect=[], listen=[endpoint(config.monitor_port)],
+                                  config=None, log_level="warning")
+    return argparse.Namespace(vehicle=config.vehicle, connect=[config.routing.monitor_endpoint], listen=[],
+                              config=str(config.routing.clients_dir / "operator.json5"), log_level="warning")
+
+
+def _start_routers(stack: Stack, stop: threading.Event) -> str:
+    """Start the routers of a routed stack, each until it listens; '' when all are up (or in the mesh)."""
+    for host in stack.config.routing.hosts if stack.config.routing is not None else ():
+        name = host.router_name
+        stack.start(name)
+        print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
+        ready = router_ready_path(stack.config.log_dir, host)
+        if not wait_until(lambda: ready.exists() or not stack.alive(name) or stop.is_set(), START_TIMEOUT_S):
+            return f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
+        if not stack.alive(name):
+            return f"{name} exited with code {stack.procs[name].returncode} at start-up"
+    return ""
+
+
 def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                fault_script: Callable[[Stack, Monitor, threading.Event], None] | None = None) -> tuple[bool, dict]:
     """Start the stack, wait for the mission to end (or timeout/failure/stop), stop the stack, summarise.
@@ -137,59 +161,66 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     runs nor an unclean exit at its end.
     """
     stack = Stack(config)
-    monitor_args = argparse.Namespace(vehicle=config.vehicle, connect=[], listen=[endpoint(config.monitor_port)],
-                                      config=None, log_level="warning")
-    failure = ""
-    with zenoh.open(zenoh_config(monitor_args)) as session:
-        monitor = Monitor(session, config.vehicle)
-        script: FaultScript | None = None
-        mission_done = False
+    failure, session = _start_routers(stack, stop), None
+    if not failure:
         try:
-            for name in config.order:
-                # (A custom order that starts the vehicle side after the planner opts out of this wait.)
-                if name == "planner" and {"crazyflie", "mocap_sim"} <= set(stack.procs) and not wait_until(
-                        lambda: monitor.state("crazyflie") not in (None, "starting") or stop.is_set()
-                        or not stack.alive("crazyflie"), TAKEOFF_TIMEOUT_S):
-                    # Plans are only flown once the streamer streams (after its take-off to the start); a planner
-                    # started earlier would build on plans the streamer refuses.
-                    failure = f"the streamer did not finish its take-off within {TAKEOFF_TIMEOUT_S:.0f} s"
-                    break
-                stack.start(name)
-                print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
-                if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
-                                  START_TIMEOUT_S):
-                    failure = f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
-                elif not stack.alive(name):
-                    failure = f"{name} exited with code {stack.procs[name].returncode} at start-up"
-                if failure or stop.is_set():
-                    break
-            if not failure and not stop.is_set():
-                t_start = time.monotonic()
-                if fault_script is not None:
-                    script = FaultScript(fault_script, stack, monitor)
-                done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
-                                  or bool(stack.unexpected_exits()) or stop.is_set()
-                                  or (script is not None and script.failed), timeout_s, poll_s=0.1)
-                if stack.unexpected_exits():
-                    failure = f"processes exited during the flight: {stack.unexpected_exits()}"
-                elif script is not None and script.failed:
-                    failure = script.error
-                elif not done:
-                    failure = f"the mission did not complete within {timeout_s:.0f} s"
-                else:
-                    print(f"launch: mission complete after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
-                    mission_done = True
-                    time.sleep(SETTLE_S)
-        finally:
-            if script is not None:
-                if not mission_done:        # a script may still act after the mission, not after a failure
+            session = zenoh.open(zenoh_config(monitor_args(config)))
+        except zenoh.ZError as exc:
+            failure = f"the launcher's Zenoh session did not open: {str(exc).splitlines()[0]}"
+    if session is None:
+        codes = stack.stop_all()
+    else:
+        with session:
+            monitor = Monitor(session, config.vehicle)
+            script: FaultScript | None = None
+            mission_done = False
+            try:
+                for name in config.order:
+                    # (A custom order that starts the vehicle side after the planner opts out of this wait.)
+                    if name == "planner" and {"crazyflie", "mocap_sim"} <= set(stack.procs) and not wait_until(
+                            lambda: monitor.state("crazyflie") not in (None, "starting") or stop.is_set()
+                            or not stack.alive("crazyflie"), TAKEOFF_TIMEOUT_S):
+                        # Plans are only flown once the streamer streams (after its take-off to the start); a
+                        # planner started earlier would build on plans the streamer refuses.
+                        failure = f"the streamer did not finish its take-off within {TAKEOFF_TIMEOUT_S:.0f} s"
+                        break
+                    stack.start(name)
+                    print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
+                    if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
+                                      START_TIMEOUT_S):
+                        failure = f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
+                    elif not stack.alive(name):
+                        failure = f"{name} exited with code {stack.procs[name].returncode} at start-up"
+                    if failure or stop.is_set():
+                        break
+                if not failure and not stop.is_set():
+                    t_start = time.monotonic()
+                    if fault_script is not None:
+                        script = FaultScript(fault_script, stack, monitor)
+                    done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
+                                      or bool(stack.unexpected_exits()) or stop.is_set()
+                                      or (script is not None and script.failed), timeout_s, poll_s=0.1)
+                    if stack.unexpected_exits():
+                        failure = f"processes exited during the flight: {stack.unexpected_exits()}"
+                    elif script is not None and script.failed:
+                        failure = script.error
+                    elif not done:
+                        failure = f"the mission did not complete within {timeout_s:.0f} s"
+                    else:
+                        print(f"launch: mission complete after {time.monotonic() - t_start:.1f} s",
+                              file=sys.stderr)
+                        mission_done = True
+                        time.sleep(SETTLE_S)
+            finally:
+                if script is not None:
+                    if not mission_done:        # a script may still act after the mission, not after a failure
+                        script.flight_over.set()
+                    failure = failure or script.finish(SCRIPT_JOIN_TIMEOUT_S)
                     script.flight_over.set()
-                failure = failure or script.finish(SCRIPT_JOIN_TIMEOUT_S)
-                script.flight_over.set()
-            codes = {}
-            if "crazyflie" in stack.procs:
-                codes["crazyflie"] = stack.stop("crazyflie", timeout_s=15.0)     # lands the vehicle first
-            codes.update(stack.stop_all())
+                codes = {}
+                if "crazyflie" in stack.procs:
+                    codes["crazyflie"] = stack.stop("crazyflie", timeout_s=15.0)     # lands the vehicle first
+                codes.update(stack.stop_all())
     if stop.is_set() and not failure:
         failure = "interrupted"
     bad_exit = {n: c for n, c in codes.items() if c not in (0, None) and n not in stack.killed}
@@ -214,6 +245,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", choices=["hf", "dijkstra"], default="hf")
     parser.add_argument("--field", help="field file (default fields/<scene>.<method>.npz, built if missing)")
     parser.add_argument("--vehicle", default="cf1")
+    parser.add_argument("--profile", choices=["mesh", "router"], default="mesh",
+                        help="mesh: loopback peers (default); router: every service a client of one router with "
+                             "usrpwd + ACL (deploy/router.json5, deploy/clients/)")
+    parser.add_argument("--router-port", type=int, metavar="PORT",
+                        help="with --profile router: the router listens on every interface at PORT (e.g. 7447), "
+                             "so that a viz on another machine can connect (default: a free loopback port)")
     args = parser.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -227,11 +264,15 @@ def main(argv: list[str] | None = None) -> int:
         timeout_s = args.timeout if args.timeout is not None else scene.timeout_s
         if not timeout_s > 0:
             raise InputError("--timeout", args.timeout, "must be > 0")
+        if args.router_port is not None and (args.profile != "router" or not 0 < args.router_port < 65536):
+            raise InputError("--router-port", args.router_port, "needs --profile router and a port in 1..65535")
     except InputError as exc:
         print(f"run_all: error: {exc}", file=sys.stderr)
         return 2
     config = StackConfig(scene_path=scene_path, scene=scene, field_path=field_path, log_dir=log_dir,
-                         method=args.method, backend=args.backend, vehicle=args.vehicle)
+                         method=args.method, backend=args.backend, vehicle=args.vehicle,
+                         routing=local_routing(args.router_port, reachable=args.router_port is not None)
+                         if args.profile == "router" else None)
     ok, summary = run_flight(config, timeout_s, stop)
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))

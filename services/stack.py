@@ -10,6 +10,12 @@ delay at open), longer than the 0.5 s the vehicle's firmware waits for setpoints
 to run the service (`Stack.swap_in_spare`); it opens its Zenoh session without the scouting delay (its endpoints
 are explicit, the peers it connects to are already up). That standby process is
 `python -m services.stack spare NAME READY-FILE SERVICE-ARGS...`.
+
+Two topologies. The default is a loopback mesh of peers (every service listens on its own port and connects to
+all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (SPEC §8.5): one
+`RouterHost` per machine, its router process (`python -m services.router`) started before the services, and every
+service a client of its host's router with the role config `<clients_dir>/<service>.json5`. A host may carry a
+command prefix (`ip netns exec NS`), which is how the two-host test puts ground and vehicle in network namespaces.
 """
 from __future__ import annotations
 
@@ -35,6 +41,8 @@ FIELD_ID = "main"
 # Zenoh settings of a spare: no scouting delay at open (the default waits 0.5 s for peers to appear).
 SPARE_ZENOH_JSON5 = "{ scouting: { delay: 0 } }\n"
 SPARE_START_TIMEOUT_S = 30.0
+REPO = Path(__file__).resolve().parents[1]
+ROUTER_PREFIX = "router@"         # Stack.procs name of a host's router: router@<host>
 
 
 def free_tcp_port() -> int:
@@ -54,6 +62,46 @@ def endpoint(port: int) -> str:
 
 
 @dataclass(frozen=True)
+class RouterHost:
+    """One machine of a routed stack: its router and the services that run on it."""
+    name: str
+    services: tuple[str, ...]
+    profile: Path                       # router JSON5 (deploy/router.json5, deploy/router-vehicle.json5)
+    listen: tuple[str, ...]             # the router's endpoints
+    local_endpoint: str                 # where this host's services reach their router
+    connect: tuple[str, ...] = ()       # other routers (the vehicle side's uplink)
+    command_prefix: tuple[str, ...] = ()    # run this host's processes through it, e.g. ip netns exec NS
+
+    @property
+    def router_name(self) -> str:
+        return ROUTER_PREFIX + self.name
+
+
+@dataclass(frozen=True)
+class Routing:
+    hosts: tuple[RouterHost, ...]
+    clients_dir: Path                   # <role>.json5 client configs (usrpwd credentials of each role)
+    monitor_endpoint: str               # where the launcher (role operator) reaches a router
+
+    def host_of(self, service: str) -> RouterHost:
+        for host in self.hosts:
+            if service in host.services:
+                return host
+        raise InputError("routing", service, "runs on no host")
+
+
+def local_routing(port: int | None = None, deploy_dir: Path = REPO / "deploy", *, reachable: bool = False
+                  ) -> Routing:
+    """Every service on this machine, through one router (deploy/router.json5) on a loopback port; `reachable`:
+    the router listens on every interface at `port`, so a viz or operator on another machine can connect."""
+    port = port or free_tcp_port()
+    at = endpoint(port)
+    listen = f"tcp/0.0.0.0:{port}" if reachable else at
+    host = RouterHost("local", SERVICE_ORDER, deploy_dir / "router.json5", (listen,), at)
+    return Routing((host,), deploy_dir / "clients", at)
+
+
+@dataclass(frozen=True)
 class StackConfig:
     scene_path: Path
     scene: Scene
@@ -69,18 +117,26 @@ class StackConfig:
     ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in SERVICE_ORDER})
     # Start order; tests change it (e.g. mocap_sim last, so that its clock starts with the flight).
     order: tuple[str, ...] = SERVICE_ORDER
+    routing: Routing | None = None      # None: the loopback mesh of peers
 
     def __post_init__(self) -> None:
         if sorted(self.order) != sorted(SERVICE_ORDER):
             raise InputError("order", self.order, f"must be an ordering of {', '.join(SERVICE_ORDER)}")
+        if self.routing is not None:
+            placed = sorted(s for host in self.routing.hosts for s in host.services)
+            if placed != sorted(SERVICE_ORDER):
+                raise InputError("routing", placed, f"every service on exactly one host: {', '.join(SERVICE_ORDER)}")
+            if self.routing.host_of("mocap_sim") != self.routing.host_of("crazyflie"):
+                raise InputError("routing", "mocap_sim, crazyflie", "must share a host (their CRTP link is UDP on "
+                                                                    "127.0.0.1)")
 
 
 def _xyz(p: np.ndarray) -> str:
     return ",".join(f"{float(v):.6f}" for v in p)
 
 
-def service_command(config: StackConfig, name: str) -> list[str]:
-    """The full command line of one service of the stack."""
+def service_args(config: StackConfig, name: str) -> list[str]:
+    """The flags of one service of the stack (its command line after `python -m services.<name>`)."""
     start = np.asarray(config.scene.starts[0], dtype=np.float64)
     scene = str(config.scene_path)
     specific = {
@@ -93,18 +149,44 @@ def service_command(config: StackConfig, name: str) -> list[str]:
                      + (["--uri", f"udp://127.0.0.1:{config.udp_port}"] if config.backend == "sim" else []),
         "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method],
     }[name]
+    return ["--vehicle", config.vehicle, "--log-level", config.log_level, *_zenoh_args(config, name), *specific]
+
+
+def _zenoh_args(config: StackConfig, name: str) -> list[str]:
+    if config.routing is not None:
+        host = config.routing.host_of(name)
+        return ["--config", str(config.routing.clients_dir / f"{name}.json5"), "--connect", host.local_endpoint]
     others = [endpoint(p) for other, p in config.ports.items() if other != name] + [endpoint(config.monitor_port)]
-    mesh = ["--listen", endpoint(config.ports[name])] + [arg for e in others for arg in ("--connect", e)]
-    return [sys.executable, "-m", f"services.{name}", "--vehicle", config.vehicle, "--log-level", config.log_level,
-            *mesh, *specific]
+    return ["--listen", endpoint(config.ports[name])] + [arg for e in others for arg in ("--connect", e)]
+
+
+def _prefix(config: StackConfig, name: str) -> list[str]:
+    return list(config.routing.host_of(name).command_prefix) if config.routing is not None else []
+
+
+def service_command(config: StackConfig, name: str) -> list[str]:
+    """The full command line of one service of the stack."""
+    return [*_prefix(config, name), sys.executable, "-m", f"services.{name}", *service_args(config, name)]
 
 
 def spare_command(config: StackConfig, name: str) -> list[str]:
-    """The command line of a standby process for `name` (see the module docstring)."""
-    service = service_command(config, name)
-    fast_open = config.log_dir / "spare-zenoh.json5"
-    return [sys.executable, "-m", "services.stack", "spare", name, str(_spare_ready_path(config.log_dir, name)),
-            *service[3:], "--config", str(fast_open)]
+    """The command line of a standby process for `name` (see the module docstring). Through a router, the spare
+    uses its role's client config as it is (a client opens without the peers' scouting delay)."""
+    fast_open = [] if config.routing is not None else ["--config", str(config.log_dir / "spare-zenoh.json5")]
+    return [*_prefix(config, name), sys.executable, "-m", "services.stack", "spare", name,
+            str(_spare_ready_path(config.log_dir, name)), *service_args(config, name), *fast_open]
+
+
+def router_command(config: StackConfig, host: RouterHost) -> list[str]:
+    """The command line of `host`'s router; it touches `router_ready_path` once it listens."""
+    endpoints = [arg for e in host.listen for arg in ("--listen", e)]
+    endpoints += [arg for e in host.connect for arg in ("--connect", e)]
+    return [*host.command_prefix, sys.executable, "-m", "services.router", "--profile", str(host.profile),
+            *endpoints, "--ready-file", str(router_ready_path(config.log_dir, host))]
+
+
+def router_ready_path(log_dir: Path, host: RouterHost) -> Path:
+    return log_dir / f"{host.router_name}.ready"
 
 
 class Stack:
@@ -126,15 +208,21 @@ class Stack:
         log = open(self.config.log_dir / f"{name}.log", "ab")
         env = dict(os.environ, NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         try:
-            return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=stdin, env=env,
-                                    cwd=Path(__file__).resolve().parents[1])
+            return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=stdin, env=env, cwd=REPO)
         finally:
             log.close()
 
     def start(self, name: str) -> subprocess.Popen:
+        """Start service `name`, or the router `router@<host>` of a routed stack."""
         if name in self.procs and self.procs[name].poll() is None:
             raise RuntimeError(f"{name} is already running")
-        proc = self._spawn(name, service_command(self.config, name), subprocess.DEVNULL)
+        routers = {h.router_name: h for h in self.config.routing.hosts} if self.config.routing else {}
+        if name in routers:
+            router_ready_path(self.config.log_dir, routers[name]).unlink(missing_ok=True)
+            command = router_command(self.config, routers[name])
+        else:
+            command = service_command(self.config, name)
+        proc = self._spawn(name, command, subprocess.DEVNULL)
         self.procs[name] = proc
         self.killed.discard(name)
         return proc

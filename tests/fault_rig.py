@@ -6,7 +6,8 @@ recorder wrote. Pieces:
 - `fly`: one flight with a script; the script gets the Stack, a `Watch` (live counts of accepted plans and the
   latest setpoint, on the launcher's Zenoh session) and the list to append its `Fault`s to;
 - `Recording`: everything of one MCAP log, read once;
-- `hover_after`: the hold that follows an outage of the plan supply (SPEC §8.4 row 1), from the setpoints;
+- `hover_after`: the fallback that follows an outage of the plan supply (SPEC §8.4 row 1: the braking tail of the
+  last plan, then the hold where it ends), from the setpoints;
 - `fuzz_corpus`: malformed and hostile payloads for a message type, each of which `decode` must refuse.
 """
 from __future__ import annotations
@@ -27,10 +28,11 @@ import msgpack
 import numpy as np
 import zenoh
 
+from common import dynamics
+from common.braking import BrakingTail, braking_tail
 from common.mcap_log import LIVELINESS_TOPIC, read_messages
 from common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Status, Trajectory,
                              Verdict, decode, encode, wall_clock_ns)
-from common.reference import plan_state_at
 from common.scene import load_scene
 from common.topics import render, status_key
 from services import launch
@@ -42,13 +44,17 @@ ARENA = REPO / "scenes" / "arena.toml"
 VEHICLE = "cf1"
 OUTAGE_S = 1.5                      # how long a killed service stays away before its restart
 # How long a stalled (SIGSTOP) service stays stopped: beyond the 1 s liveliness lease, so that its peers see it go
-# (SPEC §8.4), and long enough that the hover after the horizon runs out can be judged.
-STALL_S = 2.0
+# (SPEC §8.4), and long enough that the hover after the horizon (<= 0.6 s) and its braking tail (~0.8 s) can be
+# judged (>= 1 s of hold).
+STALL_S = 2.5
 HORIZON_S = PlannerConfig().horizon_stages * PlannerConfig().dt_s
-# When the horizon runs out the reference steps from cruise (~1 m/s) to rest at the horizon's end: the vehicle
-# overshoots by ~10-12 cm and is back within ~2 cm 0.9 s later (measured); from then on it must stay put.
-HOVER_SETTLE_S = 0.9
-HOVER_OVERSHOOT_M = 0.2             # bound on the braking overshoot
+# When the horizon runs out the reference brakes from cruise (~1 m/s) to rest along the last plan's braking tail
+# (~0.8 s, ~0.4 m; common.braking) and holds where it ends. The old fallback stepped the reference to rest at the
+# horizon's end: the vehicle overshot by 6.5-12.3 cm and needed 0.9 s to settle. Tracking the continuous tail, it
+# must be at the hold point soon after the tail ends, and stay put.
+HOVER_SETTLE_S = 0.25               # after the tail's end (measured: within 0.6 cm of the hold by then)
+HOVER_OVERSHOOT_M = 0.05            # bound on |measured − held| from the tail's end on (the old step: 0.2)
+BRAKE_TRACKING_M = 0.06             # bound on |measured − reference| during the brake (tracking a 1 m/s move)
 HOVER_TOLERANCE_M = 0.05            # measured poses within this of the held position ("a few cm")
 SETPOINT_GAP_MAX_S = 0.3           # well inside the firmware's 0.5 s watchdog
 FLIGHT_TIMEOUT_S = 90.0             # generous: a loaded 2-core machine, several outages in one flight
@@ -314,55 +320,92 @@ class Recording:
 
 @dataclass(frozen=True)
 class Hover:
-    """The hold after an outage: the streamer ran out of validated plan and holds the last reference at rest."""
+    """The fallback after an outage: the streamer ran out of validated plan, flew the last plan's braking tail and
+    holds where it ends, at rest."""
     plan: Trajectory                    # the plan whose horizon ran out
-    position_m: np.ndarray              # where the reference holds: that plan's end position
-    start_ns: int                       # the plan's horizon end (reference time)
+    tail: BrakingTail                   # its braking tail
+    position_m: np.ndarray              # where the reference holds: the tail's end position
+    start_ns: int                       # the plan's horizon end (reference time): the brake begins
+    rest_ns: int                        # the tail's end: the hold begins
     end_ns: int                         # reference time of the first setpoint of a later plan (or the log's end)
     setpoints: list[Setpoint]           # every setpoint of [start_ns, end_ns)
-    pose_deviation_m: float             # max |measured − held| over [start_ns + HOVER_SETTLE_S, end_ns)
+    pose_deviation_m: float             # max |measured − held| over [rest_ns + HOVER_SETTLE_S, end_ns)
     pose_count: int                     # poses in that span
-    overshoot_m: float                  # max |measured − held| over [start_ns, end_ns): the braking
+    overshoot_m: float                  # max |measured − held| over [rest_ns, end_ns)
+    brake_tracking_m: float             # max |measured − tail reference at capture| over [start_ns, rest_ns)
 
     @property
     def duration_s(self) -> float:
+        """From the horizon's end (brake and hold)."""
         return (self.end_ns - self.start_ns) * 1e-9
+
+    @property
+    def hold_s(self) -> float:
+        return (self.end_ns - self.rest_ns) * 1e-9
+
+    def reference_at(self, t_ns: int) -> np.ndarray:
+        """The fallback reference state [p, v, a] (9,) at t_ns in [start_ns, end_ns)."""
+        tau = (t_ns - self.start_ns) * 1e-9
+        if self.tail.empty or tau >= self.tail.duration_s:
+            return np.concatenate([self.position_m, np.zeros(6)])
+        k = min(int(tau // self.tail.stage_s), len(self.tail.jerks) - 1)
+        return dynamics.step(self.tail.states[k], self.tail.jerks[k], tau - k * self.tail.stage_s)
 
 
 def hover_after(rec: Recording, fault: Fault) -> Hover:
-    """The hold that began after `fault` started: the first hold setpoint after it names the plan that ran out."""
-    holds = [s for _t, s in rec.setpoints if s.t_ns > fault.start_ns and s.mode == "hold"]
-    assert holds, f"no hold setpoint after the {fault.kind} of {fault.service}"
-    plan = rec.plan(holds[0].plan_id)
+    """The fallback that began after `fault` started: the first brake or hold setpoint after it names the plan that
+    ran out."""
+    fallback = [s for _t, s in rec.setpoints if s.t_ns > fault.start_ns and s.mode in ("brake", "hold")]
+    assert fallback, f"no brake or hold setpoint after the {fault.kind} of {fault.service}"
+    plan = rec.plan(fallback[0].plan_id)
     start_ns = plan.t0_ns + round(plan.stages * plan.dt_s * 1e9)
+    tail = braking_tail(dynamics.rollout(plan.x0, plan.jerk_mps3, plan.dt_s)[-1])
+    rest_ns = start_ns + round(tail.duration_s * 1e9)
     later = [s.t_ns for _t, s in rec.setpoints if s.t_ns >= start_ns and s.plan_id != plan.plan_id]
-    end_ns = min(later) if later else rec.last_log_ns
+    # no later plan: the fallback lasts until streaming stops (the landing after it is not a hold)
+    end_ns = min(later) if later else max(s.t_ns for _t, s in rec.setpoints) + 1
     during = [s for _t, s in rec.setpoints if start_ns <= s.t_ns < end_ns]
-    held = plan_state_at(plan, start_ns)[0:3]
+    held = tail.rest_position_m
     capture, positions = rec.pose_array(start_ns, end_ns)
-    deviation = np.linalg.norm(positions - held, axis=1)
-    settled = capture >= start_ns + round(HOVER_SETTLE_S * 1e9)
-    return Hover(plan, held, start_ns, end_ns, during, float(deviation[settled].max()) if settled.any() else math.nan,
-                 int(settled.sum()), float(deviation.max()) if len(deviation) else math.nan)
+    hover = Hover(plan, tail, held, start_ns, rest_ns, end_ns, during, math.nan, 0, math.nan, math.nan)
+    braking = capture < rest_ns
+    tracking = [np.linalg.norm(p - hover.reference_at(int(c))[0:3]) for c, p in zip(capture[braking],
+                                                                                     positions[braking])]
+    deviation = np.linalg.norm(positions[~braking] - held, axis=1)
+    settled = capture[~braking] >= rest_ns + round(HOVER_SETTLE_S * 1e9)
+    return dataclasses.replace(
+        hover, pose_deviation_m=float(deviation[settled].max()) if settled.any() else math.nan,
+        pose_count=int(settled.sum()), overshoot_m=float(deviation.max()) if len(deviation) else math.nan,
+        brake_tracking_m=float(max(tracking)) if tracking else math.nan)
 
 
 def assert_hover(rec: Recording, fault: Fault) -> Hover:
-    """SPEC §8.4: no new plan during the outage; the streamer finishes the last validated horizon, then holds its
-    end position at rest (mode hold, zero velocity and acceleration), the vehicle stays there, and the streamer's
-    Status says why."""
+    """SPEC §8.4: no new plan during the outage; the streamer finishes the last validated horizon, brakes along its
+    braking tail (mode brake, the tail's exact states: no step), then holds the tail's end position at rest (mode
+    hold, zero velocity and acceleration); the vehicle follows and stays there, and the streamer's Status says
+    why."""
     hover = hover_after(rec, fault)
     assert hover.start_ns <= fault.start_ns + round((HORIZON_S + 0.4) * 1e9), \
-        f"the hold began {(hover.start_ns - fault.start_ns) * 1e-9:.2f} s after the fault: more than a horizon"
+        f"the brake began {(hover.start_ns - fault.start_ns) * 1e-9:.2f} s after the fault: more than a horizon"
     assert hover.end_ns > fault.end_ns, "a new plan was streamed before the outage ended"
-    assert hover.setpoints, "no setpoint during the hold"
+    assert hover.end_ns > hover.rest_ns, "a new plan was streamed before the braking tail ended"
+    assert hover.setpoints, "no setpoint during the fallback"
+    assert hover.tail.within_limits
     for s in hover.setpoints:
-        assert s.mode == "hold" and s.plan_id == hover.plan.plan_id, (s.mode, s.plan_id)
-        np.testing.assert_allclose(s.position_m, hover.position_m, rtol=0, atol=1e-9)
-        assert not s.velocity_mps.any() and not s.acceleration_mps2.any(), (s.velocity_mps, s.acceleration_mps2)
+        mode = "brake" if s.t_ns < hover.rest_ns else "hold"
+        assert s.mode == mode and s.plan_id == hover.plan.plan_id, (s.mode, mode, s.plan_id)
+        reference = hover.reference_at(s.t_ns)
+        np.testing.assert_allclose(s.position_m, reference[0:3], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(s.velocity_mps, reference[3:6], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(s.acceleration_mps2, reference[6:9], rtol=0, atol=1e-9)
+        if mode == "hold":
+            assert not s.velocity_mps.any() and not s.acceleration_mps2.any(), (s.velocity_mps, s.acceleration_mps2)
     gaps_s = np.diff([s.t_ns for s in hover.setpoints]) * 1e-9     # 10 ms nominal; a loaded core delays some
-    assert gaps_s.max() < SETPOINT_GAP_MAX_S, f"the hold setpoints stalled for {gaps_s.max():.3f} s"
-    assert hover.duration_s > HOVER_SETTLE_S + 0.2, f"a hold of {hover.duration_s:.2f} s is too short to judge"
-    assert hover.pose_count > 0.5 * 120 * (hover.duration_s - HOVER_SETTLE_S), "poses missing during the hold"
+    assert gaps_s.max() < SETPOINT_GAP_MAX_S, f"the fallback setpoints stalled for {gaps_s.max():.3f} s"
+    # a 2 s stall leaves ~0.5 s of hold after horizon and tail (0.6 s + ~0.8 s): enough to judge
+    assert hover.hold_s > HOVER_SETTLE_S + 0.15, f"a hold of {hover.hold_s:.2f} s is too short to judge"
+    assert hover.pose_count > 0.5 * 120 * (hover.hold_s - HOVER_SETTLE_S), "poses missing during the hold"
+    assert hover.brake_tracking_m <= BRAKE_TRACKING_M, f"tracked the brake within {hover.brake_tracking_m:.3f} m"
     assert hover.pose_deviation_m <= HOVER_TOLERANCE_M, f"drifted {hover.pose_deviation_m:.3f} m from the hold"
     assert hover.overshoot_m <= HOVER_OVERSHOOT_M, f"overshot the hold by {hover.overshoot_m:.3f} m"
     faults = [s.fault for s in rec.statuses("crazyflie", hover.start_ns, hover.end_ns)]

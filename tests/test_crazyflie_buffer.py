@@ -1,6 +1,7 @@
 """The validated trajectory buffer: new plans replace the future from their start time; non-continuous, stale,
-out-of-order and unpackable plans are refused; the hold at rest after the horizon (and before the first plan);
-samples against `common.trajectory.Trajectory.sample`."""
+out-of-order and unpackable plans are refused; after the horizon the braking tail (continuous, within the vehicle
+limits) and then the hold at rest (and the hold before the first plan); samples against
+`common.trajectory.Trajectory.sample` and `common.braking.braking_tail`."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,10 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from common.braking import BrakingConfig, braking_tail
 from common.errors import InputError
+from common.limits import VehicleLimits
 from common.messages import Trajectory as PlanMessage
 from common.trajectory import Trajectory
-from services.crazyflie.buffer import REJECT_REASONS, BufferConfig, TrajectoryBuffer
+from services.crazyflie.buffer import MODES, REJECT_REASONS, BufferConfig, TrajectoryBuffer
 
 EPOCH_NS = 1_700_000_000_000_000_000
 START = np.array([0.5, 0.5, 0.8])
@@ -57,7 +60,7 @@ def test_first_plan_waits_in_the_hold_then_is_sampled_exactly():
     gap = buffer.sample(1.05)
     assert gap.mode == "hold" and gap.plan_id == -1 and np.array_equal(gap.position_m, START)
     reference = exact(first)
-    for t in np.linspace(1.1, reference.end_s, 37):
+    for t in np.linspace(1.1, reference.end_s, 37):      # up to the horizon's last instant, before the tail
         sample = buffer.sample(t)
         p, v, a, j = reference.sample(t)
         assert sample.mode == "track" and sample.plan_id == 1
@@ -140,24 +143,107 @@ def test_the_validated_limits_fit_easily():
     assert buffer.offer(plan(rest(), 0.0, [[6.0, 0.0, 0.0]] * 8 + [[-6.0, 0.0, 0.0]] * 8), now_s=0.0).accepted
 
 
-def test_after_the_horizon_the_end_position_is_held_at_rest_and_a_resumed_plan_fills_the_gap():
+CRUISE_X0 = np.concatenate([START, [0.8, 0.3, 0.0], np.zeros(3)])
+CRUISE_JERKS = np.array([[1.0, 0.0, 0.0]] * 8 + [[-1.0, 0.0, 0.0]] * 4)
+
+
+def cruising(plan_id=1) -> PlanMessage:
+    """A first plan flown at cruise speed (replanned from a measured state): it ends at ~0.96 m/s, accelerating."""
+    return plan(CRUISE_X0, 0.0, CRUISE_JERKS, plan_id=plan_id, source="measured")
+
+
+def test_after_the_horizon_the_reference_brakes_then_holds_where_the_tail_ends():
     buffer = TrajectoryBuffer(EPOCH_NS, START)
-    first = plan(rest(), 0.0, move_x(), plan_id=7)
+    first = cruising(plan_id=7)
     buffer.offer(first, now_s=0.0)
-    end = exact(first)
-    assert not buffer.exhausted(end.end_s)
-    after = buffer.sample(end.end_s + 0.3)
-    assert after.mode == "hold" and after.plan_id == 7 and buffer.exhausted(end.end_s + 0.3)
-    assert np.array_equal(after.position_m, end.end_state()[:3])
+    horizon = exact(first)
+    tail = braking_tail(horizon.end_state())
+    assert np.linalg.norm(horizon.end_state()[3:6]) > 0.5 and not tail.empty and tail.within_limits
+    braking = tail.trajectory(horizon.end_s)
+    assert buffer.end_s == horizon.end_s and buffer.rest_s == pytest.approx(braking.end_s)
+    assert not buffer.exhausted(horizon.end_s) and buffer.exhausted(horizon.end_s + 0.01)
+    for t in np.linspace(horizon.end_s, braking.end_s, 23)[1:-1]:
+        sample = buffer.sample(t)
+        p, v, a, j = braking.sample(t)
+        assert sample.mode == "brake" and sample.plan_id == 7
+        assert np.array_equal(sample.position_m, p) and np.array_equal(sample.velocity_mps, v)
+        assert np.array_equal(sample.acceleration_mps2, a) and np.array_equal(sample.jerk_mps3, j)
+    after = buffer.sample(braking.end_s + 0.3)
+    assert after.mode == "hold" and after.plan_id == 7 and buffer.exhausted(braking.end_s + 0.3)
+    assert np.array_equal(after.position_m, tail.rest_position_m)
     assert np.array_equal(after.velocity_mps, np.zeros(3)) and np.array_equal(after.acceleration_mps2, np.zeros(3))
-    # the planner restarts from the held reference, a while later
-    resume_at = end.end_s + 2.0
-    resumed = plan(rest(end.end_state()[:3]), resume_at, move_x(), plan_id=8)
-    assert buffer.offer(resumed, now_s=resume_at - 0.05).accepted
+    # no step: p, v, a continuous over the horizon's end and the tail's end (jerk may switch, a is linear in it)
+    for t_edge in (horizon.end_s, braking.end_s):
+        before, later = buffer.state_at(t_edge - 1e-7), buffer.state_at(t_edge + 1e-7)
+        assert np.abs(later - before).max() < 1e-5
+    np.testing.assert_allclose(buffer.state_at(braking.end_s), rest(tail.rest_position_m), atol=1e-12)
+
+
+def test_the_streamed_fallback_stays_within_the_vehicle_limits():
+    """Dense samples over plan, brake and hold: ‖v‖, ‖a‖ and ‖j‖ within the paper's limits (the plan's too)."""
+    buffer = TrajectoryBuffer(EPOCH_NS, START)
+    first = cruising()
+    buffer.offer(first, now_s=0.0)
+    limits = VehicleLimits()
+    samples = [buffer.sample(t) for t in np.linspace(0.0, buffer.rest_s + 0.5, 600)]
+    assert {s.mode for s in samples} == set(MODES)
+    for s in samples:
+        assert np.linalg.norm(s.velocity_mps) <= limits.v_max_mps * (1 + 1e-9)
+        assert np.linalg.norm(s.acceleration_mps2) <= limits.a_max_mps2 * (1 + 1e-9)
+        assert np.linalg.norm(s.jerk_mps3) <= limits.j_max_mps3 * (1 + 1e-9)
+    # the old fallback stepped from the end velocity to rest: now the speed falls through the tail
+    speeds = np.array([np.linalg.norm(s.velocity_mps) for s in samples if s.mode == "brake"])
+    assert speeds[0] > 0.9 and speeds[-1] < 0.01
+
+
+def test_a_plan_resumed_during_the_brake_or_the_hold_continues_from_there():
+    buffer = TrajectoryBuffer(EPOCH_NS, START)
+    buffer.offer(cruising(plan_id=7), now_s=0.0)
+    horizon_end, rest_s = buffer.end_s, buffer.rest_s
+    # the planner restarts mid-brake from the braking reference
+    t_mid = horizon_end + 0.25
+    braking_state = buffer.state_at(t_mid)
+    assert np.linalg.norm(braking_state[3:6]) > 0.1
+    stale_hover = rest(exact(cruising()).end_state()[:3])       # the old fallback's state
+    refused = buffer.offer(plan(stale_hover, t_mid, move_x(), plan_id=8), now_s=t_mid - 0.05)
+    assert not refused.accepted and refused.reason == "discontinuous"
+    assert buffer.offer(plan(braking_state, t_mid, move_x(), plan_id=9), now_s=t_mid - 0.05).accepted
+    assert buffer.sample(t_mid - 0.01).mode == "brake" and buffer.sample(t_mid - 0.01).plan_id == 7
+    assert buffer.sample(t_mid + 0.01).mode == "track" and buffer.sample(t_mid + 0.01).plan_id == 9
+    # a fresh buffer, restarted long after the tail: the gap is brake, then hold at the tail's end
+    buffer = TrajectoryBuffer(EPOCH_NS, START)
+    buffer.offer(cruising(plan_id=7), now_s=0.0)
+    held = buffer.sample(rest_s + 1.0).position_m
+    resume_at = rest_s + 2.0
+    assert buffer.offer(plan(rest(held), resume_at, move_x(), plan_id=8), now_s=resume_at - 0.05).accepted
     assert not buffer.exhausted(resume_at)
+    assert buffer.sample(horizon_end + 0.1).mode == "brake" and buffer.sample(resume_at - 0.02).mode == "hold"
     gap = buffer.sample(resume_at - 0.02)
-    assert gap.mode == "hold" and gap.plan_id == 7
+    assert gap.plan_id == 7 and np.array_equal(gap.position_m, held)
     assert buffer.sample(resume_at + 0.1).plan_id == 8 and buffer.sample(resume_at + 0.1).mode == "track"
+    np.testing.assert_allclose(buffer.sample(resume_at + 0.1).position_m,
+                               exact(plan(rest(held), resume_at, move_x())).sample(resume_at + 0.1)[0], atol=1e-12)
+
+
+def test_a_plan_ending_at_rest_holds_its_end_without_a_tail():
+    buffer = TrajectoryBuffer(EPOCH_NS, START)
+    buffer.offer(plan(rest(), 0.0, np.zeros((12, 3)), plan_id=3), now_s=0.0)
+    assert buffer.rest_s == buffer.end_s == pytest.approx(0.6)
+    after = buffer.sample(0.61)
+    assert after.mode == "hold" and after.plan_id == 3 and np.array_equal(after.position_m, START)
+
+
+def test_a_plan_whose_braking_tail_leaves_the_packet_range_is_refused():
+    """At 10 m/s no tail keeps the 1.4 m/s limit; the least-violation tail needs ~18 m/s², beyond 4.9 m/s²."""
+    buffer = TrajectoryBuffer(EPOCH_NS, START)
+    fast = np.concatenate([[-25.0, 0.0, 1.0], [10.0, 0.0, 0.0], np.zeros(3)])
+    decision = buffer.offer(plan(fast, 0.0, np.zeros((12, 3)), source="measured"), now_s=0.0)
+    assert not decision.accepted and decision.reason == "out_of_range" and "braking tail" in decision.detail
+    assert "|a| = 17.8" in decision.detail
+    gentle = TrajectoryBuffer(EPOCH_NS, START, BufferConfig(braking=BrakingConfig(
+        limits=VehicleLimits(v_max_mps=20.0, a_max_mps2=2.0, j_max_mps3=5.0), max_stage_s=6.0)))
+    assert gentle.offer(plan(fast, 0.0, np.zeros((12, 3)), source="measured"), now_s=0.0).accepted
+    assert gentle.rest_s - gentle.end_s == pytest.approx(10.0, abs=0.02)             # 2T with T = v/a = 5 s
 
 
 def test_a_plan_on_another_epoch_is_placed_by_its_wall_clock_start():
@@ -195,7 +281,10 @@ def test_the_reference_is_each_plan_from_its_start_until_the_next_one(steps):
     t0 = 0.0
     for k, (jx, jy, jz, advance) in enumerate(steps):
         msg = plan(buffer.state_at(t0), t0, [[jx, jy, jz]] * 6, plan_id=k)
-        assert buffer.offer(msg, now_s=t0).accepted
+        decision = buffer.offer(msg, now_s=t0)
+        if decision.reason == "out_of_range":
+            break           # random jerks pile up: a braking tail beyond what a setpoint packet can carry
+        assert decision.accepted, decision
         accepted.append(msg)
         t0 += advance * DT
     for k, msg in enumerate(accepted):
@@ -225,6 +314,9 @@ def test_bad_arguments_are_refused():
         BufferConfig(max_acceleration_mps2=6.0)
     with pytest.raises(InputError):
         BufferConfig(max_jerk_mps3="fast")
+    with pytest.raises(InputError) as info:
+        BufferConfig(braking=VehicleLimits())
+    assert info.value.field == "braking"
     with pytest.raises(InputError):
         TrajectoryBuffer(-1, START)
     with pytest.raises(InputError):

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.braking import braking_tail
 from common.errors import InputError
 from common.metrics import episode_metrics
 from common.scene import load_scene
@@ -74,16 +75,26 @@ def test_guidance_decides_the_gate_from_a_positive_y_start(structured):
     assert passages == {"hf": "gate-neg-y", "dijkstra": "gate-pos-y"}
 
 
-def test_a_plan_used_to_its_last_stage_ends_the_episode_as_horizon_exhausted():
-    """A validator stricter than the planner (v_max 0.7 m/s) accepts the first plan and rejects the rest: the
-    vehicle flies that plan's 12 stages, 2 per cycle, to their very end, and the cycle after sees an empty future."""
+def test_a_plan_used_to_its_last_stage_is_followed_by_its_braking_tail_and_a_hold():
+    """A validator stricter than the planner (v_max 0.7 m/s) accepts the first plan and rejects the candidates
+    made at speed: the vehicle flies that plan's 12 stages, 2 per cycle, to their very end, then its braking tail
+    as the streamer does; planning goes on (from a cold nominal: the plan has no future left) and, once slow
+    enough, candidates pass again."""
     scene = load_scene(SCENES / "arena.toml")
-    strict = EpisodeConfig(validator=ValidatorConfig(limits=VehicleLimits(v_max_mps=0.7)))
+    strict = EpisodeConfig(validator=ValidatorConfig(limits=VehicleLimits(v_max_mps=0.7), braking_tail=False),
+                           timeout_s=3.0)
     result = run_episode(scene, build_field(scene, "harmonic").directions, scene.starts[0], method="hf",
                          config=strict)
-    assert result.report["outcome"] == "horizon_exhausted"
-    assert result.cycle_log["accepted"].tolist() == [True] + [False] * 6
-    assert result.trajectory.duration_s == pytest.approx(12 * 0.05)
+    report, traj, accepted = result.report, result.trajectory, result.cycle_log["accepted"].tolist()
+    assert not report["collision"] and report["fallback_cycles"] >= 1
+    assert accepted[:6] == [True] + [False] * 5
+    resumed_cycle = accepted.index(True, 1)
+    plan_end_s, resumed_s = 12 * 0.05, resumed_cycle * 0.1
+    assert np.linalg.norm(traj.sample(plan_end_s)[1]) > 0.1               # the plan ended at speed ...
+    tail = braking_tail(np.concatenate(traj.sample(plan_end_s)[:3])).trajectory(plan_end_s)
+    t = np.linspace(plan_end_s, min(resumed_s, tail.end_s), 200)
+    np.testing.assert_allclose(traj.sample(t)[0], tail.sample(t)[0], atol=1e-9)   # ... then its braking tail
+    assert traj.is_continuous() and traj.max_speed_mps().max() <= 1.4
 
 
 def test_arena_cli_writes_the_json_and_traj_contract(tmp_path):

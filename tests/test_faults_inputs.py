@@ -30,8 +30,8 @@ FUZZ_ROUNDS = 3
 TYPES = {"pose": Pose, "candidate": Trajectory, "accepted": Trajectory, "verdict": Verdict, "goal": Goal,
          "field_query": DirectionQuery}
 # Who subscribes to what (SPEC §8.2); the recorder records every published key.
-SUBSCRIBED = {"planner": ("pose", "verdict", "goal"), "validator": ("candidate",), "crazyflie": ("accepted", "pose"),
-              "field": ("field_query",)}
+SUBSCRIBED = {"planner": ("pose", "accepted", "verdict", "goal"), "validator": ("candidate",),
+              "crazyflie": ("accepted", "pose"), "field": ("field_query",)}
 # Keys whose subscriber keeps only the latest sample (RingChannel(1)): a fuzzed pose overwritten by a real one
 # before the service drains it is never seen, so for those only an upper bound holds.
 LATEST_ONLY = {"pose"}

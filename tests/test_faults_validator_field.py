@@ -1,8 +1,8 @@
 """SPEC §8.4, the validator or the field service dies or stalls: one real flight of the whole stack (arena, every
 service its own process) with four outages in a row — validator kill -9 then restart 1.5 s later, validator SIGSTOP
 then SIGCONT 2 s later, the same for the field service. During each no plan is accepted, the planner
-counts what it misses, the streamer finishes the last validated horizon and hovers; after each the mission resumes,
-and it reaches the goal. Everything is asserted from the recorded MCAP."""
+counts what it misses, the streamer finishes the last validated horizon, brakes along its braking tail and hovers;
+after each the mission resumes, and it reaches the goal. Everything is asserted from the recorded MCAP."""
 from __future__ import annotations
 
 import numpy as np
@@ -19,11 +19,13 @@ OUTAGES = [(service, inject.__name__.split("_")[0]) for service, inject in FAULT
 
 
 def upstream_faults(stack, watch, log) -> None:
+    # Each outage carries the vehicle ~1 m on (the last horizon, then its ~0.4 m braking tail): 5 plans after each
+    # resume keep the fourth one short of the goal, so that it too is followed by a resume.
     resumed_ns, plans = 0, 12
     for service, inject in FAULTS:
         watch.flying_on_plans(resumed_ns, plans)
         log.faults.append(inject(stack, service))
-        resumed_ns, plans = log.faults[-1].end_ns, 8
+        resumed_ns, plans = log.faults[-1].end_ns, 5
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ import pytest
 
 from common.geometry import clearance
 from common.messages import Pose, Status, Trajectory, Verdict, encode
+from common.reference import plan_tail
 from common.scene import Scene, load_scene
 from common.topics import render, status_key
 from services.flight_summary import flight_summary
@@ -148,8 +149,13 @@ def test_success_duration_and_planned_geometry(clean_summary, scene):
     assert s["planned_path_length_m"] == pytest.approx(0.3 * np.linalg.norm(VELOCITY), abs=1e-9)
     t = np.linspace(EPOCH_NS, T_LAST_NS, 20001)
     line = p0(scene) + VELOCITY * ((t - EPOCH_NS) * 1e-9)[:, None]
+    # past the last plan's horizon the reference is its braking tail (what the streamer flies), then rest
+    tail = plan_tail(plan(scene, PLANS - 1, len(SOLVE_MS) - 1)).trajectory(0.0)
+    assert tail.duration_s > 0.1
+    braking = tail.sample(np.linspace(0.0, tail.end_s, 2001))[0]
     body = scene.vehicle.body_radius
-    planned = clearance(line, scene.obstacles_lo, scene.obstacles_hi, scene.workspace_min, scene.workspace_max) - body
+    planned = clearance(np.concatenate([line, braking]), scene.obstacles_lo, scene.obstacles_hi,
+                        scene.workspace_min, scene.workspace_max) - body
     assert s["min_planned_clearance_m"] == pytest.approx(float(planned.min()), abs=1e-6)
     assert s["min_measured_clearance_m"] > 0.0
 

@@ -116,3 +116,40 @@ def test_run_ipc_episode_rejects_bad_input(structured):
         run_ipc_episode(structured, structured.starts[0], config="fast")
     with pytest.raises(InputError, match="timeout_s"):
         IpcEpisodeConfig(timeout_s=-1.0)
+
+
+def _maze_first_solve(config: "IpcConfig"):
+    from services.planner.ipc.episode import IpcController, plan_corridors
+    scene = load_scene(SCENES / "maze.toml")
+    start = np.asarray(scene.starts[0], dtype=np.float64)
+    controller = IpcController(plan_corridors(scene, start, config), config, IpcEpisodeConfig().limits)
+    return controller, controller.solve(np.concatenate([start, np.zeros(6)]), np.zeros(3))
+
+
+def test_from_rest_the_reference_ramps_up_and_the_first_solve_is_feasible():
+    """Maze start 0: the path turns 1.24 m from the start. A reference at cruise from the first instant put the
+    last stages in the next corridor, out of reach from rest (OSQP: primal infeasible, no plan at all)."""
+    from services.planner.ipc.config import IpcConfig
+    config = IpcConfig()
+    controller, (solution, assignment) = _maze_first_solve(config)
+    assert solution.ok, solution.status
+    s = controller.reference.ahead(0.0, config.horizon_stages, config.dt_s, 0.0, config.reference_ramp_mps2)
+    t = config.dt_s * np.arange(config.horizon_stages + 1)
+    assert np.all(s <= 0.5 * config.reference_ramp_mps2 * t * (t + config.dt_s) + 1e-12)
+    assert s[-1] > 1.0
+
+
+def test_a_solve_that_cannot_reach_its_next_corridor_stays_in_the_current_one():
+    from services.planner.ipc.config import IpcConfig
+    unramped = IpcConfig(reference_ramp_mps2=1e9)           # the reference runs at cruise from rest
+    controller, (solution, assignment) = _maze_first_solve(unramped)
+    intended = controller.reference.segment_of(controller.reference.ahead(0.0, 15, 0.1)[1:])
+    assert intended.max() >= 1                              # the reference asks for the next corridor ...
+    assert solution.ok and np.all(assignment == 0)          # ... the fallback solve stays in corridor 0
+
+
+@pytest.mark.slow
+def test_maze_start_0_succeeds():
+    scene = load_scene(SCENES / "maze.toml")
+    report = run_ipc_episode(scene, scene.starts[0], start_index=0).report
+    assert report["success"] and not report["collision"], report

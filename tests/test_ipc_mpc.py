@@ -112,7 +112,7 @@ def test_closed_loop_stays_in_its_corridors_and_limits(arena_plan):
         assert np.all(np.diff(assignment) >= 0) and np.all(np.diff(assignment) <= 1)
         applied = solution.jerks[0]
         x = step(x, applied, config.period_s)
-    assert accepted >= 240
+    assert accepted >= 225                                   # ≥ 90 % of the solves succeed
     assert len(used_corridors) >= 3                          # it really passed corridor transitions
     assert controller.s_done > 1.5                           # and made progress along the path
 

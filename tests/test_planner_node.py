@@ -14,6 +14,7 @@ import pytest
 from common import dynamics
 from common.errors import InputError
 from common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
+from common.reference import plan_tail
 from common.runtime import Counters
 from common.scene import load_scene
 from services.field.build import build_field
@@ -66,6 +67,13 @@ def verdict(candidate: Trajectory, accepted: bool = True) -> Verdict:
                    failed=() if accepted else ("continuity",), worst={}, check_ms=1.0)
 
 
+def answer(node: PlannerNode, candidate: Trajectory, accepted: bool = True) -> None:
+    """What the validator publishes for a candidate: the accepted plan (first), then the verdict."""
+    if accepted:
+        node.on_accepted(candidate)
+    node.on_verdict(verdict(candidate, accepted))
+
+
 def state_after(plan: Trajectory, stages: int) -> np.ndarray:
     """The plan's exact state `stages` stages after its start (an independent rollout)."""
     return dynamics.rollout(plan.x0, plan.jerk_mps3, plan.dt_s)[stages]
@@ -108,7 +116,7 @@ def test_first_plan_starts_at_rest_at_the_pose_one_period_ahead(node, scene, dir
 
 def test_t0_lies_on_the_stage_grid_one_period_ahead(node, scene, directions):
     executing = first_plan(node, scene, directions)
-    node.on_verdict(verdict(executing))
+    answer(node, executing)
     # cycles late by 7 ms, 22 ms (jitter below half a stage), and after two skipped slots
     for cycle_ns, expected_stages in ((PERIOD_NS + 7_000_000, 2), (2 * PERIOD_NS + 22_000_000, 4),
                                       (5 * PERIOD_NS + 3_000_000, 10)):
@@ -118,13 +126,13 @@ def test_t0_lies_on_the_stage_grid_one_period_ahead(node, scene, directions):
         assert candidate.t0_ns - candidate.epoch_ns == expected_stages * STAGE_NS
         assert abs(candidate.t0_ns - (now + PERIOD_NS)) <= STAGE_NS // 2
         assert candidate.epoch_ns == executing.epoch_ns
-        node.on_verdict(verdict(candidate))
+        answer(node, candidate)
         executing = candidate
 
 
 def test_after_an_accepted_verdict_the_next_plan_continues_it(node, scene, directions, counters):
     first = first_plan(node, scene, directions)
-    node.on_verdict(verdict(first))
+    answer(node, first)
     assert counters.get("accepted") == 1 and node.awaiting_verdict is None
     now = T_START_NS + PERIOD_NS
     follow(node, now)
@@ -139,7 +147,7 @@ def test_after_an_accepted_verdict_the_next_plan_continues_it(node, scene, direc
 
 def test_without_a_verdict_the_previous_plan_stays_the_reference(node, scene, directions, counters):
     first = first_plan(node, scene, directions)
-    node.on_verdict(verdict(first))
+    answer(node, first)
     now = T_START_NS + PERIOD_NS
     follow(node, now)
     unanswered = node.cycle(now, directions)
@@ -149,36 +157,37 @@ def test_without_a_verdict_the_previous_plan_stays_the_reference(node, scene, di
     assert counters.get("unanswered") == 1
     assert np.allclose(third.x0, state_after(first, 4), rtol=0.0, atol=1e-12)
     assert np.abs(state_after(unanswered, 2) - state_after(first, 4)).max() > 1e-6    # they are distinguishable
-    node.on_verdict(verdict(third, accepted=False))
+    answer(node, third, accepted=False)
     assert counters.get("rejected") == 1
     now += PERIOD_NS
     follow(node, now)
     fourth = node.cycle(now, directions)
     assert np.allclose(fourth.x0, state_after(first, 6), rtol=0.0, atol=1e-12)
-    node.on_verdict(verdict(fourth))
+    answer(node, fourth)
     # far beyond the accepted horizon, with no verdicts: the reference holds the end at rest, the nominal too
     for _ in range(2):
         now += PERIOD_NS
         follow(node, now)
         assert node.cycle(now, directions) is not None
     assert node.health == ("ok", "")                  # one unanswered candidate can be a slow verdict ...
-    now += 8 * PERIOD_NS
-    node.on_pose(pose(now, state_after(fourth, 12)[0:3]))
+    now += 16 * PERIOD_NS                              # past the horizon and its braking tail: the hold
+    rest_m = plan_tail(fourth).rest_position_m
+    node.on_pose(pose(now, rest_m))
     hover = node.cycle(now, directions)
-    assert hover.x0_source == "reference" and np.array_equal(hover.x0, at_rest(state_after(fourth, 12)[0:3]))
+    assert hover.x0_source == "reference" and np.array_equal(hover.x0, at_rest(rest_m))
     assert node.health[0] == "degraded" and "validator silent" in node.health[1]    # ... two: it is gone
 
 
 def test_a_late_accepted_verdict_is_followed_from_its_start(node, scene, directions, counters):
     first = first_plan(node, scene, directions)
-    node.on_verdict(verdict(first))
+    answer(node, first)
     now = T_START_NS + PERIOD_NS
     follow(node, now)
     late = node.cycle(now, directions)
     now += PERIOD_NS
     follow(node, now)
     node.cycle(now, directions)                    # continues `first`: `late` has no verdict yet
-    node.on_verdict(verdict(late))                 # the validator did accept it, and published it to the streamer
+    answer(node, late)                              # the validator did accept it, and published it to the streamer
     assert counters.get("late_verdicts") == 1 and counters.get("accepted") == 2
     now += PERIOD_NS
     follow(node, now)
@@ -186,6 +195,67 @@ def test_a_late_accepted_verdict_is_followed_from_its_start(node, scene, directi
     assert np.allclose(after.x0, state_after(late, 4), rtol=0.0, atol=1e-12)
     node.on_verdict(verdict(first))                # twice, or never ours: ignored and counted
     assert counters.get("unknown_verdicts") == 1
+
+
+def test_the_accepted_record_alone_makes_the_plan_executing(node, scene, directions, counters):
+    """The validator killed between publishing `accepted` and the verdict: the streamer flies the plan, and so
+    the planner continues it."""
+    first = first_plan(node, scene, directions)
+    node.on_accepted(first)                         # no verdict ever comes
+    assert node.awaiting_verdict is None and counters.get("accepted") == 1
+    now = T_START_NS + PERIOD_NS
+    follow(node, now)
+    second = node.cycle(now, directions)
+    assert counters.get("unanswered") == 0
+    assert second.x0_source == "reference" and np.allclose(second.x0, state_after(first, 2), rtol=0.0, atol=1e-12)
+    node.on_verdict(verdict(first))                 # should it come after all: bookkeeping, not counted as late
+    assert counters.get("late_verdicts") == 0 and counters.get("unknown_verdicts") == 0
+
+
+def test_an_accepted_verdict_without_its_plan_changes_nothing(node, scene, directions, counters):
+    first = first_plan(node, scene, directions)
+    answer(node, first)
+    now = T_START_NS + PERIOD_NS
+    follow(node, now)
+    lost = node.cycle(now, directions)
+    node.on_verdict(verdict(lost))                  # its accepted record never comes: the streamer lacks it too
+    assert node.awaiting_verdict is None
+    for k in range(node.config.candidates_kept):
+        now += PERIOD_NS
+        follow(node, now)
+        later = node.cycle(now, directions)
+        if k == 0:                                  # still the plan before it
+            assert np.allclose(later.x0, state_after(first, 4), rtol=0.0, atol=1e-12)
+        node.on_verdict(verdict(later, accepted=False))
+    assert counters.get("accepted") == 1 and counters.get("unanswered") == 0
+    assert counters.get("accepted_verdicts_without_plan") == 1      # counted once the candidate is forgotten
+
+
+def test_verdict_and_plan_may_come_in_either_order(node, scene, directions, counters):
+    first = first_plan(node, scene, directions)
+    node.on_verdict(verdict(first))                 # the verdict's callback ran before the plan's
+    assert node.awaiting_verdict is None and node.reference.latest is None
+    node.on_accepted(first)
+    assert node.reference.latest.plan_id == first.plan_id and counters.get("accepted") == 1
+    now = T_START_NS + PERIOD_NS
+    follow(node, now)
+    second = node.cycle(now, directions)
+    assert np.allclose(second.x0, state_after(first, 2), rtol=0.0, atol=1e-12)
+    answer(node, second)
+    node.on_verdict(verdict(second))                # a second verdict for it: not ours any more
+    assert counters.get("late_verdicts") == 0 and counters.get("accepted_verdicts_without_plan") == 0
+    assert counters.get("unknown_verdicts") == 1
+
+
+def test_another_planners_accepted_plan_is_ignored(node, scene, directions, counters):
+    first = first_plan(node, scene, directions)
+    foreign = dataclasses.replace(first, epoch_ns=first.epoch_ns - STAGE_NS, plan_id=first.plan_id + 7)
+    node.on_accepted(foreign)
+    assert counters.get("foreign_accepted") == 1 and node.reference.latest is None
+    assert node.awaiting_verdict == first.plan_id
+    with pytest.raises(InputError) as info:
+        node.on_accepted(verdict(first))
+    assert info.value.field == "plan"
 
 
 # ---------------------------------------------------------------------------------------------------- inputs
@@ -199,7 +269,7 @@ def test_stale_mocap_stops_candidates_until_poses_return(node, scene, directions
     node.on_pose(pose(T_START_NS - 240_000_000, scene.starts[0]))        # within the 0.25 s limit
     first = node.cycle(T_START_NS, directions)
     assert first is not None and node.health == ("ok", "")
-    node.on_verdict(verdict(first))
+    answer(node, first)
     # mid-flight: the pose stream stops
     assert node.cycle(T_START_NS + 3 * PERIOD_NS, directions) is None
     assert counters.get("mocap_stale_cycles") == 3 and counters.get("candidates") == 1
@@ -209,7 +279,7 @@ def test_stale_mocap_stops_candidates_until_poses_return(node, scene, directions
 
 def test_a_measured_deviation_beyond_the_threshold_replans_from_the_measurement(node, scene, directions):
     first = first_plan(node, scene, directions)
-    node.on_verdict(verdict(first))
+    answer(node, first)
     now = T_START_NS + PERIOD_NS
     capture = now - 20_000_000
     reference = node.reference.state_at(capture)
@@ -295,7 +365,10 @@ def closed_loop(node: PlannerNode, scene, directions, cycles: int, *, lose_candi
         if candidate is not None:
             candidates.append(candidate)
             if k != lose_candidate_at:
-                node.on_verdict(validator.on_candidate(candidate, now + 5_000_000)[0])
+                decision, accepted = validator.on_candidate(candidate, now + 5_000_000)
+                if accepted is not None:
+                    node.on_accepted(accepted)
+                node.on_verdict(decision)
         if node.mission_complete:
             break
         now += PERIOD_NS

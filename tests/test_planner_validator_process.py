@@ -21,6 +21,7 @@ import zenoh
 
 from common.errors import InputError
 from common.messages import Goal, Pose, Status, Trajectory, Verdict, decode, encode
+from common.reference import plan_state_at
 from common.runtime import RateLoop
 from common.scene import load_scene
 from common.trajectory import Trajectory as Segments
@@ -50,8 +51,9 @@ def wait_for(predicate, timeout_s: float, what: str, processes=()) -> None:
 
 
 class FakeVehicle:
-    """Perfect tracking of the accepted plans, as the streamer buffers them: each plan from its t0 on, its end
-    position at rest after its horizon, the start at rest before any plan. Publishes Pose at 100 Hz."""
+    """Perfect tracking of the accepted plans, as the streamer buffers them: each plan from its t0 on, its braking
+    tail after its horizon and then the tail's end at rest (`common.reference.plan_state_at`), the start at rest
+    before any plan. Publishes Pose at 100 Hz."""
 
     def __init__(self, session: zenoh.Session, start_m: np.ndarray):
         self._session = session
@@ -73,12 +75,9 @@ class FakeVehicle:
             active = [(plan, seg) for plan, seg in self._plans if plan.t0_ns <= t_ns]
         if not active:
             return self._start.copy(), np.zeros(3)
-        plan, seg = active[-1]
-        tau = (t_ns - plan.t0_ns) * 1e-9
-        if tau > seg.end_s:
-            return seg.end_state()[0:3], np.zeros(3)
-        p, v, _a, _j = seg.sample(tau)
-        return p, v
+        plan, _seg = active[-1]
+        x = plan_state_at(plan, t_ns)
+        return x[0:3], x[3:6]
 
     def start(self) -> None:
         self._thread.start()
@@ -223,7 +222,7 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     killed_ns = time.time_ns()
     rig.procs["validator"].wait(5.0)
     accepted_before_kill = len(rig.vehicle.accepted_at_ns)
-    time.sleep(1.5)
+    time.sleep(2.0)          # the last horizon (<= 0.6 s) and its braking tail (~0.8-1.1 s) run out
     assert all(t <= killed_ns + 50_000_000 for t in rig.vehicle.accepted_at_ns)
     assert planner.poll() is None
     during = rig.planner_status()
@@ -235,7 +234,7 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     assert during.counters["unanswered"] - before_kill.counters["unanswered"] >= 5
     assert during.state == "degraded" and "validator silent" in during.fault
     _, velocity = rig.vehicle.state(time.time_ns())
-    assert np.all(velocity == 0.0)           # the last horizon is over: holding at rest
+    assert np.all(velocity == 0.0)           # the last horizon and its braking tail are over: holding at rest
 
     # a new validator: the mission resumes from the held reference and reaches the goal
     rig.launch_validator()

@@ -1,5 +1,5 @@
-"""The executing reference (`common.reference`): `plan_state_at` against the closed-form polynomials, the hold at
-rest after the horizon and exactness at stage boundaries; `ReferenceHistory` following each plan until the next
+"""The executing reference (`common.reference`): `plan_state_at` against the closed-form polynomials, the braking
+tail and then the hold at rest after the horizon, and exactness at stage boundaries; `ReferenceHistory` following each plan until the next
 starts, holding, and forgetting old plans."""
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from common import dynamics
+from common.braking import braking_tail
 from common.errors import InputError
 from common.messages import Trajectory
 from common.reference import ReferenceHistory, plan_state_at
@@ -64,14 +65,20 @@ def test_plan_state_at_matches_the_closed_form_polynomials():
         assert np.allclose(got, analytic_state(x0, jerks, t_s), rtol=0.0, atol=1e-12), t_s
 
 
-def test_plan_state_at_holds_the_end_position_at_rest_after_the_horizon():
+def test_plan_state_at_brakes_after_the_horizon_then_holds_where_the_tail_ends():
     x0 = at_rest(START)
     trajectory = plan(1, EPOCH_NS, x0, gentle_jerks())
     end = analytic_state(x0, gentle_jerks(), 0.6)
     assert np.linalg.norm(end[3:6]) > 0.01                   # still moving at the horizon's end ...
     assert np.allclose(plan_state_at(trajectory, EPOCH_NS + 600_000_000), end, atol=1e-12)
-    hold = plan_state_at(trajectory, EPOCH_NS + 600_000_001 + 10 ** 6)
-    assert np.allclose(hold, at_rest(end[0:3]), atol=1e-12)  # ... and at rest right after it
+    tail = braking_tail(state_after(trajectory, 12))
+    braking = tail.trajectory(0.6)
+    for t_s in (0.601, 0.6 + tail.stage_s, 0.6 + 1.5 * tail.stage_s):   # ... then brakes, as the streamer does
+        p, v, a, _j = braking.sample(t_s)
+        got = plan_state_at(trajectory, EPOCH_NS + round(t_s * 1e9))
+        assert np.allclose(got, np.concatenate([p, v, a]), atol=1e-9), t_s
+    hold = plan_state_at(trajectory, EPOCH_NS + round((0.6 + tail.duration_s) * 1e9) + 10 ** 6)
+    assert np.array_equal(hold, at_rest(tail.rest_position_m))          # ... and rests where the tail ends
     with pytest.raises(InputError) as info:
         plan_state_at(trajectory, EPOCH_NS - STAGE_NS)
     assert info.value.field == "t_ns"
@@ -94,13 +101,17 @@ def test_reference_history_segments_follow_each_plan_until_the_next_starts():
     history.accept(a)
     b = short(2, EPOCH_NS + 2 * STAGE_NS, state_after(a, 2), [-1.0, 0.0, 0.0])
     history.accept(b)
+    tail = braking_tail(state_after(b, 4))
+    assert 2 * tail.stage_s < 0.1                                   # b ends slow: the tail is over before 0.4 s
     segments = history.segments(EPOCH_NS, EPOCH_NS + 8 * STAGE_NS, EPOCH_NS)
-    assert np.allclose(segments.jerk[:, 0], [1.0, 1.0, -1.0, -1.0, -1.0, -1.0, 0.0])   # a, b, then the hold
-    assert segments.start_s == 0.0 and segments.end_s == pytest.approx(0.4, abs=1e-12)
-    assert np.array_equal(segments.x0[-1], at_rest(state_after(b, 4)[0:3]))
+    assert np.allclose(segments.jerk[:, 0], [1.0, 1.0, -1.0, -1.0, -1.0, -1.0, *tail.jerks[:, 0], 0.0])
+    assert segments.start_s == 0.0 and segments.end_s == pytest.approx(0.4, abs=1e-12)   # a, b, brake, hold
+    assert segments.is_continuous(1e-12)
+    assert np.array_equal(segments.x0[-1], at_rest(tail.rest_position_m))
     assert np.array_equal(history.jerk_before(EPOCH_NS + STAGE_NS), [1.0, 0.0, 0.0])
     assert np.array_equal(history.jerk_before(EPOCH_NS + 3 * STAGE_NS), [-1.0, 0.0, 0.0])
-    assert np.array_equal(history.jerk_before(EPOCH_NS + 7 * STAGE_NS), np.zeros(3))
+    assert np.array_equal(history.jerk_before(EPOCH_NS + 6 * STAGE_NS + round(tail.stage_s * 5e8)), tail.jerks[0])
+    assert np.array_equal(history.jerk_before(EPOCH_NS + 8 * STAGE_NS), np.zeros(3))
     assert np.array_equal(history.state_at(EPOCH_NS - 1), at_rest([0.0, 0.0, 1.0]))   # before: the start
     with pytest.raises(InputError):
         history.accept(short(3, EPOCH_NS + STAGE_NS, state_after(a, 1), [0.0, 0.0, 0.0]))

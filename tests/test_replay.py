@@ -72,24 +72,30 @@ def recorded_scene_hash(path: Path) -> str | None:
 
 @dataclass(frozen=True)
 class FlightLog:
-    """What the replay needs from a log: poses and verdicts sorted by publish stamp, candidates in cycle order."""
+    """What the replay needs from a log: poses and verdicts sorted by publish stamp, candidates in cycle order, the
+    validator's accepted plans by plan_id (the planner's executing plans; published just before their verdict)."""
     poses: tuple[Pose, ...]
     verdicts: tuple[Verdict, ...]
     candidates: tuple[Trajectory, ...]
     planner_status: tuple[Status, ...]
+    accepted: dict[int, Trajectory]
 
 
 def load_flight_log(path: Path, vehicle: str = "cf1") -> FlightLog:
     keys = {render("pose", vehicle=vehicle): Pose, render("verdict", vehicle=vehicle): Verdict,
             render("candidate", vehicle=vehicle): Trajectory, status_key(vehicle, "planner"): Status}
     found: dict[type, list] = {Pose: [], Verdict: [], Trajectory: [], Status: []}
+    accepted_key, accepted = render("accepted", vehicle=vehicle), {}
     for topic, _log_ns, value in read_messages(path):
         kind = keys.get(topic)
         if kind is not None and isinstance(value, kind):
             found[kind].append(value)
+        elif topic == accepted_key and isinstance(value, Trajectory):
+            accepted[value.plan_id] = value
     by_stamp = lambda m: (m.stamp_ns, m.seq)     # noqa: E731
     return FlightLog(tuple(sorted(found[Pose], key=by_stamp)), tuple(sorted(found[Verdict], key=by_stamp)),
-                     tuple(sorted(found[Trajectory], key=by_stamp)), tuple(sorted(found[Status], key=by_stamp)))
+                     tuple(sorted(found[Trajectory], key=by_stamp)), tuple(sorted(found[Status], key=by_stamp)),
+                     accepted)
 
 
 @dataclass(frozen=True)
@@ -196,6 +202,9 @@ def replay_once(log: FlightLog, inputs: list[CycleInputs], flips: frozenset[tupl
             else:
                 delivered.add(i)
         for i in sorted(delivered, key=lambda i: log.verdicts[i].stamp_ns):
+            plan = log.accepted.get(log.verdicts[i].plan_id)
+            if plan is not None:        # the validator publishes the accepted plan just before its verdict
+                node.on_accepted(plan)
             node.on_verdict(log.verdicts[i])
         out.append(Comparison(candidate, node.cycle(candidate.stamp_ns, field.directions)))
     return out

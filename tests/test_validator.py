@@ -92,7 +92,9 @@ def test_euclidean_jerk_limit():
 def test_euclidean_acceleration_limit():
     x0 = state([2, 0, 1.5], [0.8, 0, 0], [1.5, 1.5, 1.5])   # |a| = 2.60 > 2.5, each component 1.5
     verdict = check(x0, np.zeros((3, 3)))
-    assert verdict.failed == ("acceleration",) and verdict.worst["acceleration"] == pytest.approx(1.5 * math.sqrt(3))
+    # it ends with that acceleration too, so no braking tail from there is within the limits either
+    assert verdict.failed == ("acceleration", "braking_tail")
+    assert verdict.worst["acceleration"] == pytest.approx(1.5 * math.sqrt(3))
 
 
 def test_speed_peak_between_stage_boundaries():
@@ -112,7 +114,7 @@ def test_workspace_ceiling_crossed_between_stage_boundaries():
 def test_obstacle_face_pass_one_millimetre_too_close():
     x0 = state([4.5, PILLAR_LO[1] - R + 0.001, 1.5], [1.0, 0, 0])
     verdict = check(x0, np.zeros((12, 3)))
-    assert verdict.failed == ("obstacles",)
+    assert verdict.failed == ("obstacles", "braking_tail")         # the tail brakes along the same face
     assert -0.001 - 1e-9 <= verdict.worst["obstacles"] < 0.0
 
 

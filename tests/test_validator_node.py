@@ -12,6 +12,7 @@ import pytest
 from common.messages import Status, Trajectory, decode, encode
 from common.runtime import Counters
 from common.scene import load_scene
+from common.reference import plan_tail
 from services.validator.node import OUT_OF_ORDER, ValidatorNode, readable_plan_id
 from services.validator.validate import ValidatorGeometry
 
@@ -101,15 +102,20 @@ def test_continuation_is_checked_against_the_last_accepted_plan(node, counters):
     assert counters.get("failed_continuity") == 1 and counters.get("accepted") == 3
 
 
-def test_past_the_horizon_a_candidate_continues_the_hover(node):
+def test_past_the_horizon_a_candidate_continues_the_braking_tail(node):
     first = plan(1, EPOCH_NS, at_rest(START), source="measured")
     node.on_candidate(first, EPOCH_NS)
     end = analytic_state(first.x0, first.jerk_mps3, 0.6)
     later = EPOCH_NS + 16 * STAGE_NS                       # 0.2 s after the horizon
     moving = node.on_candidate(plan(2, later, end), later)[0]
     assert not moving.accepted and moving.failed == ("continuity",)
-    hover = node.on_candidate(plan(3, later, at_rest(end[0:3])), later)[0]
-    assert hover.accepted
+    old_hover = node.on_candidate(plan(3, later, at_rest(end[0:3])), later)[0]      # no longer what is flown
+    assert not old_hover.accepted and old_hover.failed == ("continuity",)
+    tail = plan_tail(first)
+    braking = tail.trajectory(0.6).sample(0.8)
+    assert 0.8 < 0.6 + tail.duration_s                     # still braking then
+    braking_state = np.concatenate(braking[0:3])
+    assert node.on_candidate(plan(4, later, braking_state), later)[0].accepted
 
 
 def test_stale_and_future_candidates(node):

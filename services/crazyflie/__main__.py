@@ -3,11 +3,18 @@ setpoint streamer. Subscribes `hfmpc/<v>/validator/accepted` (plans) and `hfmpc/
 full-state setpoints to the vehicle and publishes them on `hfmpc/<v>/crazyflie/setpoint`; Status on
 `hfmpc/<v>/crazyflie/status` at 1 Hz and on change. SIGINT/SIGTERM: land, then exit 0. Bad flags: one line on
 stderr, exit 2; a link that cannot be opened: one line, exit 1.
+
+Threads: the main thread ticks at absolute 100 Hz deadlines, by default under SCHED_FIFO (`--realtime`), sleeping
+and then spinning the last `--spin-ms` (only under SCHED_FIFO: an ordinary thread that spins uses up its time
+slice and is preempted, measured worse than sleeping alone); a pose thread forwards every mocap pose to the
+vehicle (extpos) the moment it arrives. The Zenoh callback only hands the payload over; the plans wait in a Zenoh
+channel for the next tick.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import queue
 import sys
 import threading
 import time
@@ -16,13 +23,20 @@ import zenoh
 
 from common.errors import InputError
 from common.messages import Pose, Trajectory, encode, wall_clock_ns
-from common.runtime import RateLoop, ServiceContext, drain, service_flags, service_session
+from common.runtime import (RateLoop, ServiceContext, add_realtime_flag, decode_or_count, drain, service_flags,
+                            service_session)
 from services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
 from services.crazyflie.buffer import BufferConfig, warm_up
 from services.crazyflie.streamer import FlightConfig, Streamer
 
 RATE_HZ = 100.0
 STATUS_PERIOD_S = 1.0
+SPIN_MS = 1.0               # a timed sleep wakes late by up to ~1 ms on a loaded host: spin the rest
+POSE_INBOX = 16             # poses waiting for the forwarder; beyond that dropped (counted): it has fallen behind
+# A thread waiting for the GIL gets it after at most this (Python's default is 5 ms): a pose that arrives while the
+# tick runs Python, or a tick due while a pose is forwarded, waits no longer than that.
+SWITCH_INTERVAL_S = 0.0005
+_STOP = object()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--land-duration", type=float, default=FlightConfig.land_duration_s, metavar="S")
     parser.add_argument("--staleness-ms", type=float, default=BufferConfig.staleness_limit_s * 1e3,
                         help="refuse plans whose start lies further in the past")
+    parser.add_argument("--spin-ms", type=float, default=SPIN_MS,
+                        help=f"spin (instead of sleeping) this long before each tick (default {SPIN_MS})")
+    add_realtime_flag(parser, "crazyflie")
     return parser
 
 
@@ -57,20 +74,59 @@ def flight_config(args: argparse.Namespace) -> FlightConfig:
                         buffer=BufferConfig(staleness_limit_s=args.staleness_ms / 1e3))
 
 
-def serve(ctx: ServiceContext, streamer: Streamer) -> None:
+def spin_seconds(spin_ms: float) -> float:
+    if isinstance(spin_ms, bool) or not isinstance(spin_ms, (int, float)) or not 0.0 <= spin_ms < 1e3 / RATE_HZ:
+        raise InputError("--spin-ms", spin_ms, f"must be a number in [0, {1e3 / RATE_HZ:g})")
+    return spin_ms / 1e3
+
+
+class PoseForwarder:
+    """Mocap poses to the vehicle on arrival: the Zenoh callback enqueues the payload (never blocks), this thread
+    decodes it and hands it to `streamer.on_pose`, which forwards it to the backend at once."""
+
+    def __init__(self, ctx: ServiceContext, streamer: Streamer):
+        self._ctx, self._streamer = ctx, streamer
+        self._key = ctx.key("pose")
+        self._inbox: queue.Queue = queue.Queue(POSE_INBOX)
+        self._thread = threading.Thread(target=self._run, name="pose-forwarder", daemon=True)
+        self._thread.start()
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        try:
+            self._inbox.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            self._ctx.counters.increment("dropped_poses")
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Forward what is queued, then stop (call it once the subscriber is undeclared)."""
+        self._inbox.put(_STOP, timeout=timeout_s)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while (payload := self._inbox.get()) is not _STOP:
+            pose = decode_or_count(payload, Pose, self._ctx.counters, self._key)
+            if pose is None:
+                continue
+            try:
+                self._streamer.on_pose(pose, time.monotonic())
+            except Exception:   # e.g. a radio link that broke: keep forwarding the next ones, but say so
+                self._ctx.counters.increment("pose_forward_errors")
+                self._ctx.log.exception("forwarding pose %d failed", pose.seq)
+
+
+def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3) -> None:
     plans = ctx.session.declare_subscriber(ctx.key("accepted"), zenoh.handlers.FifoChannel(64))
-    poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
+    forwarder = PoseForwarder(ctx, streamer)
+    poses = ctx.session.declare_subscriber(ctx.key("pose"), forwarder.callback)
     setpoints = ctx.session.declare_publisher(ctx.key("setpoint"))
     try:
         # Its own stop event: SIGINT/SIGTERM (ctx.stop) starts the landing, the loop ends when the streamer is done.
-        loop = RateLoop(1.0 / RATE_HZ, stop=threading.Event())
+        loop = RateLoop(1.0 / RATE_HZ, stop=threading.Event(), spin_s=spin_s if ctx.scheduling == "fifo" else 0.0)
         last_status_s, last_health, reported_missed = -math.inf, None, 0
         while loop.wait():
             now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
             if ctx.stop.is_set() and streamer.phase not in ("landing", "done"):
                 streamer.request_stop(now_s)
-            for pose in drain(poses, Pose, ctx.counters):
-                streamer.on_pose(pose, now_s)
             for plan in drain(plans, Trajectory, ctx.counters):
                 streamer.on_plan(plan, now_wall_ns)
             setpoint = streamer.tick(now_s, now_wall_ns)
@@ -90,6 +146,7 @@ def serve(ctx: ServiceContext, streamer: Streamer) -> None:
     finally:
         setpoints.undeclare()
         poses.undeclare()
+        forwarder.close()
         plans.undeclare()
 
 
@@ -97,14 +154,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         config = flight_config(args)
+        spin_s = spin_seconds(args.spin_ms)
         uri = check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend])
         warm_up()       # before the liveliness token: alive means ready to stream at full rate
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         with service_session("crazyflie", args) as ctx:
             backend = make_backend(args.backend, uri, ctx.counters)
             try:
                 backend.connect()
                 ctx.log.info("%s backend on %s; start %s", args.backend, uri, list(config.start_m))
-                serve(ctx, Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log))
+                serve(ctx, Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log), spin_s)
                 ctx.publish_status("stopping")
             finally:
                 backend.close()

@@ -1,9 +1,10 @@
 """The two ways setpoints leave the streamer, both through cflib:
 
-- `SimBackend`: cflib's `Commander` and `HighLevelCommander` write their packets into cflib's UDP link driver
-  (`UdpDriver`, one CRTP packet per datagram) toward mocap_sim. The driver is used directly as the commanders'
-  "crazyflie": `Crazyflie().open_link()` never returns against a peer that does not speak the firmware's
-  connection protocol, and the commanders only need `send_packet`.
+- `SimBackend`: cflib's `Commander`, `HighLevelCommander` and `Extpos` write their packets into cflib's UDP link
+  driver (`UdpDriver`, one CRTP packet per datagram) toward mocap_sim. `Crazyflie().open_link()` never returns
+  against a peer that does not speak the firmware's connection protocol, so a `LinkCrazyflie` stands in for the
+  Crazyflie object: the part of it those classes use (`send_packet`, `add_port_callback`, `loc`), over the driver.
+  Motion-capture poses go out with `extpos.send_extpose`, as on the radio.
 - `RadioBackend`: a real Crazyflie through `SyncCrazyflie` on a radio URI: Kalman estimator and Mellinger
   controller selected, motion-capture poses forwarded with `extpos.send_extpose`, the estimator's position
   variances watched until they settle (Bitcraze's `wait_for_position_estimator` criterion), the vehicle armed.
@@ -22,7 +23,9 @@ from typing import Any, Protocol
 import cflib.crtp
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.commander import Commander
+from cflib.crazyflie.extpos import Extpos
 from cflib.crazyflie.high_level_commander import HighLevelCommander
+from cflib.crazyflie.localization import Localization
 from cflib.crazyflie.log import LogConfig
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.crtp.udpdriver import UdpDriver
@@ -101,6 +104,28 @@ class _LinkFaults:
             return self._last if self._clock() - self._last_s <= self.RECENT_S else ""
 
 
+class LinkCrazyflie:
+    """What cflib's Commander, HighLevelCommander, Localization and Extpos use of a `Crazyflie`, over a bare link
+    driver. Packets are sent one at a time (the streamer's tick and its pose forwarder share the link), as
+    `Crazyflie.send_packet` does. Nothing is read back from the simulator: port callbacks are accepted (Localization
+    registers one) and never called."""
+
+    def __init__(self, driver: Any):
+        self._driver = driver
+        self._send_lock = threading.Lock()
+        self.loc = Localization(self)
+        self.extpos = Extpos(self)
+        self.commander = Commander(self)
+        self.high_level_commander = HighLevelCommander(self)
+
+    def send_packet(self, packet: Any) -> None:
+        with self._send_lock:
+            self._driver.send_packet(packet)
+
+    def add_port_callback(self, _port: int, _callback: Callable[[Any], None]) -> None:
+        """Incoming packets are never read from the simulator's link: nothing to route."""
+
+
 class SimBackend:
     name = "sim"
 
@@ -110,8 +135,7 @@ class SimBackend:
         self.uri = check_uri("sim", uri)
         self._faults = _LinkFaults(counters)
         self._driver = UdpDriver() if link is None else link
-        self._commander = Commander(self._driver)
-        self._high_level = HighLevelCommander(self._driver)
+        self._cf = LinkCrazyflie(self._driver)
         self._connected = False
 
     @property
@@ -126,22 +150,24 @@ class SimBackend:
         return True                     # the simulated vehicle knows its state exactly
 
     def forward_pose(self, pose: Pose) -> None:
-        """Nothing to forward: the simulator is its own motion capture."""
+        """The pose to the simulated vehicle's estimator, as the radio backend sends it (the simulator knows its
+        state exactly; it times the link with these packets)."""
+        _send_extpose(self._cf, pose)
 
     def takeoff(self, height_m: float, duration_s: float) -> None:
-        self._high_level.takeoff(height_m, duration_s)
+        self._cf.high_level_commander.takeoff(height_m, duration_s)
 
     def send(self, setpoint: Setpoint) -> None:
-        self._commander.send_full_state_setpoint(**full_state_arguments(setpoint))
+        self._cf.commander.send_full_state_setpoint(**full_state_arguments(setpoint))
 
     def hand_back(self) -> None:
-        self._commander.send_notify_setpoint_stop(HAND_BACK_VALID_MS)
+        self._cf.commander.send_notify_setpoint_stop(HAND_BACK_VALID_MS)
 
     def land(self, height_m: float, duration_s: float) -> None:
-        self._high_level.land(height_m, duration_s)
+        self._cf.high_level_commander.land(height_m, duration_s)
 
     def stop_motors(self) -> None:
-        self._high_level.stop()
+        self._cf.high_level_commander.stop()
 
     def close(self) -> None:
         if self._connected:
@@ -243,9 +269,7 @@ class RadioBackend:
         return self._estimator.settled()
 
     def forward_pose(self, pose: Pose) -> None:
-        x, y, z = (float(v) for v in pose.position_m)
-        qx, qy, qz, qw = (float(v) for v in pose.orientation_xyzw)
-        self._cf.extpos.send_extpose(x, y, z, qx, qy, qz, qw)
+        _send_extpose(self._cf, pose)
 
     def takeoff(self, height_m: float, duration_s: float) -> None:
         self._cf.high_level_commander.takeoff(height_m, duration_s)
@@ -270,6 +294,12 @@ class RadioBackend:
         self._scf.cf.supervisor.send_arming_request(False)
         self._scf.close_link()
         self._scf = None
+
+
+def _send_extpose(cf: Any, pose: Pose) -> None:
+    x, y, z = (float(v) for v in pose.position_m)
+    qx, qy, qz, qw = (float(v) for v in pose.orientation_xyzw)
+    cf.extpos.send_extpose(x, y, z, qx, qy, qz, qw)
 
 
 def make_backend(backend: str, uri: str, counters: Any) -> Backend:

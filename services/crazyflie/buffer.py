@@ -1,5 +1,6 @@
 """The streamer's validated trajectory buffer: the reference the vehicle follows, as constant-jerk segments in
-seconds since the buffer's epoch (a wall-clock instant), then the last reference position at rest.
+seconds since the buffer's epoch (a wall-clock instant), then the braking tail of the last plan's end state
+(`common.braking`), then the tail's end position at rest.
 
 Semantics (SPEC §8.4):
 - An accepted plan replaces the buffered future from its start time t0 on; what lies before t0 is kept.
@@ -11,21 +12,28 @@ Semantics (SPEC §8.4):
   (x0_source = "reference") must start in the buffered reference state at t0 (within `continuity_tol`, the
   validator's check, redone here against the reference actually streamed). A plan replanned from the measured
   state (x0_source = "measured") is accepted without that check: the validator accepted the jump.
-- After the last segment the reference holds the end position at rest (hover). A plan that starts later than
-  that fills the gap with the hold. Before any plan, the reference is the hold of `reset_hold`.
+- After the last plan's horizon the reference brakes: the braking tail of that plan's end state (two constant-jerk
+  stages within the vehicle limits of `config.braking`, continuous in p, v and a), then it holds the tail's end
+  position at rest (hover). A plan that starts later than the horizon's end continues from the brake or the hold
+  (the gap is filled with them). Before any plan, the reference is the hold of `reset_hold`.
+- Sample modes: "track" on a plan, "brake" on the braking tail, "hold" at rest (before the first plan, in a gap,
+  after the tail).
 
 This is the executing-reference rule of `common.reference` (which the planner and the validator use), kept here
 as the stitched segments actually streamed rather than as the list of plans: samples come at 100 Hz in buffer
 seconds and name their plan and mode, the hold before the first plan is `reset_hold`'s position (not the first
-plan's start), and a restart in flight forgets every plan.
+plan's start), and a restart in flight forgets every plan. The braking tail is computed once, when a plan is
+accepted (not inside a 10 ms tick when the horizon runs out).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from common import dynamics
+from common.braking import BrakingConfig, BrakingTail, braking_tail
 from common.errors import InputError
 from common.messages import Trajectory as TrajectoryMessage
 from common.reference import at_rest
@@ -33,6 +41,8 @@ from common.trajectory import Trajectory
 from services.crazyflie.flatness import GRAVITY_MPS2
 
 REJECT_REASONS = ("stale", "out_of_order", "out_of_range", "discontinuous")
+MODES = ("track", "brake", "hold")          # ReferenceSample.mode, per buffered segment as an index into this
+_TRACK, _BRAKE, _HOLD = range(3)
 PACKABLE_LIMIT = 32.767         # int16 in mm (mm/s, mm/s²): the range of the full-state setpoint packet
 _TIME_TOL_S = 1e-9
 _MAX_ACCELERATION_MPS2 = 0.5 * GRAVITY_MPS2     # |a + g e3| >= g/2 and a tilt <= 30° (module docstring)
@@ -46,8 +56,11 @@ class BufferConfig:
     history_s: float = 1.0              # how much of the past the buffer keeps
     max_acceleration_mps2: float = _MAX_ACCELERATION_MPS2
     max_jerk_mps3: float = _MAX_JERK_MPS3
+    braking: BrakingConfig = field(default_factory=BrakingConfig)      # the tail after a plan's horizon
 
     def __post_init__(self) -> None:
+        if not isinstance(self.braking, BrakingConfig):
+            raise InputError("braking", self.braking, "must be a BrakingConfig")
         for name in ("staleness_limit_s", "continuity_tol", "history_s", "max_acceleration_mps2", "max_jerk_mps3"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
@@ -76,7 +89,7 @@ class ReferenceSample:
     velocity_mps: np.ndarray
     acceleration_mps2: np.ndarray
     jerk_mps3: np.ndarray
-    mode: str                           # "track" (sampling a plan) or "hold" (at rest)
+    mode: str                           # one of MODES: "track" (a plan), "brake" (its braking tail), "hold" (at rest)
     plan_id: int
 
 
@@ -88,9 +101,10 @@ class TrajectoryBuffer:
             raise InputError("config", config, "must be a BufferConfig")
         self.epoch_ns = epoch_ns
         self.config = config
-        self._segments: Trajectory | None = None
+        self._segments: Trajectory | None = None          # plans, gaps, and the last plan's braking tail
         self._plan_ids = np.zeros(0, dtype=np.int64)      # per segment
-        self._is_hold = np.zeros(0, dtype=bool)           # per segment: a gap filled with the hold
+        self._modes = np.zeros(0, dtype=np.int8)          # per segment, index into MODES
+        self._horizon_end_s = -math.inf                   # end of the last plan's horizon (the tail starts there)
         self._last_start_s = -math.inf                    # t0 of the plan accepted last
         self.reset_hold(hold_position_m)
 
@@ -109,7 +123,8 @@ class TrajectoryBuffer:
             raise InputError("hold_position_m", position_m, f"beyond the ±{PACKABLE_LIMIT} m of a setpoint packet")
         self._segments = None
         self._plan_ids = np.zeros(0, dtype=np.int64)
-        self._is_hold = np.zeros(0, dtype=bool)
+        self._modes = np.zeros(0, dtype=np.int8)
+        self._horizon_end_s = -math.inf
         self._hold_state = at_rest(p)
         self._hold_plan_id = -1
         self._last_start_s = -math.inf
@@ -125,12 +140,17 @@ class TrajectoryBuffer:
 
     @property
     def end_s(self) -> float | None:
-        """End of the last buffered segment (None: holding without a plan)."""
+        """End of the last plan's horizon, where the braking tail begins (None: holding without a plan)."""
+        return None if self._segments is None else self._horizon_end_s
+
+    @property
+    def rest_s(self) -> float | None:
+        """End of the braking tail, from which the reference holds at rest (None: holding without a plan)."""
         return None if self._segments is None else self._segments.end_s
 
     def exhausted(self, t_s: float) -> bool:
-        """A plan was followed and its horizon ran out before t_s: the fallback hold is on."""
-        return self._segments is not None and t_s > self._segments.end_s + _TIME_TOL_S
+        """A plan was followed and its horizon ran out before t_s: the fallback (brake, then hold) is on."""
+        return self._segments is not None and t_s > self._horizon_end_s + _TIME_TOL_S
 
     def state_at(self, t_s: float) -> np.ndarray:
         """Reference state [p, v, a] (9,) at t_s (not before the kept history)."""
@@ -148,10 +168,16 @@ class TrajectoryBuffer:
                                    self._hold_plan_id)
         if t < seg.start_s - _TIME_TOL_S:
             raise InputError("t_s", t_s, f"before the buffered reference, which starts at {seg.start_s!r} s")
-        p, v, a, j = seg.sample(t)
         k = min(int(np.searchsorted(seg.t0_s, t, side="right")) - 1, len(seg) - 1)
         k = max(k, 0)
-        return ReferenceSample(t, p, v, a, j, "hold" if self._is_hold[k] else "track", int(self._plan_ids[k]))
+        if self._modes[k] == _BRAKE and k > 0 and self._modes[k - 1] == _TRACK and t <= seg.t0_s[k] + _TIME_TOL_S:
+            k -= 1                              # a horizon's last instant still belongs to its plan, bit for bit
+            tau = min(max(t - seg.t0_s[k], 0.0), seg.dt_s[k])
+            state = dynamics.step(seg.x0[k], seg.jerk[k], tau)
+            p, v, a, j = state[0:3], state[3:6], state[6:9], seg.jerk[k].copy()
+        else:
+            p, v, a, j = seg.sample(t)
+        return ReferenceSample(t, p, v, a, j, MODES[self._modes[k]], int(self._plan_ids[k]))
 
     # --- plans --------------------------------------------------------------------------------------------------
     def offer(self, plan: TrajectoryMessage, now_s: float) -> Decision:
@@ -173,12 +199,16 @@ class TrajectoryBuffer:
         out_of_range = _range_violation(incoming, self.config)
         if out_of_range:
             return Decision(False, "out_of_range", f"plan {plan.plan_id}: {out_of_range}")
+        tail = braking_tail(incoming.end_state(), self.config.braking)
+        out_of_range = "" if tail.empty else _range_violation(tail.trajectory(incoming.end_s), self.config)
+        if out_of_range:
+            return Decision(False, "out_of_range", f"plan {plan.plan_id}'s braking tail: {out_of_range}")
         if plan.x0_source == "reference":
             jump = float(np.max(np.abs(plan.x0 - self.state_at(t0))))
             if jump > self.config.continuity_tol:
                 return Decision(False, "discontinuous", f"plan {plan.plan_id} starts {jump:.3g} away from the "
                                                         f"reference state at t0 (tol {self.config.continuity_tol})")
-        self._insert(incoming, plan.plan_id, now_s)
+        self._insert(incoming, tail, plan.plan_id, now_s)
         self._last_start_s = t0
         return Decision(True, "", f"plan {plan.plan_id} replaces the reference from {t0:.3f} s to "
                                   f"{incoming.end_s:.3f} s")
@@ -190,38 +220,44 @@ class TrajectoryBuffer:
         if seg is None or cut - seg.start_s < self.config.history_s or cut >= seg.end_s - _TIME_TOL_S:
             return
         kept = seg.slice(cut, seg.end_s)
-        self._plan_ids, self._is_hold = self._plan_ids[-len(kept):], self._is_hold[-len(kept):]
+        self._plan_ids, self._modes = self._plan_ids[-len(kept):], self._modes[-len(kept):]
         self._segments = kept
 
-    def _insert(self, incoming: Trajectory, plan_id: int, now_s: float) -> None:
+    def _insert(self, incoming: Trajectory, tail: BrakingTail, plan_id: int, now_s: float) -> None:
+        """The buffered reference (plans, gaps and braking tail) up to t0, then `incoming` and its braking tail."""
         t0 = incoming.start_s
         parts: list[Trajectory] = []
         ids: list[np.ndarray] = []
-        holds: list[np.ndarray] = []
+        modes: list[np.ndarray] = []
         seg = self._segments
         if seg is None or t0 > seg.end_s + _TIME_TOL_S:
             if seg is not None:
                 parts.append(seg)
                 ids.append(self._plan_ids)
-                holds.append(self._is_hold)
+                modes.append(self._modes)
             gap_start = now_s if seg is None else seg.end_s
             if t0 > gap_start + _TIME_TOL_S:
                 parts.append(Trajectory(np.array([gap_start]), np.array([t0 - gap_start]),
                                         self._hold_state[None, :], np.zeros((1, 3))))
                 ids.append(np.array([self._hold_plan_id]))
-                holds.append(np.array([True]))
+                modes.append(np.array([_HOLD], dtype=np.int8))
         elif t0 > seg.start_s + _TIME_TOL_S:
             kept = seg.truncate(t0)
             parts.append(kept)
             ids.append(self._plan_ids[:len(kept)])
-            holds.append(self._is_hold[:len(kept)])
+            modes.append(self._modes[:len(kept)])
         parts.append(incoming)
         ids.append(np.full(len(incoming), plan_id, dtype=np.int64))
-        holds.append(np.zeros(len(incoming), dtype=bool))
+        modes.append(np.full(len(incoming), _TRACK, dtype=np.int8))
+        if not tail.empty:
+            parts.append(tail.trajectory(incoming.end_s))
+            ids.append(np.full(len(tail.jerks), plan_id, dtype=np.int64))
+            modes.append(np.full(len(tail.jerks), _BRAKE, dtype=np.int8))
         self._segments = Trajectory.concatenate(parts)
         self._plan_ids = np.concatenate(ids).astype(np.int64)
-        self._is_hold = np.concatenate(holds)
-        self._hold_state = at_rest(self._segments.end_state()[:3])
+        self._modes = np.concatenate(modes)
+        self._horizon_end_s = incoming.end_s
+        self._hold_state = at_rest(tail.rest_position_m)
         self._hold_plan_id = plan_id
 
 

@@ -10,6 +10,8 @@ Phases: wait_pose → [wait_estimator] → takeoff → streaming → landing →
 - streaming: the reference (buffer) sampled at wall-clock now, sent and returned; plans are accepted only here.
 - landing (on `request_stop`): hand control back (notify-setpoint-stop), high-level land, then stop the motors.
 Times: `now_s` is time.monotonic (deadlines, pose age), `now_wall_ns` the wall clock of the plans' time base.
+Threads: `on_pose` may run on another thread than the tick (the process forwards poses on arrival); it replaces
+the latest pose in one assignment and the backend serialises its sends.
 """
 from __future__ import annotations
 
@@ -83,8 +85,7 @@ class Streamer:
         self._log = log or logging.getLogger("hfmpc.crazyflie")
         self._phase = "wait_pose"
         self._phase_end_s = math.inf        # when takeoff / landing is over
-        self._pose: Pose | None = None
-        self._pose_s = -math.inf
+        self._latest_pose: tuple[Pose | None, float] = (None, -math.inf)    # (pose, arrival now_s), set at once
         self._seq = 0
         self._start_fault = ""
 
@@ -97,8 +98,17 @@ class Streamer:
         return self._phase == "done"
 
     # --- input --------------------------------------------------------------------------------------------------
+    @property
+    def _pose(self) -> Pose | None:
+        return self._latest_pose[0]
+
+    @property
+    def _pose_s(self) -> float:
+        return self._latest_pose[1]
+
     def on_pose(self, pose: Pose, now_s: float) -> None:
-        self._pose, self._pose_s = pose, now_s
+        """Keep the pose as the latest and forward it to the vehicle (its estimator) at once."""
+        self._latest_pose = (pose, now_s)
         self._counters.increment("poses")
         if self._phase != "done":
             self.backend.forward_pose(pose)
@@ -164,9 +174,10 @@ class Streamer:
         self._log.info("phase %s", phase)
 
     def _leave_ground(self, now_s: float) -> None:
-        if self._pose is None:
+        pose = self._pose
+        if pose is None:
             return
-        position = self._pose.position_m
+        position = pose.position_m
         if position[2] > self.config.floor_z_m + self.config.airborne_above_m:
             self.buffer.reset_hold(position)
             self._counters.increment("resumed_in_flight")
@@ -204,7 +215,10 @@ class Streamer:
         if now_s - self._pose_s > self.config.pose_timeout_s:
             return "degraded", f"mocap stale: no pose for more than {self.config.pose_timeout_s} s"
         if self.buffer.exhausted(self.buffer.seconds(now_wall_ns)):
+            # The text names the hold where the braking tail ends, not the moving reference: Status goes out on
+            # every change of the text, and a moving position would make that 100 Hz.
             sample = self.buffer.sample(self.buffer.seconds(now_wall_ns))
-            return "degraded", (f"no validated plan: the horizon of plan {sample.plan_id} ran out; holding at "
-                                f"{np.round(sample.position_m, 3).tolist()}")
+            hold = self.buffer.sample(self.buffer.rest_s).position_m
+            return "degraded", (f"no validated plan: the horizon of plan {sample.plan_id} ran out; braking to a hold "
+                                f"at {np.round(hold, 3).tolist()}")
         return "ok", ""

@@ -10,7 +10,7 @@ import argparse
 import sys
 
 from common.errors import InputError
-from common.runtime import QueryWorker, RateLoop, ServiceContext, service_flags, service_session
+from common.runtime import QueryWorker, RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
 from common.topics import field_info_key, field_query_key
 from services.field.fieldfile import Field
 from services.field.service import FieldServer, load_fields, warm_up
@@ -23,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--field", action="append", required=True, metavar="ID=PATH",
                         help="serve the field file PATH as field ID (repeatable)")
+    add_realtime_flag(parser, "field")
     return parser
 
 

@@ -1,26 +1,31 @@
 """`python -m services.mocap_sim [--udp HOST:PORT] [--initial X,Y,Z] [--hovering] [...] [shared flags]`: a simulated
 Crazyflie receiving CRTP setpoints over UDP (cflib's udp:// link) and a simulated motion capture publishing its
 pose on `hfmpc/<v>/mocap/pose` at 120 Hz. Status on `hfmpc/<v>/mocap_sim/status` at 1 Hz and on change.
+`--link-log FILE.csv` records what reaches the simulated vehicle (services.mocap_sim.service.LinkEvent: external
+poses with the frame they carry, full-state setpoints), one line each, for bench/runtime.py.
 Bad flags: one line on stderr, exit 2. SIGINT/SIGTERM: exit 0.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
+from typing import TextIO
 
 import numpy as np
 
 from common.errors import InputError
 from common.messages import encode, wall_clock_ns
-from common.runtime import RateLoop, ServiceContext, service_flags, service_session
+from common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
 from services.mocap_sim.mocap import MocapConfig, MotionCapture
-from services.mocap_sim.service import VehicleSim
+from services.mocap_sim.service import LinkEvent, VehicleSim
 from services.mocap_sim.simulator import SimConfig, Simulator
 from services.mocap_sim.udp import DatagramReceiver, parse_host_port
 
 STATUS_PERIOD_S = 1.0
+LINK_LOG_HEADER = "kind,arrival_wall_ns,pose_seq,pose_stamp_ns"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--blackout", action="append", default=[], metavar="START:DURATION",
                         help="no frames for DURATION s from START s after start-up (repeatable)")
     parser.add_argument("--seed", type=int, default=MocapConfig.seed)
+    parser.add_argument("--link-log", metavar="FILE.csv", help="record what reaches the simulated vehicle")
+    add_realtime_flag(parser, "mocap_sim")
     return parser
 
 
@@ -81,7 +88,12 @@ def configs(args: argparse.Namespace) -> tuple[SimConfig, MocapConfig]:
     return sim, mocap
 
 
-def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, period_s: float) -> None:
+def write_link_events(out: TextIO, events: list[LinkEvent]) -> None:
+    out.writelines(f"{e.kind},{e.arrival_wall_ns},{e.pose_seq},{e.pose_stamp_ns}\n" for e in events)
+
+
+def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, period_s: float,
+          link_log: TextIO | None = None) -> None:
     publisher = ctx.session.declare_publisher(ctx.key("pose"))
     try:
         loop = RateLoop(period_s, stop=ctx.stop)
@@ -92,6 +104,9 @@ def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, per
             pose = vsim.tick(now_s, now_wall_ns, datagrams)
             if pose is not None:
                 publisher.put(encode(pose))
+            events = vsim.take_link_events()
+            if link_log is not None:
+                write_link_events(link_log, events)
             if loop.missed > reported_missed:
                 ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
                 reported_missed = loop.missed
@@ -118,15 +133,23 @@ def main(argv: list[str] | None = None) -> int:
         start_s = time.monotonic()
         simulator = Simulator(initial, start_s, hovering=args.hovering, config=sim_config)
         simulator.advance_to(start_s + sim_config.step_s)   # compiles (or loads) the physics kernel before serving
-        receiver = DatagramReceiver(host, port)
-        try:
-            with service_session("mocap_sim", args) as ctx:
+        with contextlib.ExitStack() as closing:
+            link_log = None
+            if args.link_log:
+                try:
+                    link_log = closing.enter_context(open(args.link_log, "w", encoding="ascii"))
+                except OSError as exc:
+                    raise InputError("--link-log", args.link_log, exc.strerror or str(exc)) from None
+                link_log.write(LINK_LOG_HEADER + "\n")
+            with service_session("mocap_sim", args, alive=False) as ctx:
+                # after the session applied --realtime: the receiver's thread stamps arrivals, it inherits it
+                receiver = DatagramReceiver(host, port)
+                closing.callback(receiver.close)
+                ctx.declare_alive()     # only now: alive means the vehicle's link is open
                 vsim = VehicleSim(simulator, MotionCapture(mocap_config), ctx.counters, start_s)
                 ctx.log.info("simulated Crazyflie on udp://%s:%d at %s%s", host, port, initial.tolist(),
                              " (hovering)" if args.hovering else "")
-                serve(ctx, vsim, receiver, mocap_config.period_s)
-        finally:
-            receiver.close()
+                serve(ctx, vsim, receiver, mocap_config.period_s, link_log)
     except InputError as exc:
         print(f"mocap_sim: error: {exc}", file=sys.stderr)
         return 2

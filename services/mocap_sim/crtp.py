@@ -7,7 +7,9 @@ Header: port = header >> 4, channel = header & 0x03 (bits 2-3 are link bits, ign
   7 position `<Bffff` (m, yaw in degrees);
 - port 7 channel 1 (meta command) type 0: notify-setpoints-stop `<BI` (milliseconds the last setpoint stays valid);
 - port 8 (high-level commander) channel 0: 3 stop `<BB`; 7 takeoff and 8 land `<BBff?f` (group mask, height m,
-  yaw rad, use current yaw, duration s).
+  yaw rad, use current yaw, duration s);
+- port 6 (localization) channel 1 (generic) type 8: external pose `<Bfffffff` (x, y, z m, quaternion qx qy qz qw),
+  what cflib's `extpos.send_extpose` sends (crtp_localization_service.c hands it to the estimator).
 Other well-formed CRTP packets decode to `UnsupportedPacket`. Whatever else arrives (wrong sizes, NaN values,
 empty datagrams) raises InputError naming the packet field: the firmware would assert, the simulator counts it.
 """
@@ -22,10 +24,12 @@ import numpy as np
 from common.errors import InputError
 
 MAX_DATAGRAM_BYTES = 31             # header + CRTP_MAX_DATA_SIZE (30)
+PORT_LOCALIZATION = 6
 PORT_COMMANDER_GENERIC = 7
 PORT_SETPOINT_HL = 8
 CHANNEL_SETPOINT = 0
 CHANNEL_META = 1
+CHANNEL_LOCALIZATION_GENERIC = 1
 
 TYPE_STOP = 0
 TYPE_FULL_STATE = 6
@@ -34,12 +38,14 @@ META_NOTIFY_SETPOINT_STOP = 0
 HL_STOP = 3
 HL_TAKEOFF_2 = 7
 HL_LAND_2 = 8
+LOC_EXT_POSE = 8
 
 _FULL_STATE = struct.Struct("<hhhhhhhhhIhhh")
 _POSITION = struct.Struct("<ffff")
 _NOTIFY = struct.Struct("<I")
 _HL_STOP = struct.Struct("<B")
 _HL_TAKEOFF_LAND = struct.Struct("<Bff?f")
+_EXT_POSE = struct.Struct("<fffffff")
 
 _QUAT_SMALL_MAX = 1.0 / math.sqrt(2.0)   # the three smaller components of a unit quaternion are <= 1/sqrt(2)
 _QUAT_MASK = (1 << 9) - 1
@@ -97,6 +103,13 @@ class HighLevelStop:
     """High-level stop: the planner stops, so do the motors (unless a low-level setpoint is in charge)."""
 
 
+@dataclass(frozen=True, eq=False)
+class ExternalPose:
+    """A motion-capture pose for the estimator (not a setpoint: the commander's watchdog does not see it)."""
+    position_m: np.ndarray          # (3,) float32 values, as sent
+    orientation_xyzw: np.ndarray    # (4,) as sent (the estimator normalises)
+
+
 @dataclass(frozen=True)
 class UnsupportedPacket:
     """A well-formed CRTP packet the simulator does not emulate (parameters, logging, other setpoint types...)."""
@@ -106,7 +119,7 @@ class UnsupportedPacket:
 
 
 Packet = (FullStateSetpoint | PositionSetpoint | StopSetpoint | NotifySetpointStop | HighLevelTakeoff
-          | HighLevelLand | HighLevelStop | UnsupportedPacket)
+          | HighLevelLand | HighLevelStop | ExternalPose | UnsupportedPacket)
 
 
 def parse_header(header: int) -> Header:
@@ -177,6 +190,9 @@ def decode_datagram(datagram: bytes) -> Packet:
                 raise InputError(f"{name}.duration_s", duration, "must be finite and > 0")
             cls = HighLevelTakeoff if kind == HL_TAKEOFF_2 else HighLevelLand
             return cls(height_m=height, yaw_rad=yaw, use_current_yaw=bool(use_current_yaw), duration_s=duration)
+    elif header.port == PORT_LOCALIZATION and header.channel == CHANNEL_LOCALIZATION_GENERIC:
+        if kind == LOC_EXT_POSE:
+            return _external_pose(_unpack("ext_pose", _EXT_POSE, payload[1:]))
     return UnsupportedPacket(header.port, header.channel, kind)
 
 
@@ -204,6 +220,14 @@ def _full_state(values: tuple) -> FullStateSetpoint:
         acceleration_mps2=np.array([ax, ay, az]) / 1000.0,
         orientation_xyzw=decompress_quaternion(quat),
         body_rate_radps=np.array([rate_roll, rate_pitch, rate_yaw]) / 1000.0)   # the firmware reads mrad/s
+
+
+def _external_pose(values: tuple) -> ExternalPose:
+    names = ("x", "y", "z", "qx", "qy", "qz", "qw")
+    finite = [_finite(f"ext_pose.{name}", v) for name, v in zip(names, values)]
+    if not any(finite[3:]):
+        raise InputError("ext_pose.quaternion", finite[3:], "must not be zero")
+    return ExternalPose(position_m=np.array(finite[:3]), orientation_xyzw=np.array(finite[3:]))
 
 
 def _position(values: tuple) -> PositionSetpoint:

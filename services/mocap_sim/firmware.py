@@ -10,6 +10,9 @@ high-level planner (takeoff / land), and the supervisor's setpoint watchdog.
 - notify-setpoints-stop ages the last setpoint so that it expires (motors off) after `remain_valid` and relaxes
   the priority: a high-level command sent afterwards (land) takes over. Expiring after a hand-back stops the
   motors without the lock (the pilot asked for it).
+- External pose (cflib's extpos): handed to the estimator, also after a cut (the supervisor stops the motors, not
+  the localization service); it is no setpoint, so the watchdog does not see it. The simulated vehicle knows its
+  state exactly: the pose is kept (`external_pose`, `external_pose_s`) for what watches the link.
 - High-level takeoff / land: a rest-to-rest 7th-order polynomial (zero velocity, acceleration and jerk at both
   ends, as the firmware's planner) from the current position to (x, y, height) over the duration, then holding
   the end point. High-level stop: motors off.
@@ -22,8 +25,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.errors import InputError
-from services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
-                                     NotifySetpointStop, Packet, PositionSetpoint, StopSetpoint, UnsupportedPacket)
+from services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
+                                     HighLevelTakeoff, NotifySetpointStop, Packet, PositionSetpoint, StopSetpoint,
+                                     UnsupportedPacket)
 
 SUPERVISOR_STATES = ("idle", "high_level", "tracking", "level_out", "motors_off", "locked")
 TARGET_KINDS = ("off", "level", "track")        # index = the kind code of ControlTarget.packed
@@ -119,6 +123,8 @@ class Firmware:
         self._cut_in_air = False        # the watchdog stopped the motors while flying: lock on touching the floor
         self._locked = False
         self.ignored_after_cut = 0      # packets dropped since a watchdog cut in the air
+        self.external_pose: ExternalPose | None = None
+        self.external_pose_s = -math.inf
 
     @property
     def locked(self) -> bool:
@@ -131,6 +137,9 @@ class Firmware:
 
     def receive(self, packet: Packet, t_s: float, position_m: np.ndarray, yaw_rad: float) -> None:
         """Apply one decoded packet arriving at t_s; the vehicle is at `position_m` with heading `yaw_rad`."""
+        if isinstance(packet, ExternalPose):
+            self.external_pose, self.external_pose_s = packet, t_s
+            return
         if self._locked or self._cut_in_air:     # the supervisor keeps the motors off until restarted
             self.ignored_after_cut += 1
             return

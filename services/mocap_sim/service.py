@@ -1,20 +1,48 @@
 """One tick of mocap_sim without Zenoh: received datagrams into the simulated Crazyflie, physics up to now, one
-motion-capture frame out, and the health the Status reports."""
+motion-capture frame out, and the health the Status reports.
+
+The link as the vehicle sees it: every external pose that arrives (the streamer forwards each mocap frame with
+cflib's extpos) is matched to the frame it carries — by its float32 position, the oldest unanswered frame with
+those values — and becomes a `LinkEvent` with its publish → arrival latency; every full-state setpoint becomes
+one with its arrival time. `take_link_events()` hands them over (the process logs them for bench/runtime.py).
+"""
 from __future__ import annotations
+
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+
+import numpy as np
 
 from common.errors import InputError
 from common.messages import Pose
-from services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
-                                     NotifySetpointStop, PositionSetpoint, StopSetpoint, UnsupportedPacket)
+from services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
+                                     HighLevelTakeoff, NotifySetpointStop, PositionSetpoint, StopSetpoint,
+                                     UnsupportedPacket)
 from services.mocap_sim.mocap import MotionCapture
 from services.mocap_sim.simulator import Simulator
 
 PACKET_COUNTERS = {
     FullStateSetpoint: "packets_full_state", PositionSetpoint: "packets_position", StopSetpoint: "packets_stop",
     NotifySetpointStop: "packets_notify_stop", HighLevelTakeoff: "packets_hl_takeoff",
-    HighLevelLand: "packets_hl_land", HighLevelStop: "packets_hl_stop", UnsupportedPacket: "packets_unsupported",
+    HighLevelLand: "packets_hl_land", HighLevelStop: "packets_hl_stop", ExternalPose: "packets_ext_pose",
+    UnsupportedPacket: "packets_unsupported",
 }
 DATAGRAM_SOURCE = "crtp/udp"        # what malformed-packet log lines name as the source
+FRAMES_MATCHED = 64                 # published frames an external pose can still be matched to (~0.5 s)
+LINK_EVENTS_KEPT = 4096             # events not yet taken beyond this are dropped (nobody is taking them)
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    kind: str                       # "ext_pose" or "full_state"
+    arrival_wall_ns: int            # when the datagram reached the simulated vehicle
+    pose_seq: int = -1              # ext_pose: the frame it carries ...
+    pose_stamp_ns: int = -1         # ... and that frame's publish stamp
+
+
+def _frame_key(position_m: np.ndarray) -> tuple[float, ...]:
+    """What an external pose carries of a frame: its position as float32 (cflib packs '<f')."""
+    return tuple(np.asarray(position_m, dtype=np.float32).tolist())
 
 
 class VehicleSim:
@@ -30,9 +58,13 @@ class VehicleSim:
         self._start_s = start_s
         self._last_state = simulator.supervisor_state()
         self._reported_ignored = 0
+        self._frames: OrderedDict[tuple[float, ...], deque[tuple[int, int]]] = OrderedDict()
+        self._frames_kept = 0
+        self._events: deque[LinkEvent] = deque(maxlen=LINK_EVENTS_KEPT)
 
     def tick(self, now_s: float, now_wall_ns: int, datagrams: list[tuple[float, bytes]]) -> Pose | None:
-        """Apply `datagrams` ((arrival s, bytes), in arrival order), advance to now_s, return this frame's Pose."""
+        """Apply `datagrams` ((arrival s, bytes), in arrival order), advance to now_s, return this frame's Pose.
+        `now_wall_ns` is the wall clock at `now_s` (the arrival times are on the `now_s` clock)."""
         for arrival_s, data in datagrams:
             try:
                 packet = self.simulator.receive(data, arrival_s)
@@ -40,6 +72,11 @@ class VehicleSim:
                 self._counters.malformed(DATAGRAM_SOURCE, exc)
                 continue
             self._counters.increment(PACKET_COUNTERS[type(packet)])
+            arrival_wall_ns = now_wall_ns - round((now_s - arrival_s) * 1e9)
+            if isinstance(packet, ExternalPose):
+                self._match(packet, arrival_wall_ns)
+            elif isinstance(packet, FullStateSetpoint):
+                self._events.append(LinkEvent("full_state", arrival_wall_ns))
         self.simulator.advance_to(now_s)
         state = self.simulator.supervisor_state()
         if state != self._last_state:
@@ -56,7 +93,37 @@ class VehicleSim:
         pose = self.mocap.frame(self.simulator.truth_at(capture_s), capture_s - self._start_s, capture_wall_ns,
                                 now_wall_ns)
         self._counters.increment("poses" if pose is not None else "poses_lost")
+        if pose is not None:
+            self._remember(pose)
         return pose
+
+    def take_link_events(self) -> list[LinkEvent]:
+        """The link events since the last call, in arrival order."""
+        events = list(self._events)
+        self._events.clear()
+        return events
+
+    def _remember(self, pose: Pose) -> None:
+        self._frames.setdefault(_frame_key(pose.position_m), deque()).append((pose.seq, pose.stamp_ns))
+        self._frames_kept += 1
+        while self._frames_kept > FRAMES_MATCHED:
+            key, oldest = next(iter(self._frames.items()))
+            oldest.popleft()
+            self._frames_kept -= 1
+            if not oldest:
+                del self._frames[key]
+
+    def _match(self, packet: ExternalPose, arrival_wall_ns: int) -> None:
+        key = _frame_key(packet.position_m)
+        frames = self._frames.get(key)
+        if not frames:
+            self._counters.increment("ext_pose_unmatched")
+            return
+        seq, stamp_ns = frames.popleft()
+        self._frames_kept -= 1
+        if not frames:
+            del self._frames[key]
+        self._events.append(LinkEvent("ext_pose", arrival_wall_ns, seq, stamp_ns))
 
     def health(self) -> tuple[str, str]:
         """(Status.state, Status.fault) of the simulated vehicle."""

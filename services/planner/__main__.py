@@ -3,9 +3,10 @@ process (SPEC §8.1).
 
 At 10 Hz (absolute deadlines) it runs one PlannerNode cycle from the latest pose on `hfmpc/<v>/mocap/pose`, with
 directions from the field service (`hfmpc/field/<ID>/query`), and publishes the candidate on
-`hfmpc/<v>/planner/candidate`; verdicts come back on `hfmpc/<v>/validator/verdict`, goals on
-`hfmpc/<v>/mission/goal`. Liveliness `hfmpc/<v>/planner/alive`; Status at 1 Hz and on change. SIGINT/SIGTERM:
-exit 0. Bad flags or scene: one line on stderr, exit 2.
+`hfmpc/<v>/planner/candidate`. The executing plan comes from `hfmpc/<v>/validator/accepted` (what the streamer
+flies), verdicts (bookkeeping) from `hfmpc/<v>/validator/verdict`, goals from `hfmpc/<v>/mission/goal`.
+Liveliness `hfmpc/<v>/planner/alive`; Status at 1 Hz and on change. SIGINT/SIGTERM: exit 0. Bad flags or scene:
+one line on stderr, exit 2.
 """
 from __future__ import annotations
 
@@ -13,12 +14,14 @@ import argparse
 import queue
 import sys
 import time
+from collections.abc import Callable
 
 import zenoh
 
 from common.errors import InputError
-from common.messages import Goal, Pose, Verdict, encode, wall_clock_ns
-from common.runtime import RateLoop, ServiceContext, decode_or_count, drain, service_flags, service_session
+from common.messages import Goal, Message, Pose, Trajectory, Verdict, encode, wall_clock_ns
+from common.runtime import (RateLoop, ServiceContext, add_realtime_flag, decode_or_count, drain, service_flags,
+                            service_session)
 from common.scene import load_scene
 from services.field.client import FieldClient, FieldQueryError
 from services.planner.node import FIELD_METHOD, PlannerNode
@@ -26,8 +29,8 @@ from services.planner.node import FIELD_METHOD, PlannerNode
 STATUS_PERIOD_S = 1.0
 FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
 GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
-# At a cycle's start the previous candidate's verdict may still be on its way (a loaded core): wait this long for
-# it rather than count it unanswered — the plan still starts one period after the cycle, so there is time.
+# At a cycle's start the answer to the previous candidate may still be on its way (a loaded core): wait this long
+# for it rather than count it unanswered — the plan still starts one period after the cycle, so there is time.
 VERDICT_GRACE_S = 0.04
 # Counters every Status carries from the start, so that a zero is visible as a zero.
 REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered", "failed_solves",
@@ -41,47 +44,56 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
     parser.add_argument("--field-id", required=True, metavar="ID", help="id of the served guidance field")
     parser.add_argument("--method", choices=sorted(FIELD_METHOD), default="hf")
+    add_realtime_flag(parser, "planner")
     return parser
 
 
 class _Mailbox:
-    """Payloads handed over by a Zenoh callback (which must not block) to the main loop; full: dropped, counted."""
+    """Messages handed over by Zenoh callbacks to the main loop, in arrival order. A callback runs on zenoh-python's
+    own thread for it, never on the main loop's: it decodes there (malformed payloads counted and dropped), so that
+    the cycle finds the messages ready, and never blocks (full: dropped, counted)."""
 
     def __init__(self, ctx: ServiceContext, name: str, capacity: int = 64):
-        self._queue: queue.Queue[bytes] = queue.Queue(capacity)
+        self._queue: queue.Queue[Message] = queue.Queue(capacity)
         self._ctx, self._name = ctx, name
 
-    def callback(self, sample: zenoh.Sample) -> None:
-        try:
-            self._queue.put_nowait(sample.payload.to_bytes())
-        except queue.Full:
-            self._ctx.counters.increment(f"dropped_{self._name}")
+    def callback(self, topic: str, kind: type[Message]) -> Callable[[zenoh.Sample], None]:
+        key = self._ctx.key(topic)
 
-    def get(self, timeout_s: float) -> bytes | None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            message = decode_or_count(sample.payload.to_bytes(), kind, self._ctx.counters, key)
+            if message is None:
+                return
+            try:
+                self._queue.put_nowait(message)
+            except queue.Full:
+                self._ctx.counters.increment(f"dropped_{self._name}")
+        return on_sample
+
+    def get(self, timeout_s: float) -> Message | None:
         try:
             return self._queue.get(timeout=timeout_s) if timeout_s > 0 else self._queue.get_nowait()
         except queue.Empty:
             return None
 
 
-def _take_verdicts(ctx: ServiceContext, node: PlannerNode, verdicts: _Mailbox, grace_s: float) -> None:
-    """Hand every waiting verdict to the node, waiting up to `grace_s` for the one of the last candidate."""
+def _take_answers(node: PlannerNode, answers: _Mailbox, grace_s: float) -> None:
+    """Hand every waiting accepted plan and verdict to the node (in arrival order: the validator publishes the
+    plan first), waiting up to `grace_s` for the answer to the last candidate."""
     deadline = time.monotonic() + grace_s
     while True:
         wait_s = max(0.0, deadline - time.monotonic()) if node.awaiting_verdict is not None else 0.0
-        payload = verdicts.get(wait_s)
-        if payload is None:
+        message = answers.get(wait_s)
+        if message is None:
             return
-        verdict = decode_or_count(payload, Verdict, ctx.counters, ctx.key("verdict"))
-        if verdict is not None:
-            node.on_verdict(verdict)
+        if isinstance(message, Trajectory):
+            node.on_accepted(message)
+        else:
+            node.on_verdict(message)
 
 
 def _take_goals(ctx: ServiceContext, node: PlannerNode, goals: _Mailbox) -> None:
-    while (payload := goals.get(0.0)) is not None:
-        goal = decode_or_count(payload, Goal, ctx.counters, ctx.key("goal"))
-        if goal is None:
-            continue
+    while (goal := goals.get(0.0)) is not None:
         try:
             info = FieldClient(ctx.session, goal.field_id).info(timeout_s=GOAL_INFO_TIMEOUT_S)
         except (FieldQueryError, InputError) as exc:    # no answer, or an id that is no key: the node refuses it
@@ -105,10 +117,11 @@ def serve(ctx: ServiceContext, node: PlannerNode) -> None:
             clients[node.field_id] = FieldClient(ctx.session, node.field_id)
         return clients[node.field_id].directions(points, timeout_s=FIELD_TIMEOUT_S)
 
-    verdicts, goals = _Mailbox(ctx, "verdicts"), _Mailbox(ctx, "goals", capacity=16)
+    answers, goals = _Mailbox(ctx, "answers"), _Mailbox(ctx, "goals", capacity=16)
     poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
-    declared = [poses, ctx.session.declare_subscriber(ctx.key("verdict"), verdicts.callback),
-                ctx.session.declare_subscriber(ctx.key("goal"), goals.callback)]
+    declared = [poses, ctx.session.declare_subscriber(ctx.key("accepted"), answers.callback("accepted", Trajectory)),
+                ctx.session.declare_subscriber(ctx.key("verdict"), answers.callback("verdict", Verdict)),
+                ctx.session.declare_subscriber(ctx.key("goal"), goals.callback("goal", Goal))]
     publisher = ctx.session.declare_publisher(ctx.key("candidate"))
     try:
         ctx.declare_alive()
@@ -120,7 +133,7 @@ def serve(ctx: ServiceContext, node: PlannerNode) -> None:
             for pose in drain(poses, Pose, ctx.counters):
                 node.on_pose(pose)
             _take_goals(ctx, node, goals)
-            _take_verdicts(ctx, node, verdicts, VERDICT_GRACE_S)
+            _take_answers(node, answers, VERDICT_GRACE_S)
             try:
                 candidate = node.cycle(cycle_start_ns, directions)
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling

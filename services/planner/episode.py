@@ -4,8 +4,8 @@ succeeds, collides or times out.
 The executed trajectory is the committed reference itself (perfect tracking, as in the paper's simulations): it
 is made of the same constant-jerk stages the planner produced and the validator accepted, so every metric is
 computed exactly on what the validator certified. When a candidate is rejected (or the QP fails) the vehicle
-keeps executing the future of the last accepted plan — the streamer's behaviour — and the episode stops with
-`horizon_exhausted` if that future runs out, since a real vehicle would then fall back to hover.
+keeps executing the future of the last accepted plan and, once that runs out, its certified braking tail and then
+the hold where the tail ends — the streamer's behaviour (`common.braking`); planning goes on from there.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from common.braking import BrakingConfig, braking_tail
 from common.errors import InputError
 from common.limits import VehicleLimits
 from common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
@@ -35,7 +36,10 @@ class EpisodeConfig:
     # make outcomes depend on machine load; the iteration cap bounds every solve the same way.
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(osqp_time_limit_s=1.0))
     limits: VehicleLimits = field(default_factory=VehicleLimits)
-    validator: ValidatorConfig = field(default_factory=ValidatorConfig)
+    # The paper's validator: the experiments reproduce its method. The braking-tail certificate (a runtime safety
+    # addition of ours, on in the validator process) would reject Dijkstra-MPC's corner-cutting candidates and so
+    # change the matched comparison; `ValidatorConfig(braking_tail=True)` runs episodes with it.
+    validator: ValidatorConfig = field(default_factory=lambda: ValidatorConfig(braking_tail=False))
     success: SuccessRule = field(default_factory=SuccessRule)
     timeout_s: float | None = None          # None: the scene's own timeout
 
@@ -81,7 +85,8 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     cycle_ms: list[float] = []
     iterations: list[int] = []
     accepted: list[bool] = []
-    rejected = failed_solves = cycles = 0
+    rejected = failed_solves = cycles = fallback_cycles = 0
+    fallback: Trajectory | None = None
     outcome = "timeout"
     max_cycles = int(math.ceil(timeout_s / cycle_s))
 
@@ -101,6 +106,7 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
                                config=config.validator)
             if verdict.accepted:
                 executing = _Executing(np.array(result.jerks))
+                fallback = _fallback(Trajectory.from_plan(x, t, dt, result.jerks), BrakingConfig(config.limits))
             else:
                 rejected += 1
         else:
@@ -108,15 +114,19 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         cycle_ms.append(1e3 * (time.perf_counter() - tic))
         accepted.append(verdict is not None and verdict.accepted)
 
-        if executing is None or len(executing.future()) < commit:
-            outcome = "horizon_exhausted" if executing is not None else "no_plan"
+        if executing is None:
+            outcome = "no_plan"
             break
-        stage_jerks = executing.future()[:commit]
-        executing.used += commit
-        piece = Trajectory.from_plan(x, t, dt, stage_jerks)
+        if len(executing.future()) >= commit:
+            stage_jerks = executing.future()[:commit]
+            executing.used += commit
+            piece = Trajectory.from_plan(x, t, dt, stage_jerks)
+        else:       # the streamer's fallback: the last plan's braking tail, then the hold where it ends
+            piece = fallback.slice(t, t + cycle_s)
+            fallback_cycles += 1
         segments.append(piece)
         x, t = piece.end_state(), piece.end_s
-        applied_jerk = stage_jerks[-1]
+        applied_jerk = piece.jerk[-1]
         if progress is not None:
             progress(t)
         if min_clearance_m(piece, **clearance_geometry) < 0.0:
@@ -148,6 +158,7 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         "cycles": cycles,
         "rejected": rejected,
         "failed_solves": failed_solves,
+        "fallback_cycles": fallback_cycles,
         "qp_ms": stats_ms(qp_ms),
         "cycle_ms": stats_ms(cycle_ms),
         "qp_iterations": {"median": float(np.median(iterations)), "max": int(max(iterations))},
@@ -156,6 +167,15 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     log = {"qp_ms": np.array(qp_ms), "cycle_ms": np.array(cycle_ms), "iterations": np.array(iterations),
            "accepted": np.array(accepted)}
     return EpisodeResult(report, traj, log)
+
+
+def _fallback(plan: Trajectory, braking: BrakingConfig) -> Trajectory:
+    """What the streamer flies after `plan`'s horizon: its braking tail, then a long hold where it ends."""
+    tail = braking_tail(plan.end_state(), braking)
+    parts = [] if tail.empty else [tail.trajectory(plan.end_s)]
+    rest = np.concatenate([tail.rest_position_m, np.zeros(6)])
+    parts.append(Trajectory(np.array([plan.end_s + tail.duration_s]), np.array([1e4]), rest[None], np.zeros((1, 3))))
+    return Trajectory.concatenate(parts)
 
 
 def _dwell_possible(x: np.ndarray, scene: Scene) -> bool:

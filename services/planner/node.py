@@ -9,14 +9,19 @@ has a full period to be made, validated and delivered, and the streamer always h
 
 Reference. The streamer flies each accepted plan from its t0 until the next accepted plan starts and holds a plan's
 end position at rest once its horizon is over; `common.reference.ReferenceHistory` rebuilds that reference from the
-verdicts. x0 is the reference at t0 (SPEC §5 step 1) unless the latest pose deviates from the reference at its
+accepted plans. x0 is the reference at t0 (SPEC §5 step 1) unless the latest pose deviates from the reference at its
 capture time by more than the replan threshold: then the measured state, carried forward to t0 at the measured
 velocity (x0_source = "measured"). The first plan starts at the pose, at rest. The nominal is the executing plan's
 future.
 
-A candidate becomes the executing plan when its Verdict(accepted) arrives. Without a verdict by the next cycle it
-is not accepted: that cycle continues the previous plan. A verdict that arrives later still counts (`late_verdicts`):
-the validator has published that plan to the streamer, so the reference follows it from its t0 on.
+Executing plan. The authoritative record is `validator/accepted`: the plan the validator handed to the streamer
+(`on_accepted`). The validator publishes it before the verdict, so a validator killed between the two still leaves
+the planner continuing exactly what the streamer flies. Verdicts are bookkeeping only (`on_verdict`: rejected
+counts, the answer the next cycle waits for); an accepted verdict whose plan never arrived changes nothing (the
+streamer does not have that plan either). Without an answer by the next cycle a candidate is not executing: that
+cycle continues the previous plan. An accepted record that arrives later still counts (`late_verdicts`): the
+streamer has it, so the reference follows it from its t0 on. An accepted verdict whose plan has not come by the
+time the candidate is forgotten (`candidates_kept` cycles) is counted (`accepted_verdicts_without_plan`).
 """
 from __future__ import annotations
 
@@ -67,7 +72,7 @@ class PlannerNodeConfig:
     success: SuccessRule = field(default_factory=SuccessRule)   # mission complete: this rule on the reference
     mocap_stale_s: float = 0.25         # no candidates while the latest pose is older than this (SPEC §8.4)
     history_s: float = 2.0              # reference kept behind the newest accepted plan's start
-    candidates_kept: int = 8            # unanswered candidates a late verdict can still accept
+    candidates_kept: int = 8            # candidates a late answer is still matched to (bookkeeping)
 
     def __post_init__(self) -> None:
         for name, kind in (("planner", PlannerConfig), ("limits", VehicleLimits), ("success", SuccessRule)):
@@ -108,10 +113,12 @@ def _wall_ns(name: str, value: object) -> int:
 
 
 class PlannerNode:
-    """HF-MPC (or Dijkstra-MPC) for one vehicle, cycle by cycle. Counters: `cycles`, `candidates`, `accepted`,
-    `rejected`, `unanswered` (no verdict by the next cycle), `late_verdicts`, `unknown_verdicts`,
-    `out_of_order_verdicts`, `failed_solves`, `field_timeouts`, `field_errors`, `mocap_stale_cycles`,
-    `stale_poses` (older than the latest), `goals`, `goals_rejected`, `missions_completed`."""
+    """HF-MPC (or Dijkstra-MPC) for one vehicle, cycle by cycle. Counters: `cycles`, `candidates`, `accepted`
+    (accepted records taken as executing), `rejected`, `unanswered` (no answer by the next cycle), `late_verdicts`
+    (answers after that), `unknown_verdicts`, `foreign_accepted` (another planner's plan: other epoch),
+    `accepted_verdicts_without_plan` (its plan never came), `out_of_order_verdicts`, `failed_solves`,
+    `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `stale_poses` (older than the latest), `goals`,
+    `goals_rejected`, `missions_completed`."""
 
     def __init__(self, scene: Scene, counters: EventCounter, *, field_id: str, method: str = "hf",
                  config: PlannerNodeConfig = PlannerNodeConfig()):
@@ -129,8 +136,11 @@ class PlannerNode:
         self._counters = counters
         self.reference = ReferenceHistory(config.history_s)
         self._pose: Pose | None = None
-        self._candidates: OrderedDict[int, Trajectory] = OrderedDict()   # recent ones, by plan_id
-        self.awaiting_verdict: int | None = None     # plan_id of the last cycle's candidate, until its verdict
+        # recent candidates by plan_id, until both answers are in: "sent"; "plan" (the accepted record came, its
+        # verdict is pending) or "verdict" (an accepted verdict came, the plan is pending)
+        self._candidates: OrderedDict[int, str] = OrderedDict()
+        self._made_at: dict[int, int] = {}           # plan_id → its index among the plans made
+        self.awaiting_verdict: int | None = None     # the last cycle's candidate, until its accepted record or verdict
         self._silent_cycles = 0                      # consecutive cycles whose previous candidate got no verdict
         self.epoch_ns: int | None = None
         self._plans_made = 0
@@ -197,28 +207,65 @@ class PlannerNode:
             return
         self._pose = pose
 
-    def on_verdict(self, verdict: Verdict) -> None:
-        """An accepted verdict for one of our candidates makes it the executing plan."""
-        if not isinstance(verdict, Verdict):
-            raise InputError("verdict", type(verdict).__name__, "must be a common.messages.Verdict")
-        plan = self._candidates.pop(verdict.plan_id, None)
-        if plan is None:
-            self._counters.increment("unknown_verdicts")
+    def on_accepted(self, plan: Trajectory) -> None:
+        """The validator's accepted record of one of our plans (what the streamer received): it becomes the
+        executing plan from its t0 on, whatever its verdict says or whether it comes at all."""
+        if not isinstance(plan, Trajectory):
+            raise InputError("plan", type(plan).__name__, "must be a common.messages.Trajectory")
+        if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
+            self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
             return
-        self._silent_cycles = 0
-        if verdict.plan_id == self.awaiting_verdict:
-            self.awaiting_verdict = None
-        else:
-            self._counters.increment("late_verdicts")
-        if not verdict.accepted:
-            self._counters.increment("rejected")
-            return
+        state = self._candidates.get(plan.plan_id)
+        if state == "sent":
+            self._candidates[plan.plan_id] = "plan"
+            self._answered(plan.plan_id)
+        elif state == "verdict":                            # its verdict came first: both are in
+            self._forget(plan.plan_id)
         try:
             self.reference.accept(plan)
-        except InputError:  # a verdict for an older plan than the executing one: the validator broke the order
+        except InputError:  # older than the executing plan: the validator broke the order
             self._counters.increment("out_of_order_verdicts")
             return
         self._counters.increment("accepted")
+
+    def on_verdict(self, verdict: Verdict) -> None:
+        """Bookkeeping of the validator's answer to one of our candidates (the reference is not touched). The
+        accepted plan and its verdict come on two keys, so either may be handed over first."""
+        if not isinstance(verdict, Verdict):
+            raise InputError("verdict", type(verdict).__name__, "must be a common.messages.Verdict")
+        state = self._candidates.get(verdict.plan_id)
+        if state is None or state == "verdict":
+            self._counters.increment("unknown_verdicts")
+            return
+        if state == "sent":
+            self._answered(verdict.plan_id)
+        if verdict.accepted and state == "sent":
+            self._candidates[verdict.plan_id] = "verdict"   # its plan still to come (or lost: see _forget_old)
+        else:
+            self._forget(verdict.plan_id)
+        if not verdict.accepted:
+            self._counters.increment("rejected")
+
+    def _answered(self, plan_id: int) -> None:
+        self._silent_cycles = 0
+        if plan_id == self.awaiting_verdict:
+            self.awaiting_verdict = None
+        else:
+            self._counters.increment("late_verdicts")
+
+    def _forget(self, plan_id: int) -> None:
+        del self._candidates[plan_id]
+        del self._made_at[plan_id]
+
+    def _forget_old(self) -> None:
+        """Candidates made `candidates_kept` plans ago or earlier are not waited for any more."""
+        while self._candidates:
+            plan_id, state = next(iter(self._candidates.items()))
+            if self._made_at[plan_id] > self._plans_made - self.config.candidates_kept:
+                return
+            self._forget(plan_id)
+            if state == "verdict":      # accepted, but the plan never reached us: nor, then, the streamer
+                self._counters.increment("accepted_verdicts_without_plan")
 
     # --- one cycle ----------------------------------------------------------------------------------------------
     def cycle(self, now_ns: int, directions_fn: DirectionsFn) -> Trajectory | None:
@@ -263,9 +310,9 @@ class PlannerNode:
             t0_ns=t0_ns, dt_s=self.config.planner.dt_s, x0=x0, jerk_mps3=result.jerks,
             committed_stages=self.config.planner.committed_stages, method=self.method,
             solve_ms=result.update_solve_ms, x0_source=source)
-        self._candidates[candidate.plan_id] = candidate
-        while len(self._candidates) > self.config.candidates_kept:
-            self._candidates.popitem(last=False)
+        self._candidates[candidate.plan_id] = "sent"
+        self._made_at[candidate.plan_id] = self._plans_made
+        self._forget_old()
         self.awaiting_verdict = candidate.plan_id
         self._counters.increment("candidates")
         if self._silent_cycles >= SILENT_VALIDATOR_CYCLES:

@@ -16,7 +16,7 @@ import zenoh
 
 from common.errors import InputError
 from common.messages import encode, wall_clock_ns
-from common.runtime import ServiceContext, service_flags, service_session
+from common.runtime import ServiceContext, add_realtime_flag, service_flags, service_session
 from common.scene import load_scene
 from services.validator.node import ValidatorNode
 from services.validator.validate import ValidatorGeometry
@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m services.validator", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
+    add_realtime_flag(parser, "validator")
     return parser
 
 
@@ -42,7 +43,9 @@ def _answer(ctx: ServiceContext, node: ValidatorNode, payload: bytes, verdict_pu
         ctx.counters.increment("internal_errors")
         ctx.log.exception("validating a candidate failed")
         return
-    if accepted is not None:    # so that the streamer holds the plan before the planner hears it is accepted
+    if accepted is not None:
+        # First: the accepted plan is the record the streamer flies and the planner continues; a validator killed
+        # before the verdict leaves both agreeing, only the bookkeeping misses the verdict.
         accepted_pub.put(encode(accepted))
     if verdict is not None:
         verdict_pub.put(encode(verdict))

@@ -13,12 +13,18 @@ Every check is a certificate over the whole horizon, so a pass implies the const
                 the box's closest point, pushed out by r, contains the rounded box, and if all four Bézier control
                 points of the (sub)stage lie beyond it the curve does too (convex hull). Else bisect the stage;
                 a part still uncertified after the depth or piece budget (config) is a failure.
+- braking_tail: (config.braking_tail, default on) the fallback the streamer flies if no later plan arrives: the
+                braking tail of the candidate's end state (`common.braking`, under config.limits) stays in the
+                inflated workspace and clear of the inflated obstacles (the same two certificates), and it exists
+                within the limits (an end state outside the brakable set fails).
 The limit checks allow a relative tolerance, the geometric ones an absolute one (config).
 
 Verdict.worst holds, per evaluated check, the worst value: well_formed = number of problems; continuity = max
 state mismatch; stale = now_s - t0_s (s); jerk/acceleration/speed = the maximum norm; workspace = min margin to the
 inflated workspace (m, negative outside); obstacles = min of (distance to a raw box - r) in m: a certified lower
-bound when the check passes, the most negative witnessed value when it fails (absent when the scene has no boxes).
+bound when the check passes, the most negative witnessed value when it fails (absent when the scene has no boxes);
+braking_tail = the smaller of the tail's workspace and obstacle values, in the same sense (for an end state at rest,
+the empty tail: the end position's).
 """
 from __future__ import annotations
 
@@ -30,13 +36,15 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from common.braking import BrakingConfig, BrakingTail, braking_tail
 from common.errors import InputError
-from common.geometry import checked_boxes, checked_workspace
+from common.geometry import box_distances, checked_boxes, checked_workspace
 from common.limits import VehicleLimits
 from common.scene import Scene
 from common.trajectory import Trajectory
 
-CHECKS = ("well_formed", "continuity", "stale", "jerk", "acceleration", "speed", "workspace", "obstacles")
+CHECKS = ("well_formed", "continuity", "stale", "jerk", "acceleration", "speed", "workspace", "obstacles",
+          "braking_tail")
 
 
 @dataclass(frozen=True)
@@ -48,10 +56,16 @@ class ValidatorConfig:
     staleness_limit_s: float = 0.05         # a candidate whose t0 lies further in the past is stale
     max_subdivision_depth: int = 40         # obstacle certificate: a stage is halved at most this often
     max_obstacle_pieces: int = 100_000      # and at most this many (sub)stage-box pairs are examined per candidate
+    braking_tail: bool = True               # certify the fallback braking tail of every candidate's end state
+    braking_grid_step_s: float = BrakingConfig().grid_step_s    # the tail's stage-length grid: keep it the
+    braking_max_stage_s: float = BrakingConfig().max_stage_s    # streamer's (BufferConfig.braking), or they differ
 
     def __post_init__(self) -> None:
         if not isinstance(self.limits, VehicleLimits):
             raise InputError("limits", self.limits, "must be a VehicleLimits")
+        if not isinstance(self.braking_tail, bool):
+            raise InputError("braking_tail", self.braking_tail, "must be True or False")
+        self.braking            # the tail's grid values are checked there
         for name in ("limit_rel_tol", "geometry_tol_m", "continuity_tol", "staleness_limit_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
@@ -62,6 +76,15 @@ class ValidatorConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value <= hi:
                 raise InputError(name, value, f"must be an integer in [0, {hi}]")
+
+    @property
+    def braking(self) -> BrakingConfig:
+        """The braking tail's configuration: the candidate's limits, the tail's grid."""
+        try:
+            return BrakingConfig(limits=self.limits, grid_step_s=self.braking_grid_step_s,
+                                 max_stage_s=self.braking_max_stage_s)
+        except InputError as exc:
+            raise InputError(f"braking_{exc.field}", exc.value, exc.reason) from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,15 +166,48 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
     v_max = float(traj.max_speed_mps().max())
     record("speed", v_max, v_max <= limits.v_max_mps * rel)
 
-    r, tol = geometry.inflation_m, config.geometry_tol_m
+    tol = config.geometry_tol_m
     ext_lo, ext_hi = traj.position_bounds()
-    ws_margin = float(min((ext_lo - (geometry.workspace_min + r)).min(), ((geometry.workspace_max - r) - ext_hi).min()))
+    ws_margin = _workspace_margin(ext_lo, ext_hi, geometry)
     record("workspace", ws_margin, ws_margin >= -tol)
     if len(geometry.obstacles_lo):
         margin, violated = _obstacle_check(traj, ext_lo, ext_hi, geometry, tol, config.max_subdivision_depth,
                                            config.max_obstacle_pieces)
         record("obstacles", margin, not violated)
+    if config.braking_tail:
+        tail = braking_tail(traj.end_state(), config.braking)
+        margin, violated = _tail_geometry(tail, traj.end_s, geometry, config)
+        record("braking_tail", margin, tail.within_limits and not violated)
     return Verdict(not failed, tuple(failed), worst, time.perf_counter() - start)
+
+
+def _workspace_margin(ext_lo: np.ndarray, ext_hi: np.ndarray, geometry: ValidatorGeometry) -> float:
+    """Min margin of per-segment extents (M, 3) to the inflated workspace (negative outside)."""
+    r = geometry.inflation_m
+    return float(min((ext_lo - (geometry.workspace_min + r)).min(), ((geometry.workspace_max - r) - ext_hi).min()))
+
+
+def _tail_geometry(tail: BrakingTail, t0_s: float, geometry: ValidatorGeometry, config: ValidatorConfig
+                   ) -> tuple[float, bool]:
+    """(worst margin, violated?) of the braking tail against the inflated workspace and obstacles."""
+    r, tol = geometry.inflation_m, config.geometry_tol_m
+    if tail.empty:
+        p = tail.rest_position_m
+        margin = _workspace_margin(p[None, :], p[None, :], geometry)
+        violated = margin < -tol
+        if len(geometry.obstacles_lo):
+            clear = float(box_distances(p, geometry.obstacles_lo, geometry.obstacles_hi).min()) - r
+            margin, violated = min(margin, clear), violated or clear < -tol
+        return margin, violated
+    traj = tail.trajectory(t0_s)
+    ext_lo, ext_hi = traj.position_bounds()
+    margin = _workspace_margin(ext_lo, ext_hi, geometry)
+    violated = margin < -tol
+    if len(geometry.obstacles_lo):
+        clear, hit = _obstacle_check(traj, ext_lo, ext_hi, geometry, tol, config.max_subdivision_depth,
+                                     config.max_obstacle_pieces)
+        margin, violated = min(margin, clear), violated or hit
+    return margin, violated
 
 
 def _finite_scalar(name: str, value: object) -> float:

@@ -20,6 +20,10 @@ class IpcConfig:
     rate_hz: float = 100.0
     # SPEC §5 / shared with HF-MPC: cruise speed; the reference slows into the goal as min(v, sqrt(2 a_max d)).
     cruise_speed_mps: float = 0.95
+    # Ours: the reference speed ramps up from the vehicle's speed along the path at most this fast (half of
+    # a_max: the jerk limit makes the full a_max unreachable at first), so the corridors a stage is assigned to
+    # stay reachable.
+    reference_ramp_mps2: float = 1.25
     # Ours: tracking weights of the MPC (position and velocity to the path reference, acceleration, jerk and jerk
     # change), terminal multiplier on the last stage's position and velocity terms.
     q_p: float = 4.0

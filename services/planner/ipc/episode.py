@@ -127,12 +127,16 @@ class PathReference:
     def speed(self, s: np.ndarray) -> np.ndarray:
         return np.minimum(self.cruise_mps, np.sqrt(2.0 * self.a_max_mps2 * np.maximum(self.total_m - s, 0.0)))
 
-    def ahead(self, s0: float, n: int, dt: float) -> np.ndarray:
-        """Arc lengths s_0..s_n of the reference points, one stage apart."""
+    def ahead(self, s0: float, n: int, dt: float, v0_mps: float = math.inf, ramp_mps2: float = math.inf
+              ) -> np.ndarray:
+        """Arc lengths s_0..s_n of the reference points, one stage apart. The reference speed also ramps up from
+        the vehicle's speed along the path, v0 + ramp·t, so that a slow vehicle is not asked to be in corridors it
+        cannot reach within the horizon (from rest, a reference at cruise made the first QP infeasible)."""
         s = np.empty(n + 1)
         s[0] = s0
         for k in range(n):
-            s[k + 1] = min(self.total_m, s[k] + dt * float(self.speed(s[k])))
+            speed = min(float(self.speed(s[k])), v0_mps + ramp_mps2 * (k + 1) * dt)
+            s[k + 1] = min(self.total_m, s[k] + dt * speed)
         return s
 
 
@@ -157,7 +161,9 @@ class IpcController:
         n, ref, corridors = self.config.horizon_stages, self.reference, self.plan.corridors
         p = x[0:3]
         self.s_done = max(self.s_done, ref.project(p, range(self.current, min(self.current + 2, len(corridors)))))
-        s = ref.ahead(self.s_done, n, self.config.dt_s)
+        seg_now = ref.segment_of(np.array([self.s_done]))[0]
+        v_along = max(0.0, float(x[3:6] @ ref.tangents[seg_now]))
+        s = ref.ahead(self.s_done, n, self.config.dt_s, v_along, self.config.reference_ramp_mps2)
         seg = ref.segment_of(s[1:])
         if self.current + 1 < len(corridors) and seg[0] > self.current and corridors[self.current + 1].contains(p):
             self.current += 1
@@ -165,8 +171,15 @@ class IpcController:
         assignment[0] = self.current
         for k in range(1, n):
             assignment[k] = min(max(seg[k], assignment[k - 1]), assignment[k - 1] + 1)
-        ref_vel = ref.speed(s[1:])[:, None] * ref.tangents[seg]
-        return self.mpc.solve(x, ref.point(s[1:]), ref_vel, applied_jerk, assignment), assignment
+        ref_vel = np.diff(s)[:, None] / self.config.dt_s * ref.tangents[seg]
+        ref_pos = ref.point(s[1:])
+        solution = self.mpc.solve(x, ref_pos, ref_vel, applied_jerk, assignment)
+        if not solution.ok and np.any(assignment != self.current):
+            # Entering the next corridors in time may be impossible (e.g. a sharp turn taken fast): stay in the
+            # corridor holding the vehicle for this solve; braking inside it is feasible from any state in it.
+            assignment = np.full(n, self.current)
+            solution = self.mpc.solve(x, ref_pos, ref_vel, applied_jerk, assignment)
+        return solution, assignment
 
 
 def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None = None,
@@ -257,6 +270,7 @@ def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None 
         "cycles": cycles,
         "rejected": 0,
         "failed_solves": failed_solves,
+        "fallback_cycles": 0,               # no braking fallback: a failed solve flies on the last solution
         "qp_ms": stats_ms(qp_ms),
         "cycle_ms": stats_ms(cycle_ms),
         "qp_iterations": {"median": float(np.median(iterations)), "max": int(max(iterations))},

@@ -1,0 +1,132 @@
+"""The shipped router profile enforces SPEC §8.5 (real Zenoh sessions on loopback: a router and clients of each
+role, from deploy/router.json5 and deploy/clients/*.json5): usrpwd refuses wrong credentials; each role puts only
+its own keys; viz only subscribes and queries; the operator sends goals. Every "denied" case is paired with the
+legitimate sender's message on the same key arriving, so that a broken subscriber cannot pass for a working ACL."""
+from __future__ import annotations
+
+import time
+
+import pytest
+import zenoh
+
+from common.topics import alive_key, field_info_key, render, status_key
+from router_rig import SETTLE_S, Inbox, open_client, open_router, wait_for
+from loopback import free_endpoint
+
+V = "cf1"
+ACCEPTED, SETPOINT, GOAL = (render(n, vehicle=V) for n in ("accepted", "setpoint", "goal"))
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    at = free_endpoint()
+    router = open_router(at)
+    yield at
+    router.close()
+
+
+@pytest.fixture
+def clients(endpoint):
+    opened: dict[str, zenoh.Session] = {}
+
+    def get(role: str) -> zenoh.Session:
+        if role not in opened:
+            opened[role] = open_client(role, endpoint)
+        return opened[role]
+    yield get
+    for session in opened.values():
+        session.close()
+
+
+def test_wrong_password_and_unknown_user_are_refused(endpoint):
+    with pytest.raises(zenoh.ZError):
+        open_client("planner", endpoint, password="not-the-password")
+    with pytest.raises(zenoh.ZError):
+        open_client("planner", endpoint, password="")
+    open_client("planner", endpoint).close()        # the right one opens
+
+
+def test_a_viz_put_on_command_keys_never_reaches_subscribers(clients):
+    recorder, streamer = Inbox(), Inbox()
+    subs = [clients("recorder").declare_subscriber("hfmpc/**", recorder),
+            clients("crazyflie").declare_subscriber(ACCEPTED, streamer)]
+    accepted_pub = clients("validator").declare_publisher(ACCEPTED)
+    setpoint_pub = clients("crazyflie").declare_publisher(SETPOINT)
+    viz = clients("viz")
+    time.sleep(SETTLE_S)
+    viz.put(ACCEPTED, b"forged plan")
+    viz.put(SETPOINT, b"forged setpoint")
+    viz.declare_publisher(ACCEPTED).put(b"forged plan via a publisher")
+    accepted_pub.put(b"validated plan")
+    setpoint_pub.put(b"streamed setpoint")
+    assert wait_for(lambda: recorder.get(ACCEPTED) and recorder.get(SETPOINT) and streamer.get(ACCEPTED))
+    time.sleep(SETTLE_S)
+    assert recorder.get(ACCEPTED) == [b"validated plan"]
+    assert recorder.get(SETPOINT) == [b"streamed setpoint"]
+    assert streamer.get(ACCEPTED) == [b"validated plan"]
+    for sub in subs:
+        sub.undeclare()
+
+
+def test_services_put_only_their_own_keys(clients):
+    recorder = Inbox()
+    sub = clients("recorder").declare_subscriber("hfmpc/**", recorder)
+    time.sleep(SETTLE_S)
+    planner, validator = clients("planner"), clients("validator")
+    planner.put(ACCEPTED, b"planner bypassing the validator")
+    planner.put(status_key(V, "validator"), b"planner posing as the validator")
+    planner.put(GOAL, b"planner sending itself a goal")
+    planner.put(render("candidate", vehicle=V), b"candidate")
+    planner.put(status_key(V, "planner"), b"planner status")
+    validator.put(ACCEPTED, b"validated")
+    assert wait_for(lambda: len(recorder.received) >= 3)
+    time.sleep(SETTLE_S)
+    assert recorder.received == {render("candidate", vehicle=V): [b"candidate"],
+                                 status_key(V, "planner"): [b"planner status"], ACCEPTED: [b"validated"]}
+    sub.undeclare()
+
+
+def test_only_the_operator_sends_goals(clients):
+    goals = Inbox()
+    sub = clients("planner").declare_subscriber(GOAL, goals)
+    time.sleep(SETTLE_S)
+    clients("viz").put(GOAL, b"viz goal")
+    clients("crazyflie").put(GOAL, b"streamer goal")
+    clients("operator").put(GOAL, b"operator goal")
+    assert wait_for(lambda: goals.get(GOAL))
+    time.sleep(SETTLE_S)
+    assert goals.get(GOAL) == [b"operator goal"]
+    sub.undeclare()
+
+
+def _replies(session: zenoh.Session, key: str) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=1.0) if r.ok is not None]
+
+
+def test_field_queries_by_the_planner_and_viz_but_not_by_the_validator(clients):
+    key = field_info_key("main")
+    queryable = clients("field").declare_queryable(key, lambda q: q.reply(key, b"info"))
+    time.sleep(SETTLE_S)
+    assert _replies(clients("planner"), key) == [b"info"]
+    assert _replies(clients("viz"), key) == [b"info"]
+    assert _replies(clients("validator"), key) == []
+    queryable.undeclare()
+
+
+def test_liveliness_tokens_of_services_are_seen_and_a_viz_token_is_not(clients):
+    seen = Inbox()
+    sub = clients("operator").liveliness().declare_subscriber("hfmpc/**", seen, history=True)
+    time.sleep(SETTLE_S)
+    tokens = [clients("planner").liveliness().declare_token(alive_key(V, "planner")),
+              clients("viz").liveliness().declare_token(alive_key(V, "viz")),
+              clients("planner").liveliness().declare_token(alive_key(V, "validator"))]
+    assert wait_for(lambda: seen.get(alive_key(V, "planner")))
+    time.sleep(SETTLE_S)
+    assert set(seen.received) == {alive_key(V, "planner")}
+    late = Inbox()      # history: a subscriber declared after the token still learns of it
+    late_sub = clients("recorder").liveliness().declare_subscriber("hfmpc/**", late, history=True)
+    assert wait_for(lambda: late.get(alive_key(V, "planner")))
+    for token in tokens:
+        token.undeclare()
+    sub.undeclare()
+    late_sub.undeclare()

@@ -1,0 +1,69 @@
+"""`hfmpc router` / `python -m services.router`: bad input is one InputError naming the flag; a real router
+process listens (ready file), lets a client of a role in, and exits 0 on SIGTERM."""
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+
+import pytest
+import zenoh
+
+from common.errors import InputError
+from loopback import free_endpoint
+from router_rig import DEPLOY, REPO, open_client, wait_for
+from services.router.cli import add_arguments, run
+from services.router.router import DICTIONARY_KEY, router_config
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_bad_profiles_are_refused_naming_the_flag(tmp_path):
+    with pytest.raises(InputError, match="--profile"):
+        run(_parse(["--profile", str(tmp_path / "missing.json5")]))
+    (tmp_path / "broken.json5").write_text("{ mode: ")
+    with pytest.raises(InputError, match="not a usable Zenoh config"):
+        run(_parse(["--profile", str(tmp_path / "broken.json5")]))
+    with pytest.raises(InputError, match="not 'router'"):
+        run(_parse(["--profile", str(DEPLOY / "zenoh-peer.json5")]))
+    (tmp_path / "open.json5").write_text('{ mode: "router" }')
+    with pytest.raises(InputError, match="dictionary_file"):
+        run(_parse(["--profile", str(tmp_path / "open.json5")]))
+    with pytest.raises(InputError, match="--credentials"):
+        run(_parse(["--credentials", str(tmp_path / "none.txt")]))
+
+
+def test_the_dictionary_is_found_next_to_the_profile_and_can_be_replaced(tmp_path):
+    config = router_config(DEPLOY / "router.json5", listen=["tcp/127.0.0.1:0"])
+    assert config.get_json(DICTIONARY_KEY) == f'"{DEPLOY / "test-credentials.txt"}"'
+    assert config.get_json("listen/endpoints") == '["tcp/127.0.0.1:0"]'
+    other = tmp_path / "credentials.txt"
+    other.write_text("planner:x\n")
+    assert router_config(DEPLOY / "router.json5", credentials=other).get_json(DICTIONARY_KEY) == f'"{other}"'
+
+
+@pytest.mark.process
+def test_router_process_serves_clients_and_stops_cleanly_on_sigterm(tmp_path):
+    at = free_endpoint()
+    ready = tmp_path / "ready"
+    proc = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", at, "--ready-file", str(ready)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert wait_for(lambda: ready.exists() or proc.poll() is not None, 30.0), "the router never got ready"
+        assert proc.poll() is None, proc.communicate()[0]
+        client = open_client("operator", at)
+        assert [str(z) for z in client.info.routers_zid()] == ["6866706d6367726e"]
+        client.close()
+        with pytest.raises(zenoh.ZError):
+            open_client("operator", at, password="wrong")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -1,0 +1,132 @@
+"""The role table (services/router/roles.py) against the topic table and the services' own code, and the shipped
+deploy/ profiles against the generator, so that neither can drift."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.errors import InputError
+from common.topics import SERVICES, TOPICS, render
+from services.router import roles
+from services.router.profiles import USERS, main, profiles, read_credentials
+from services.router.roles import ALL_KEYS, ROLES, Role, check_roles, client_items, key_of, link_items
+
+REPO = Path(__file__).resolve().parents[1]
+DEPLOY = REPO / "deploy"
+_SUBSCRIBE = re.compile(r'declare_subscriber\(\s*ctx\.key\("(\w+)"\)')
+_PUBLISH = re.compile(r'(?:declare_publisher|session\.put)\(\s*ctx\.key\("(\w+)"\)')
+
+
+def test_the_shipped_role_table_matches_the_topic_table():
+    check_roles()
+    assert set(ROLES) == set(SERVICES)
+
+
+@pytest.mark.parametrize("service", [s for s in SERVICES if (REPO / "services" / s / "__main__.py").exists()])
+def test_what_each_service_declares_in_its_code_is_in_its_role(service):
+    source = (REPO / "services" / service / "__main__.py").read_text()
+    role = ROLES[service]
+    for topic in _SUBSCRIBE.findall(source):
+        assert topic in role.reads or ALL_KEYS in role.reads, f"{service} subscribes {topic}: not in its role"
+    for topic in _PUBLISH.findall(source):
+        assert topic in role.publishes or topic == "status", f"{service} publishes {topic}: not in its role"
+    if "RECORD_ALL" in source:
+        assert ALL_KEYS in role.reads
+
+
+def test_the_scan_finds_the_declarations_it_checks():
+    """The source scan above is not vacuous: it sees the planner's and the validator's declarations."""
+    planner = (REPO / "services" / "planner" / "__main__.py").read_text()
+    validator = (REPO / "services" / "validator" / "__main__.py").read_text()
+    assert {"pose", "verdict", "goal"} <= set(_SUBSCRIBE.findall(planner))
+    assert {"verdict", "accepted"} <= set(_PUBLISH.findall(validator))
+
+
+def test_role_keys_cover_the_concrete_keys_and_name_the_own_service():
+    assert key_of("status", "planner") == "hfmpc/*/planner/status"
+    assert key_of("field_query", "planner") == "hfmpc/field/*/query"
+    assert key_of(ALL_KEYS, "recorder") == ALL_KEYS
+    for name, topic in TOPICS.items():
+        ids = {p: {"vehicle": "cf1", "field": "main", "service": "planner"}[p] for p in topic.placeholders}
+        assert zenoh.KeyExpr(key_of(name, "planner")).includes(zenoh.KeyExpr(render(name, **ids)))
+    assert not zenoh.KeyExpr(key_of("status", "planner")).includes(zenoh.KeyExpr("hfmpc/cf1/validator/status"))
+    with pytest.raises(InputError, match="topic"):
+        key_of("no_such_topic", "planner")
+
+
+def test_viz_sends_nothing_but_subscriptions_and_queries():
+    sent = {m for item in client_items(ROLES["viz"]) if item.flow == "ingress" for m in item.messages}
+    assert sent == {"declare_subscriber", "query", "declare_liveliness_subscriber"}
+
+
+def test_only_the_operator_role_may_put_goals_and_only_the_validator_accepted_plans():
+    def putters(key: str) -> set[str]:
+        return {r.name for r in ROLES.values() for i in client_items(r) if i.flow == "ingress"
+                and "put" in i.messages and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in i.keys)}
+    assert putters(render("goal", vehicle="cf1")) == {"operator"}
+    assert putters(render("accepted", vehicle="cf1")) == {"validator"}
+    assert putters(render("setpoint", vehicle="cf1")) == {"crazyflie"}
+    assert putters(render("pose", vehicle="cf1")) == {"mocap_sim", "mocap"}
+
+
+def test_a_router_link_passes_in_what_the_far_side_sends_and_out_what_the_near_side_sends():
+    items = link_items(near=("validator",), far=("crazyflie",))
+    ingress = {(m, k) for i in items if i.flow == "ingress" for m in i.messages for k in i.keys}
+    egress = {(m, k) for i in items if i.flow == "egress" for m in i.messages for k in i.keys}
+    assert ("put", "hfmpc/*/crazyflie/setpoint") in ingress and ("put", "hfmpc/*/validator/accepted") in egress
+    assert ("put", "hfmpc/*/validator/accepted") not in ingress
+
+
+def test_check_roles_refuses_a_table_that_drifted(monkeypatch):
+    table = dict(ROLES)
+    del table["validator"]
+    monkeypatch.setattr(roles, "ROLES", table)
+    with pytest.raises(InputError, match="ROLES"):
+        check_roles()
+    table["validator"] = Role("validator", publishes=("verdict",), reads=("candidate",))   # accepted: nobody
+    with pytest.raises(InputError, match="'accepted': no role publishes"):
+        check_roles()
+    table["validator"] = Role("validator", publishes=("field_query",))
+    with pytest.raises(InputError, match="validator.publishes"):
+        check_roles()
+
+
+def test_the_shipped_profiles_are_what_the_generator_makes():
+    for path, text in profiles(DEPLOY / "test-credentials.txt", DEPLOY).items():
+        assert path.read_text() == text, f"{path} is out of date: python -m services.router.profiles"
+
+
+def test_credentials_files_are_checked(tmp_path):
+    good = "".join(f"{u}:pw-{u}\n" for u in USERS)
+    path = tmp_path / "credentials.txt"
+    path.write_text(good)
+    assert read_credentials(path) == {u: f"pw-{u}" for u in USERS}
+    for text, match in ((good.replace("planner:", "planner"), "expected user:password"),
+                        (good + "planner:again\n", "given twice"),
+                        (good.replace("operator:pw-operator\n", ""), "no password for operator"),
+                        (good.replace("viz:pw-viz", "viz: pw-viz"), "no blanks")):
+        path.write_text(text)
+        with pytest.raises(InputError, match=match):
+            read_credentials(path)
+    with pytest.raises(InputError, match="cannot read"):
+        read_credentials(tmp_path / "missing.txt")
+
+
+def test_the_generator_writes_checks_and_names_an_outside_credentials_file_absolutely(tmp_path):
+    credentials = tmp_path / "secret" / "credentials.txt"
+    credentials.parent.mkdir()
+    credentials.write_text("".join(f"{u}:pw-{u}\n" for u in USERS))
+    out = tmp_path / "zenoh"
+    argv = ["--credentials", str(credentials), "--out", str(out)]
+    assert main([*argv, "--check"]) == 1            # nothing written yet
+    assert main(argv) == 0
+    assert main([*argv, "--check"]) == 0
+    assert sorted(p.name for p in (out / "clients").iterdir()) == sorted(f"{r}.json5" for r in ROLES)
+    assert f'"dictionary_file": "{credentials}"' in (out / "router.json5").read_text()
+    assert '"password": "pw-planner"' in (out / "clients" / "planner.json5").read_text()
+    assert (out / "clients" / "planner.json5").stat().st_mode & 0o077 == 0
+    credentials.write_text("planner:pw\n")
+    assert main(argv) == 2

@@ -1,0 +1,68 @@
+"""services.stack with `routing`: command lines of services, spares and routers through routers, and the checks
+on where services run (no processes started)."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from common.errors import InputError
+from fault_rig import arena_config
+from services.stack import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, local_routing, router_command,
+                            service_command, spare_command)
+
+
+def test_routed_services_are_clients_of_their_hosts_router_with_their_role_config(tmp_path):
+    config = arena_config(tmp_path, routing=local_routing(port=7999))
+    for name in SERVICE_ORDER:
+        command = service_command(config, name)
+        at = command.index("--config")
+        assert command[at + 1].endswith(f"deploy/clients/{name}.json5")
+        assert command[at + 2:at + 4] == ["--connect", "tcp/127.0.0.1:7999"]
+        assert "--listen" not in command and command.count("--connect") == 1
+        spare = spare_command(config, name)
+        assert spare.count("--config") == 1 and "spare-zenoh.json5" not in " ".join(spare)
+
+
+def test_the_default_mesh_is_unchanged(tmp_path):
+    config = arena_config(tmp_path)
+    command = service_command(config, "planner")
+    assert "--config" not in command and command.count("--listen") == 1
+    assert command.count("--connect") == len(SERVICE_ORDER)       # the five others and the launcher
+    assert spare_command(config, "planner")[-2:] == ["--config", str(tmp_path / "spare-zenoh.json5")]
+
+
+def test_a_host_prefix_wraps_its_services_and_its_router(tmp_path):
+    local = local_routing(port=7999)
+    host = replace(local.hosts[0], command_prefix=("ip", "netns", "exec", "ground"), connect=("tcp/10.0.0.1:7447",))
+    config = arena_config(tmp_path, routing=replace(local, hosts=(host,)))
+    assert service_command(config, "field")[:4] == ["ip", "netns", "exec", "ground"]
+    router = router_command(config, host)
+    assert router[:4] == ["ip", "netns", "exec", "ground"] and "services.router" in router
+    assert router[router.index("--connect") + 1] == "tcp/10.0.0.1:7447"
+    assert router[router.index("--ready-file") + 1] == str(tmp_path / f"{ROUTER_PREFIX}local.ready")
+
+
+def test_every_service_must_run_on_exactly_one_host_and_the_vehicle_pair_on_one(tmp_path):
+    local = local_routing(port=7999)
+    ground = RouterHost("ground", ("recorder", "field", "validator", "planner", "mocap_sim"), local.hosts[0].profile,
+                        ("tcp/127.0.0.1:1",), "tcp/127.0.0.1:1")
+    vehicle = RouterHost("vehicle", ("crazyflie",), local.hosts[0].profile, ("tcp/127.0.0.1:2",), "tcp/127.0.0.1:2")
+    with pytest.raises(InputError, match="must share a host"):
+        arena_config(tmp_path, routing=replace(local, hosts=(ground, vehicle)))
+    with pytest.raises(InputError, match="exactly one host"):
+        arena_config(tmp_path, routing=replace(local, hosts=(ground,)))
+    with pytest.raises(InputError, match="exactly one host"):
+        arena_config(tmp_path, routing=replace(local, hosts=(local.hosts[0], vehicle)))
+
+
+def test_a_reachable_local_router_listens_on_every_interface_and_its_services_use_loopback():
+    host = local_routing(port=7999, reachable=True).hosts[0]
+    assert host.listen == ("tcp/0.0.0.0:7999",) and host.local_endpoint == "tcp/127.0.0.1:7999"
+    assert local_routing(port=7999).hosts[0].listen == ("tcp/127.0.0.1:7999",)
+
+
+def test_router_port_needs_the_router_profile(capsys):
+    from services.launch import main
+    assert main(["--router-port", "7447"]) == 2
+    assert "--router-port" in capsys.readouterr().err
