@@ -17,8 +17,10 @@ differences between processes are meaningful. Definitions (flight):
   publish stamp). The setpoints themselves are sampled from the validated plan, not computed from poses, so no
   pose → setpoint latency exists any more; `pose_delivery_ms` is the one Zenoh hop (publish → receive by the
   benchmark peer) inside it. Frames never matched (dropped on the way) are counted.
-- field query round trip: FieldClient.directions with 12 points from the benchmark peer against the running field
-  service during the flight, send → decoded reply.
+- field query round trip: FieldClient.directions with 12 points from the benchmark's session against a field
+  service process of its own (`python -m services.field`, loopback), after the flight, send → decoded reply. Not
+  during the flight: 50 extra queries a second there loaded the field service and the 2 cores, and made the
+  planner cycle measured next to it ~5 ms slower at p50.
 - planner cycle incl. field query and validation (`planner_cycle_to_validation_end_ms`, the target): from
   Trajectory.stamp_ns (the planner's cycle start) to the end of the validation (Verdict.stamp_ns, the validator's
   receive time, + Verdict.check_ms), from the MCAP alone. It contains the field query over Zenoh, the QP, the
@@ -138,20 +140,6 @@ def _wait_listening(ports: list[int], timeout_s: float, stop: threading.Event) -
     return not pending
 
 
-def _query_field(session: zenoh.Session, points: np.ndarray, flight_done: threading.Event, out: list[int],
-                 failures: list[str], limit: int) -> None:
-    client = FieldClient(session, FIELD_ID)
-    while not flight_done.is_set() and len(out) < limit:
-        t = time.perf_counter_ns()
-        try:
-            client.directions(points, timeout_s=0.5)
-        except FieldQueryError as exc:
-            failures.append(str(exc))
-        else:
-            out.append(time.perf_counter_ns() - t)
-        time.sleep(QUERY_PERIOD_S)
-
-
 def measure(log_dir: Path, field_queries: int) -> dict:
     scene = load_scene(ARENA)
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -177,12 +165,48 @@ def measure(log_dir: Path, field_queries: int) -> dict:
                                   listen=[], config=None, log_level="warning")
         with zenoh.open(zenoh_config(args)) as session:
             probe = MeshProbe(session)
-            lo, hi = np.asarray(scene.workspace_min) + 0.2, np.asarray(scene.workspace_max) - 0.2
-            points = np.random.default_rng(0).uniform(lo, hi, size=(QUERY_POINTS, 3))
-            _query_field(session, points, flight_done, query_ns, query_failures, field_queries)
             flight.join()
     flight.join()
+    lo, hi = np.asarray(scene.workspace_min) + 0.2, np.asarray(scene.workspace_max) - 0.2
+    points = np.random.default_rng(0).uniform(lo, hi, size=(QUERY_POINTS, 3))
+    _time_field_queries(field_path, points, query_ns, query_failures, field_queries)
     return _report(config.log_dir / "flight.mcap", link_log, result, probe, query_ns, query_failures)
+
+
+def _time_field_queries(field_path: Path, points: np.ndarray, out: list[int], failures: list[str],
+                        count: int) -> None:
+    """`count` round trips against a field service process of its own (as the planner's: default scheduling)."""
+    port = free_tcp_port()
+    service = subprocess.Popen([sys.executable, "-m", "services.field", "--vehicle", VEHICLE, "--log-level",
+                                "warning", "--listen", endpoint(port), "--field", f"{FIELD_ID}={field_path}"],
+                               cwd=ROOT)
+    try:
+        if not _wait_listening([port], 60.0, threading.Event()):
+            failures.append("the field service did not start listening")
+            return
+        args = argparse.Namespace(vehicle=VEHICLE, connect=[endpoint(port)], listen=[], config=None,
+                                  log_level="warning")
+        with zenoh.open(zenoh_config(args)) as session:
+            client = FieldClient(session, FIELD_ID)
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline:          # until its queryable is declared and answering
+                try:
+                    client.directions(points, timeout_s=0.5)
+                    break
+                except FieldQueryError:
+                    time.sleep(0.05)
+            for _ in range(count):
+                t = time.perf_counter_ns()
+                try:
+                    client.directions(points, timeout_s=0.5)
+                except FieldQueryError as exc:
+                    failures.append(str(exc))
+                else:
+                    out.append(time.perf_counter_ns() - t)
+                time.sleep(QUERY_PERIOD_S)
+    finally:
+        service.send_signal(signal.SIGTERM)
+        service.wait(timeout=10.0)
 
 
 def _read_link_log(path: Path) -> tuple[np.ndarray, np.ndarray, set[int], np.ndarray]:
