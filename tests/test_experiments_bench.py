@@ -13,9 +13,8 @@ import pytest
 
 from common.errors import InputError
 from services.experiments.cli import add_arguments, run
-from services.experiments import jobs
-from services.experiments.bench import BenchOptions, run_bench
-from services.experiments.jobs import episode_paths, ipc_unavailable_reason
+from services.experiments.bench import BenchOptions
+from services.experiments.jobs import episode_paths
 
 RESULT_KEYS = {"schema", "command", "created_utc", "wall_s", "machine", "versions", "options", "notes", "errors",
                "figures", "suite_wall_s", "structured", "maze", "flight"}
@@ -47,7 +46,7 @@ def results(out) -> dict:
 def test_results_json_has_every_table(results):
     assert RESULT_KEYS <= set(results), sorted(RESULT_KEYS - set(results))
     methods = results["options"]["methods_run"]
-    assert {"hf", "dijkstra"} <= set(methods) and ("ipc" in methods) == (ipc_unavailable_reason() == "")
+    assert set(methods) == {"hf", "dijkstra", "ipc"}
     s = results["structured"]
     assert s["starts"] == [0, 1] and [r["method"] for r in s["table_ii"]] == methods
     assert set(s["passages"]["per_start"]) == {"0", "1"}
@@ -126,20 +125,6 @@ def test_flight_logs_without_a_log_are_refused(tmp_path):
     with pytest.raises(InputError) as err:
         bench("flight", "--out", str(tmp_path / "out"), "--flight-logs", str(tmp_path))
     assert err.value.field == "--flight-logs" and "flight.mcap" in err.value.reason
-
-
-def test_missing_ipc_is_refused_when_asked_for_and_noted_otherwise(monkeypatch, tmp_path):
-    monkeypatch.setattr(jobs, "IPC_MODULE", "services.planner.no_such_ipc.episode")
-    assert "does not exist yet" in ipc_unavailable_reason()
-    with pytest.raises(InputError) as err:
-        bench("structured", "--methods", "hf,ipc", "--out", str(tmp_path))
-    assert err.value.field == "--methods"
-    results = run_bench(BenchOptions(command="structured", out_dir=tmp_path, workers=1, starts=(0,),
-                                     methods=("hf", "ipc")))
-    assert results["options"]["methods_run"] == ["hf"]
-    assert any("Adapted IPC is not available" in note for note in results["notes"])
-    assert [r["method"] for r in results["structured"]["table_ii"]] == ["hf"]
-    assert "Adapted IPC is not available" in (tmp_path / "report.md").read_text()
 
 
 @pytest.mark.parametrize("change, field", [({"command": "everything"}, "command"), ({"workers": 0}, "workers"),

@@ -16,7 +16,7 @@ from common.scene import load_scene
 from services.field.build import build_field
 from services.planner.config import PlannerConfig
 from services.planner.core import PlannerCore
-from services.validator.validate import ValidatorGeometry, validate
+from services.validator.validate import ValidatorConfig, ValidatorGeometry, validate
 
 SCENE = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "structured3d.toml")
 FIELD = build_field(SCENE, "harmonic")
@@ -24,6 +24,9 @@ DOMAIN = build_domain(SCENE)
 # A time limit makes outcomes depend on machine load; the iteration cap alone bounds the work deterministically.
 CORE = PlannerCore(PlannerConfig(osqp_time_limit_s=1.0), VehicleLimits(), SCENE)
 GEOMETRY = ValidatorGeometry.from_scene(SCENE)
+# The braking-tail certificate is not a constraint of the QP (the tail of a plan's end state may run into an
+# obstacle, and then rejecting the plan is the design), so the property is about the candidate's own checks.
+CANDIDATE_CHECKS = ValidatorConfig(braking_tail=False)
 FREE = DOMAIN.grid.centers()[DOMAIN.omega & ~DOMAIN.goal]
 R = SCENE.vehicle.inflation
 
@@ -51,7 +54,8 @@ def test_every_solved_plan_is_accepted_by_the_validator(index, velocity, acceler
     event(result.status)
     if not result.ok:
         return
-    verdict = validate((x0, 0.0, 0.05, result.jerks), GEOMETRY, reference_state_at_t0=x0, now_s=0.0)
+    verdict = validate((x0, 0.0, 0.05, result.jerks), GEOMETRY, reference_state_at_t0=x0, now_s=0.0,
+                       config=CANDIDATE_CHECKS)
     assert verdict.accepted, (verdict.failed, verdict.worst)
 
 

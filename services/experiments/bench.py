@@ -17,7 +17,7 @@ from common.scene import load_scene
 from services.experiments import figures
 from services.experiments.flight import read_flight_logs, run_flights, summarise_flights
 from services.experiments.jobs import (METHODS, ExperimentConfig, config_fingerprint, ensure_field,
-                                       ipc_unavailable_reason, make_jobs, run_jobs)
+                                       make_jobs, run_jobs)
 from services.experiments.maze import summarise_maze
 from services.experiments.report import build_report
 from services.experiments.structured import summarise_structured
@@ -81,10 +81,7 @@ def run_bench(options: BenchOptions) -> dict:
                                  "flights": options.flights, "flight_logs": list(options.flight_logs)},
                      "notes": [], "errors": [], "figures": {}, "suite_wall_s": {}}
     suites = COMMANDS[options.command]
-    ipc_missing = ipc_unavailable_reason() if "ipc" in options.methods else ""
-    methods = tuple(m for m in options.methods if m != "ipc" or not ipc_missing)
-    if ipc_missing:
-        results["notes"].append(f"Adapted IPC is not available ({ipc_missing}): its episodes were not run.")
+    methods = options.methods
     results["options"]["methods_run"] = list(methods)
     results["options"]["config_sha256"] = {m: config_fingerprint(m, options.config) for m in methods}
     for suite in ("structured", "maze"):

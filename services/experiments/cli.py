@@ -23,8 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes for episodes (default 2)")
     parser.add_argument("--starts", metavar="LIST", help="structured starts, e.g. 0,3,7 or 0-9 (default all)")
     parser.add_argument("--maze-starts", metavar="LIST", help="maze starts, e.g. 0-9 (default all)")
-    parser.add_argument("--methods", help="comma-separated subset of hf,dijkstra,ipc (default all three; ipc is "
-                                          "left out with a note while its module does not exist)")
+    parser.add_argument("--methods", help="comma-separated subset of hf,dijkstra,ipc (default all three)")
     parser.add_argument("--flights", type=int, default=3, help="distributed flights on the arena (default 3)")
     parser.add_argument("--flight-logs", nargs="+", metavar="DIR", default=(),
                         help="existing run folders (flight.mcap, summary.json) instead of new flights")
@@ -48,11 +47,6 @@ def run(args: argparse.Namespace) -> int:
     if args.flights < 0:
         raise InputError("--flights", args.flights, "must be >= 0")
     methods = METHODS if args.methods is None else parse_methods(args.methods)
-    if args.methods is not None and "ipc" in methods:
-        from services.experiments.jobs import ipc_unavailable_reason
-        missing = ipc_unavailable_reason()
-        if missing:
-            raise InputError("--methods", args.methods, f"ipc is not available ({missing})")
     starts = maze_starts = None
     if args.starts is not None:
         starts = tuple(parse_index_list(args.starts, field="--starts",

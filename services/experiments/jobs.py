@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import json
 import multiprocessing
 import os
@@ -29,11 +28,11 @@ from common.trajectory import Trajectory
 from services.experiments.progress import ProgressBar
 from services.field.build import build_field
 from services.field.fieldfile import Field, load_field, save_field
+from services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
 from services.planner.episode import EpisodeConfig, run_episode
 
 METHODS = ("hf", "dijkstra", "ipc")
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}
-IPC_MODULE = "services.planner.ipc.episode"
 INPUTS_VERSION = 1
 
 
@@ -66,33 +65,8 @@ class EpisodeRecord:
     error: str = ""
 
 
-# ------------------------------------------------------------------------------------------------------- IPC
-
-def ipc_module():
-    """The Adapted IPC episode module, or None while it does not exist yet (another engineer's work in progress)."""
-    try:
-        return importlib.import_module(IPC_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name is not None and IPC_MODULE.startswith(exc.name):
-            return None
-        raise
-
-
-def ipc_unavailable_reason() -> str:
-    """'' when Adapted IPC episodes can run, else why not (module missing, or it fails to import)."""
-    try:
-        module = ipc_module()
-    except Exception as exc:  # noqa: BLE001 - a module being edited can fail with anything; report, don't crash
-        return f"{IPC_MODULE} fails to import ({type(exc).__name__}: {exc})"
-    if module is None:
-        return f"{IPC_MODULE} does not exist yet"
-    return "" if hasattr(module, "run_ipc_episode") else f"{IPC_MODULE} has no run_ipc_episode"
-
-
 def _ipc_config_fingerprint_source() -> dict:
-    module = ipc_module()
-    config_type = getattr(module, "IpcEpisodeConfig", None)
-    return {"ipc_config": None if config_type is None else _jsonable(dataclasses.asdict(config_type()))}
+    return {"ipc_config": _jsonable(dataclasses.asdict(IpcEpisodeConfig()))}
 
 
 # ---------------------------------------------------------------------------------------------------- inputs
@@ -252,10 +226,7 @@ def run_job(job: Job, out_dir: Path, config: ExperimentConfig) -> EpisodeRecord:
             raise InputError("scene", job.scene_path, "changed on disk while the benchmark was running")
         start = np.asarray(scene.starts[job.start_index], dtype=np.float64)
         if job.method == "ipc":
-            module = ipc_module()
-            if module is None:
-                raise InputError("method", "ipc", f"{IPC_MODULE} does not exist yet")
-            result = module.run_ipc_episode(scene, start, start_index=job.start_index)
+            result = run_ipc_episode(scene, start, start_index=job.start_index)
         else:
             result = run_episode(scene, _field_of(job.field_path, scene).directions, start, method=job.method,
                                  start_index=job.start_index, config=config.episode)
