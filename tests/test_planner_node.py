@@ -427,3 +427,56 @@ def test_bad_configuration_is_refused(scene, counters):
     with pytest.raises(InputError) as raised:
         PlannerNodeConfig(planner=PlannerConfig(dt_s=1 / 30, committed_stages=3, rate_hz=10.0))
     assert raised.value.field == "planner.dt_s"
+
+
+# ---------------------------------------------------------------------------------------------------- prefetch
+
+def test_the_predicted_query_points_are_those_the_next_cycle_asks_for(node, scene, directions, counters):
+    """What the process fetches ahead is exactly what the next cycle queries, while the vehicle follows the plan;
+    after a deviation beyond the replan threshold the cycle asks for other points (and must query itself)."""
+    asked: list[np.ndarray] = []
+
+    def recording(points):
+        asked.append(np.array(points))
+        return directions(points)
+
+    assert node.next_query_points(T_START_NS + PERIOD_NS) is None        # no plan yet
+    answer(node, first_plan(node, scene, directions))
+    for k in range(1, 6):
+        now = T_START_NS + k * PERIOD_NS
+        follow(node, now - 30_000_000)                                     # the latest pose before the prediction
+        predicted = node.next_query_points(now)
+        follow(node, now)
+        answer(node, node.cycle(now, recording))
+        assert np.array_equal(asked[-1], predicted), k
+    now = T_START_NS + 6 * PERIOD_NS
+    predicted = node.next_query_points(now)
+    state = node.reference.state_at(now)
+    node.on_pose(pose(now, state[0:3] + np.array([0.0, 0.3, 0.0]), state[3:6]))      # 0.3 m off: measured replan
+    assert node.cycle(now, recording).x0_source == "measured"
+    assert not np.array_equal(asked[-1], predicted)
+
+
+def test_a_prefetched_answer_serves_only_the_same_points_of_the_same_field(counters):
+    from services.planner.prefetch import PrefetchedDirections
+    points = np.arange(36, dtype=float).reshape(12, 3)
+    stored = np.tile([1.0, 0.0, 0.0], (12, 1))
+    fetched = []
+
+    def fetch(p):
+        fetched.append(p)
+        return np.tile([0.0, 1.0, 0.0], (12, 1))
+
+    cache = PrefetchedDirections(counters)
+    cache.store("arena-hf", points, stored)
+    assert np.array_equal(cache.provider("arena-hf", fetch)(points.copy()), stored) and not fetched
+    assert counters.get("prefetch_hits") == 1
+    # used once: the same points again are fetched
+    assert np.array_equal(cache.provider("arena-hf", fetch)(points), fetch(points)) and len(fetched) == 2
+    cache.store("arena-hf", points, stored)
+    assert not np.array_equal(cache.provider("other", fetch)(points), stored)             # another field
+    cache.store("arena-hf", points, stored)
+    moved = points.copy()
+    moved[3, 1] += 1e-12
+    assert not np.array_equal(cache.provider("arena-hf", fetch)(moved), stored)            # other points
+    assert counters.get("prefetch_misses") == 3

@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from common._indexed_heap import _sift_down, _sift_up
+
 # The 26 moves in a fixed order; it is also the tie-break order when two successors cost exactly the same.
 MOVES = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
                   if (dx, dy, dz) != (0, 0, 0)], dtype=np.int64)
@@ -51,44 +53,6 @@ def _allowed_moves(free, block_offsets, block_sizes):
                 mask |= np.uint32(1) << np.uint32(m)
         masks[i] = mask
     return masks
-
-
-@njit(cache=True)
-def _before(cost, a, b):
-    """Heap order: lower cost first, then lower flat index (deterministic ties)."""
-    return cost[a] < cost[b] or (cost[a] == cost[b] and a < b)
-
-
-@njit(cache=True)
-def _sift_up(heap, where, cost, k):
-    node = heap[k]
-    while k > 0:
-        parent = (k - 1) >> 1
-        if not _before(cost, node, heap[parent]):
-            break
-        heap[k] = heap[parent]
-        where[heap[k]] = k
-        k = parent
-    heap[k] = node
-    where[node] = k
-
-
-@njit(cache=True)
-def _sift_down(heap, where, cost, k, size):
-    node = heap[k]
-    while True:
-        child = 2 * k + 1
-        if child >= size:
-            break
-        if child + 1 < size and _before(cost, heap[child + 1], heap[child]):
-            child += 1
-        if not _before(cost, heap[child], node):
-            break
-        heap[k] = heap[child]
-        where[heap[k]] = k
-        k = child
-    heap[k] = node
-    where[node] = k
 
 
 @njit(cache=True)

@@ -3,7 +3,8 @@ process (SPEC §8.1).
 
 At 10 Hz (absolute deadlines) it runs one PlannerNode cycle from the latest pose on `hfmpc/<v>/mocap/pose`, with
 directions from the field service (`hfmpc/field/<ID>/query`), and publishes the candidate on
-`hfmpc/<v>/planner/candidate`. The executing plan comes from `hfmpc/<v>/validator/accepted` (what the streamer
+`hfmpc/<v>/planner/candidate`. Once the candidate's answer is in, it fetches the next cycle's directions ahead
+(services/planner/prefetch.py), so that the query is usually off the cycle's critical path. The executing plan comes from `hfmpc/<v>/validator/accepted` (what the streamer
 flies), verdicts (bookkeeping) from `hfmpc/<v>/validator/verdict`, goals from `hfmpc/<v>/mission/goal`.
 Liveliness `hfmpc/<v>/planner/alive`; Status at 1 Hz and on change. SIGINT/SIGTERM: exit 0. Bad flags or scene:
 one line on stderr, exit 2.
@@ -25,6 +26,7 @@ from common.runtime import (RateLoop, ServiceContext, add_realtime_flag, decode_
 from common.scene import load_scene
 from services.field.client import FieldClient, FieldQueryError
 from services.planner.node import FIELD_METHOD, PlannerNode
+from services.planner.prefetch import PrefetchedDirections
 
 STATUS_PERIOD_S = 1.0
 FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
@@ -35,7 +37,7 @@ VERDICT_GRACE_S = 0.04
 # Counters every Status carries from the start, so that a zero is visible as a zero.
 REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered", "failed_solves",
                      "field_timeouts", "field_errors", "malformed", "missed_deadlines", "mocap_stale_cycles",
-                     "missions_completed", "internal_errors")
+                     "missions_completed", "internal_errors", "prefetch_hits", "prefetch_misses")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,10 +109,24 @@ def _take_goals(ctx: ServiceContext, node: PlannerNode, goals: _Mailbox) -> None
         ctx.log.info("new goal %s r=%.2f guided by field %r", goal.center_m.tolist(), goal.radius_m, goal.field_id)
 
 
+def _prefetch(ctx: ServiceContext, node: PlannerNode, prefetched: PrefetchedDirections, fetch,
+              next_cycle_ns: int) -> None:
+    try:
+        points = node.next_query_points(next_cycle_ns)
+        if points is not None:
+            prefetched.store(node.field_id, points, fetch(points))
+    except FieldQueryError:     # the cycle will ask the field itself, and count what goes wrong then
+        ctx.counters.increment("prefetch_failures")
+    except Exception:           # a bug must not ground the mission
+        ctx.counters.increment("internal_errors")
+        ctx.log.exception("prefetching directions failed")
+
+
 def serve(ctx: ServiceContext, node: PlannerNode) -> None:
     for name in REPORTED_COUNTERS:
         ctx.counters.increment(name, 0)
     clients: dict[str, FieldClient] = {}
+    prefetched = PrefetchedDirections(ctx.counters)
 
     def directions(points):
         if node.field_id not in clients:
@@ -135,13 +151,17 @@ def serve(ctx: ServiceContext, node: PlannerNode) -> None:
             _take_goals(ctx, node, goals)
             _take_answers(node, answers, VERDICT_GRACE_S)
             try:
-                candidate = node.cycle(cycle_start_ns, directions)
+                candidate = node.cycle(cycle_start_ns, prefetched.provider(node.field_id, directions))
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling
                 ctx.counters.increment("internal_errors")
                 ctx.log.exception("planning cycle failed")
                 candidate = None
             if candidate is not None:
                 publisher.put(encode(candidate))
+                # Idle until the next deadline anyway: take this candidate's answer now and fetch the next
+                # cycle's directions (services/planner/prefetch.py).
+                _take_answers(node, answers, VERDICT_GRACE_S)
+                _prefetch(ctx, node, prefetched, directions, cycle_start_ns + node.config.period_ns)
             if loop.missed > reported_missed:
                 ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
                 reported_missed = loop.missed

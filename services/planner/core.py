@@ -363,13 +363,8 @@ class PlannerCore:
         x0 = _finite_array("x0", x0, (9,))
         previous_jerk = (np.zeros(3) if prev_applied_jerk is None
                          else _finite_array("prev_applied_jerk", prev_applied_jerk, (3,)))
-        nominal_jerks = shifted_jerks(prev_jerks, c.committed_stages, n)
-        nominal_states = self.qp.nominal(x0, nominal_jerks)
+        nominal_jerks, nominal_states, query_points = self._nominal(x0, prev_jerks)
         positions = nominal_states[1:, 0:3]
-        # A nominal that leaves the workspace (a stale plan from a measured replan, say) is queried at its
-        # projection onto the workspace box: there the field gives no guidance (boundary), and the QP's workspace
-        # and trust-region rows do the rest. Querying outside the field's grid would be an error.
-        query_points = np.clip(positions, self.scene.workspace_min, self.scene.workspace_max)
         directions = _checked_directions(directions_fn(query_points), n)
         goal_distance = goal_distances(positions, self.goal_center, self.goal_radius_m)
         speeds = speed_targets(goal_distance, c, self.limits.a_max_mps2)
@@ -391,6 +386,22 @@ class PlannerCore:
             update_solve_ms=solution.update_solve_ms, nominal_jerks=nominal_jerks, nominal_states=nominal_states,
             directions=directions, speeds_mps=speeds, terminal_weight=terminal_weight, halfspaces=halfspaces,
             violations=solution.violations)
+
+
+    def query_points(self, x0: np.ndarray, prev_jerks: np.ndarray | None) -> np.ndarray:
+        """The (N, 3) points `plan(x0, prev_jerks, ...)` asks its direction provider for (bit for bit)."""
+        return self._nominal(_finite_array("x0", x0, (9,)), prev_jerks)[2]
+
+    def _nominal(self, x0: np.ndarray, prev_jerks: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(nominal jerks, nominal states, query points) of a cycle from x0."""
+        c = self.config
+        nominal_jerks = shifted_jerks(prev_jerks, c.committed_stages, c.horizon_stages)
+        nominal_states = self.qp.nominal(x0, nominal_jerks)
+        # A nominal that leaves the workspace (a stale plan from a measured replan, say) is queried at its
+        # projection onto the workspace box: there the field gives no guidance (boundary), and the QP's workspace
+        # and trust-region rows do the rest. Querying outside the field's grid would be an error.
+        query_points = np.clip(nominal_states[1:, 0:3], self.scene.workspace_min, self.scene.workspace_max)
+        return nominal_jerks, nominal_states, query_points
 
 
 def _checked_directions(raw: object, n_stages: int) -> np.ndarray:

@@ -322,6 +322,15 @@ class PlannerNode:
             self.health = ("ok", "")
         return candidate
 
+    def next_query_points(self, cycle_ns: int) -> np.ndarray | None:
+        """The points the cycle starting at wall time `cycle_ns` will ask the field for if nothing changes before
+        it (no new plan, no pose that moves its start to the measured state): what the planner process fetches
+        ahead. None before the first accepted plan and once the mission is complete."""
+        if self.epoch_ns is None or self.reference.latest is None or self.mission_complete or self._pose is None:
+            return None
+        x0, _source, prev_jerks, _applied = self._initial_state(self._start_ns(_wall_ns("cycle_ns", cycle_ns)))
+        return self._core.query_points(x0, prev_jerks)
+
     def _mocap_problem(self, now_ns: int) -> str:
         if self._pose is None:
             return "mocap stale: no pose received yet"

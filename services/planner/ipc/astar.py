@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from common._indexed_heap import _place, _sift_down
 from common.errors import InputError
 from common.grid import Domain
 from services.field._dijkstra_kernels import MOVES, move_tables
@@ -41,43 +42,6 @@ def _octile(i, goal, ny, nz, h):
 
 
 @njit(cache=True)
-def _before(f, a, b):
-    return f[a] < f[b] or (f[a] == f[b] and a < b)
-
-
-@njit(cache=True)
-def _push(heap, where, f, node, size):
-    k = size
-    while k > 0:
-        parent = (k - 1) >> 1
-        if not _before(f, node, heap[parent]):
-            break
-        heap[k] = heap[parent]
-        where[heap[k]] = k
-        k = parent
-    heap[k] = node
-    where[node] = k
-
-
-@njit(cache=True)
-def _sift_down(heap, where, f, k, size):
-    node = heap[k]
-    while True:
-        child = 2 * k + 1
-        if child >= size:
-            break
-        if child + 1 < size and _before(f, heap[child + 1], heap[child]):
-            child += 1
-        if not _before(f, heap[child], node):
-            break
-        heap[k] = heap[child]
-        where[heap[k]] = k
-        k = child
-    heap[k] = node
-    where[node] = k
-
-
-@njit(cache=True)
 def _astar(free, start, goal, ny, nz, h, move_offsets, move_costs, block_offsets, block_sizes):
     """Shortest route start → goal over the padded flat free mask: (parent array, route cost, settled count).
 
@@ -92,7 +56,7 @@ def _astar(free, start, goal, ny, nz, h, move_offsets, move_costs, block_offsets
     where = np.full(n, -1, dtype=np.int64)      # heap slot; -1 not queued, -2 settled
     g[start] = 0.0
     f[start] = _octile(start, goal, ny, nz, h)
-    _push(heap, where, f, start, 0)
+    _place(heap, where, f, start, 0)
     size = 1
     settled = 0
     while size > 0:
@@ -122,9 +86,9 @@ def _astar(free, start, goal, ny, nz, h, move_offsets, move_costs, block_offsets
             f[j] = c + _octile(j, goal, ny, nz, h)
             parent[j] = i
             if where[j] >= 0:
-                _push(heap, where, f, j, where[j])      # decrease-key: sift up from its slot
+                _place(heap, where, f, j, where[j])      # decrease-key: sift up from its slot
             else:
-                _push(heap, where, f, j, size)
+                _place(heap, where, f, j, size)
                 size += 1
     return parent, g[goal], settled
 
