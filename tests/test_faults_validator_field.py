@@ -43,10 +43,17 @@ def test_the_flight_succeeds_despite_four_outages(flight):
     assert_flight_succeeded(flight)
 
 
+# one planner period and a little: the last cycle that can use directions fetched before the field went away
+PREFETCHED_CYCLE_NS = 110_000_000
+
+
 @pytest.mark.parametrize("service, kind", OUTAGES)
 def test_outage_hover_then_resume(flight, rec, service, kind):
     fault = flight.fault(service, kind)
-    assert rec.accepted_between(fault.start_ns + 10_000_000, fault.end_ns) == [], "a plan was accepted"
+    # The cycle after a field outage begins may still plan with the directions fetched ahead before it
+    # (services/planner/prefetch.py): they are the field's answer for exactly those points.
+    grace_ns = PREFETCHED_CYCLE_NS if service == "field" else 10_000_000
+    assert rec.accepted_between(fault.start_ns + grace_ns, fault.end_ns) == [], "a plan was accepted"
     hover = assert_hover(rec, fault)
     resumed = assert_resumed(rec, fault, hover)
     # The planner survived the outage: same mission, continuing from the reference it holds (the hover).
@@ -74,8 +81,8 @@ def test_validator_outage_candidates_go_unanswered_and_the_planner_says_so(fligh
 @pytest.mark.parametrize("kind", ["kill", "stall"])
 def test_field_outage_no_candidates_and_the_planner_counts_failed_queries(flight, rec, kind):
     fault = flight.fault("field", kind)
-    # A planner cycle without directions yields no candidate (one query in flight at the fault may still finish).
-    assert len(rec.candidates_between(fault.start_ns + 100_000_000, fault.end_ns)) == 0
+    # A planner cycle without directions yields no candidate (one cycle with directions fetched ahead may still).
+    assert len(rec.candidates_between(fault.start_ns + PREFETCHED_CYCLE_NS, fault.end_ns)) == 0
     missed = sum(rec.counter_rise("planner", name, fault.start_ns, fault.end_ns + 1_000_000_000)
                  for name in ("field_timeouts", "field_errors"))
     assert missed >= 10, missed
