@@ -15,33 +15,13 @@ from common.scene import load_scene
 from common.reference import plan_tail
 from services.validator.node import OUT_OF_ORDER, ValidatorNode, readable_plan_id
 from services.validator.validate import ValidatorGeometry
+from test_reference import analytic_state, gentle_jerks
 
 ARENA = Path(__file__).resolve().parents[1] / "scenes" / "arena.toml"
 EPOCH_NS = 1_700_000_000_000_000_000
 DT_S = 0.05
 STAGE_NS = 50_000_000
 START = np.array([-1.5, -1.5, 0.5])         # the arena's start: free space around it
-
-
-def analytic_state(x0: np.ndarray, jerks: np.ndarray, t_s: float) -> np.ndarray:
-    """Piecewise-constant jerk, integrated stage by stage with the closed-form polynomials."""
-    p, v, a = x0[0:3].copy(), x0[3:6].copy(), x0[6:9].copy()
-    remaining = t_s
-    for j in jerks:
-        tau = min(remaining, DT_S)
-        p, v, a = (p + v * tau + a * tau ** 2 / 2 + j * tau ** 3 / 6, v + a * tau + j * tau ** 2 / 2, a + j * tau)
-        remaining -= tau
-        if remaining <= 0.0:
-            break
-    return np.concatenate([p, v, a])
-
-
-def gentle_jerks(stages: int = 12) -> np.ndarray:
-    """Speed up along +x+y, then slow down: well inside every limit."""
-    j = np.zeros((stages, 3))
-    j[:3] = [2.0, 2.0, 0.0]
-    j[3:6] = [-2.0, -2.0, 0.0]
-    return j
 
 
 def plan(plan_id: int, t0_ns: int, x0: np.ndarray, jerks: np.ndarray | None = None, source: str = "reference",

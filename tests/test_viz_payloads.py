@@ -15,31 +15,11 @@ from services.recorder import foxglove_schemas as fx
 from services.recorder import viz
 from services.viz import payloads
 from services.viz.live import LiveView, Problem
+from scene_texts import UNIT_SCENE
 from test_recorder_foxglove import schema_errors
 
 T0_NS = 1_800_000_000_123_456_789
 ROUNDING_M = 5.01e-5
-SCENE = """\
-schema = 1
-name = "viz-test"
-[workspace]
-min = [0.0, -1.0, 0.0]
-max = [4.0, 1.0, 2.0]
-[vehicle]
-body_radius = 0.1
-safety_margin = 0.05
-[grid]
-resolution = 0.1
-[goal]
-center = [3.5, 0.0, 1.0]
-radius = 0.25
-[[obstacle]]
-name = "wall"
-min = [1.5, -1.0, 0.0]
-max = [1.7, 0.3, 2.0]
-[[start]]
-position = [0.5, 0.0, 1.0]
-"""
 
 
 def pose(i: int, z: float = 1.0) -> m.Pose:
@@ -72,7 +52,7 @@ def field_info(field_id: str = "main") -> m.FieldInfo:
 @pytest.fixture
 def scene(tmp_path):
     path = tmp_path / "scene.toml"
-    path.write_text(SCENE)
+    path.write_text(UNIT_SCENE)
     return load_scene(path)
 
 

@@ -126,7 +126,34 @@ class LinkCrazyflie:
         """Incoming packets are never read from the simulator's link: nothing to route."""
 
 
-class SimBackend:
+class _CflibCommands:
+    """What both backends send, through cflib's own classes on `self._cf` (a cflib Crazyflie, or LinkCrazyflie
+    on the simulator's UDP link): the same packets either way. The simulated vehicle knows its state exactly; it
+    times the link with the forwarded poses."""
+    _cf: Any
+
+    def forward_pose(self, pose: Pose) -> None:
+        x, y, z = (float(v) for v in pose.position_m)
+        qx, qy, qz, qw = (float(v) for v in pose.orientation_xyzw)
+        self._cf.extpos.send_extpose(x, y, z, qx, qy, qz, qw)
+
+    def takeoff(self, height_m: float, duration_s: float) -> None:
+        self._cf.high_level_commander.takeoff(height_m, duration_s)
+
+    def send(self, setpoint: Setpoint) -> None:
+        self._cf.commander.send_full_state_setpoint(**full_state_arguments(setpoint))
+
+    def hand_back(self) -> None:
+        self._cf.commander.send_notify_setpoint_stop(HAND_BACK_VALID_MS)
+
+    def land(self, height_m: float, duration_s: float) -> None:
+        self._cf.high_level_commander.land(height_m, duration_s)
+
+    def stop_motors(self) -> None:
+        self._cf.high_level_commander.stop()
+
+
+class SimBackend(_CflibCommands):
     name = "sim"
 
     def __init__(self, uri: str, counters: Any, link: Any = None):
@@ -148,26 +175,6 @@ class SimBackend:
 
     def estimator_ready(self) -> bool:
         return True                     # the simulated vehicle knows its state exactly
-
-    def forward_pose(self, pose: Pose) -> None:
-        """The pose to the simulated vehicle's estimator, as the radio backend sends it (the simulator knows its
-        state exactly; it times the link with these packets)."""
-        _send_extpose(self._cf, pose)
-
-    def takeoff(self, height_m: float, duration_s: float) -> None:
-        self._cf.high_level_commander.takeoff(height_m, duration_s)
-
-    def send(self, setpoint: Setpoint) -> None:
-        self._cf.commander.send_full_state_setpoint(**full_state_arguments(setpoint))
-
-    def hand_back(self) -> None:
-        self._cf.commander.send_notify_setpoint_stop(HAND_BACK_VALID_MS)
-
-    def land(self, height_m: float, duration_s: float) -> None:
-        self._cf.high_level_commander.land(height_m, duration_s)
-
-    def stop_motors(self) -> None:
-        self._cf.high_level_commander.stop()
 
     def close(self) -> None:
         if self._connected:
@@ -199,7 +206,7 @@ class EstimatorMonitor:
                 history.clear()
 
 
-class RadioBackend:
+class RadioBackend(_CflibCommands):
     name = "radio"
 
     def __init__(self, uri: str, counters: Any, *, cache_dir: str | None = None,
@@ -268,24 +275,6 @@ class RadioBackend:
     def estimator_ready(self) -> bool:
         return self._estimator.settled()
 
-    def forward_pose(self, pose: Pose) -> None:
-        _send_extpose(self._cf, pose)
-
-    def takeoff(self, height_m: float, duration_s: float) -> None:
-        self._cf.high_level_commander.takeoff(height_m, duration_s)
-
-    def send(self, setpoint: Setpoint) -> None:
-        self._cf.commander.send_full_state_setpoint(**full_state_arguments(setpoint))
-
-    def hand_back(self) -> None:
-        self._cf.commander.send_notify_setpoint_stop(HAND_BACK_VALID_MS)
-
-    def land(self, height_m: float, duration_s: float) -> None:
-        self._cf.high_level_commander.land(height_m, duration_s)
-
-    def stop_motors(self) -> None:
-        self._cf.high_level_commander.stop()
-
     def close(self) -> None:
         if self._scf is None:
             return
@@ -294,12 +283,6 @@ class RadioBackend:
         self._scf.cf.supervisor.send_arming_request(False)
         self._scf.close_link()
         self._scf = None
-
-
-def _send_extpose(cf: Any, pose: Pose) -> None:
-    x, y, z = (float(v) for v in pose.position_m)
-    qx, qy, qz, qw = (float(v) for v in pose.orientation_xyzw)
-    cf.extpos.send_extpose(x, y, z, qx, qy, qz, qw)
 
 
 def make_backend(backend: str, uri: str, counters: Any) -> Backend:
