@@ -227,3 +227,17 @@ def test_flight_config_is_validated():
         FlightConfig(start_m=START, takeoff_duration_s=0.0)
     with pytest.raises(InputError):
         Streamer("config", None, None, WALL0_NS)
+
+
+def test_the_plan_held_already_said_again_changes_nothing(hovering_at_start):
+    """The validator repeats its accepted record after a continuity refusal; by then the plan may be stale."""
+    loop = hovering_at_start
+    msg = loop.plan(np.concatenate([START, np.zeros(6)]), loop.now_s + 0.2, straight_move())
+    assert loop.streamer.on_plan(msg, loop.wall_ns()).accepted
+    loop.run(1.0)
+    before = loop.streamer.buffer.sample(loop.now_s + 0.5)
+    assert loop.streamer.on_plan(msg, loop.wall_ns()).accepted
+    after = loop.streamer.buffer.sample(loop.now_s + 0.5)
+    assert np.array_equal(before.position_m, after.position_m) and before.plan_id == after.plan_id
+    assert loop.counters.get("repeated_plans") == 1 and loop.counters.get("plans_accepted") == 1
+    assert loop.counters.get("plans_rejected_stale") == 0

@@ -212,6 +212,14 @@ def test_the_accepted_record_alone_makes_the_plan_executing(node, scene, directi
     assert counters.get("late_verdicts") == 0 and counters.get("unknown_verdicts") == 0
 
 
+def test_the_executing_plan_said_again_is_not_a_new_plan(node, scene, directions, counters):
+    first = first_plan(node, scene, directions)
+    answer(node, first)
+    node.on_accepted(first)                         # the validator repeats it after a continuity refusal
+    assert counters.get("accepted") == 1 and counters.get("repeated_accepted") == 1
+    assert node.reference.latest is first
+
+
 def test_an_accepted_verdict_without_its_plan_changes_nothing(node, scene, directions, counters):
     first = first_plan(node, scene, directions)
     answer(node, first)

@@ -3,13 +3,14 @@ its own executing reference (`common.reference.plan_state_at`, tested in test_re
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 
-from common.messages import Status, Trajectory, decode, encode
+from common.messages import Status, Trajectory, Verdict, decode, encode
 from common.runtime import Counters
 from common.scene import load_scene
 from common.reference import plan_tail
@@ -174,3 +175,30 @@ def test_same_inputs_give_the_same_verdicts(geometry):
     first_run, second_run = replay(), replay()
     assert [v[1] for v in first_run] == [True, True, False]
     assert first_run == second_run
+
+
+def test_a_continuity_refusal_repeats_the_accepted_record(node):
+    """The process answers a candidate that continues another reference than the validator's by saying again
+    which plan it holds, so that a planner that missed that record (a link back after a stall) learns it."""
+    from services.validator.__main__ import _answer
+
+    class Recording:
+        def __init__(self):
+            self.payloads = []
+
+        def put(self, payload):
+            self.payloads.append(payload)
+
+    class Context:
+        counters = node._counters
+        log = logging.getLogger("hfmpc.test-validator-answer")
+
+    verdicts, accepted = Recording(), Recording()
+    now = time.time_ns()
+    first = plan(1, now + 100_000_000, at_rest(START), source="measured")
+    _answer(Context(), node, encode(first), verdicts, accepted)
+    assert [decode(p, Trajectory).plan_id for p in accepted.payloads] == [1]
+    jumped = plan(2, now + 200_000_000, at_rest(START + [0.3, 0.0, 0.0]))
+    _answer(Context(), node, encode(jumped), verdicts, accepted)
+    assert decode(verdicts.payloads[-1], Verdict).failed == ("continuity",)
+    assert [decode(p, Trajectory).plan_id for p in accepted.payloads] == [1, 1]

@@ -87,6 +87,7 @@ class Streamer:
         self._phase_end_s = math.inf        # when takeoff / landing is over
         self._latest_pose: tuple[Pose | None, float] = (None, -math.inf)    # (pose, arrival now_s), set at once
         self._seq = 0
+        self._last_plan_id: int | None = None  # the last plan the buffer took
         self._start_fault = ""
 
     @property
@@ -114,11 +115,16 @@ class Streamer:
             self.backend.forward_pose(pose)
 
     def on_plan(self, plan: Trajectory, now_wall_ns: int) -> Decision:
+        if plan.plan_id == self._last_plan_id:
+            # the validator said again which plan it holds (it does after a continuity refusal): nothing new
+            self._counters.increment("repeated_plans")
+            return Decision(True, "", f"plan {plan.plan_id} is the one held already")
         if self._phase != "streaming":
             decision = Decision(False, NOT_STREAMING, f"plan {plan.plan_id} arrived in phase {self._phase}")
         else:
             decision = self.buffer.offer(plan, self.buffer.seconds(now_wall_ns))
         if decision.accepted:
+            self._last_plan_id = plan.plan_id
             self._counters.increment("plans_accepted")
         else:
             count = self._counters.increment(f"plans_rejected_{decision.reason}")

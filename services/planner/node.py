@@ -215,6 +215,10 @@ class PlannerNode:
         if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
             self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
             return
+        latest = self.reference.latest
+        if latest is not None and latest.plan_id == plan.plan_id:
+            self._counters.increment("repeated_accepted")   # the validator said again which plan it holds
+            return
         state = self._candidates.get(plan.plan_id)
         if state == "sent":
             self._candidates[plan.plan_id] = "plan"

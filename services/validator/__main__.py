@@ -49,6 +49,11 @@ def _answer(ctx: ServiceContext, node: ValidatorNode, payload: bytes, verdict_pu
         accepted_pub.put(encode(accepted))
     if verdict is not None:
         verdict_pub.put(encode(verdict))
+        if "continuity" in verdict.failed and node.executing is not None:
+            # The planner continues another reference than the plan we hold: a peer whose link came back after a
+            # stall may have missed our accepted record of it. Say again which plan the streamer flies; a repeat of
+            # the plan they already hold changes nothing for the planner or the streamer.
+            accepted_pub.put(encode(node.executing))
         if not verdict.accepted:
             ctx.log.info("rejected plan %d: %s", verdict.plan_id, ", ".join(
                 f"{name} (worst {verdict.worst[name]:.4g})" if name in verdict.worst else name
