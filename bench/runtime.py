@@ -27,7 +27,10 @@ differences between processes are meaningful. Definitions (flight):
   candidate's trip to the validator and the validation; not the verdict's one hop back. The validator's own share
   is Verdict.check_ms, the QP's the candidates' solve_ms. `planner_cycle_round_trip_ms` runs to the verdict's
   arrival at the benchmark peer instead: an upper bound, as that peer is an ordinary process the real-time
-  services preempt (its pose deliveries and field queries show the same).
+  services preempt (its pose deliveries and field queries show the same). The planner prepares each cycle's plan
+  once the previous answer is in (PlannerNode.prepare); a cycle whose inputs are as foreseen only checks them and
+  publishes, one that is not (the first, a measured replan, a new goal) plans on this path: how many of each
+  (`planner_preparation`, from the planner's last Status) says which path the distribution describes.
 Reconnect (`--reconnect`): a publisher peer in a child process, the benchmark's session subscribing, linked
 either both ways (`mesh`: each listens and connects to the other, as the stack's services) or one way
 (`connect_only`: the subscriber connects, the publisher only listens, as a client of a router or of a peer on
@@ -61,7 +64,7 @@ import zenoh  # noqa: E402
 
 from common.errors import InputError  # noqa: E402
 from common.mcap_log import messages_on  # noqa: E402
-from common.messages import Pose, Setpoint, Trajectory, Verdict, decode  # noqa: E402
+from common.messages import Pose, Setpoint, Status, Trajectory, Verdict, decode  # noqa: E402
 from common.runtime import RETRY_PERIOD_MS, zenoh_config  # noqa: E402
 from common.scene import load_scene  # noqa: E402
 from common.topics import render  # noqa: E402
@@ -231,6 +234,8 @@ def _report(mcap: Path, link_log: Path, result: dict, probe: MeshProbe | None, q
     poses = [m for _t, m in messages_on(mcap, render("pose", vehicle=VEHICLE), Pose)]
     candidates = [m for _t, m in messages_on(mcap, render("candidate", vehicle=VEHICLE), Trajectory)]
     verdicts = {m.plan_id: m for _t, m in messages_on(mcap, render("verdict", vehicle=VEHICLE), Verdict)}
+    planner_status = [m for _t, m in messages_on(mcap, render("status", vehicle=VEHICLE, service="planner"), Status)]
+    planner_counters = planner_status[-1].counters if planner_status else {}
     if not candidates or len(setpoints) < 2:
         raise RuntimeError(f"the flight recorded {len(candidates)} candidates and {len(setpoints)} setpoints")
     planning = (min(c.stamp_ns for c in candidates), max(c.stamp_ns for c in candidates))
@@ -268,6 +273,8 @@ def _report(mcap: Path, link_log: Path, result: dict, probe: MeshProbe | None, q
         "planner_cycle_to_validation_end_ms": _ms_stats(to_validation_end),
         "validator_check_ms": _ms_stats(check_ns),
         "qp_update_solve_ms": _ms_stats(solve_ns),
+        "planner_preparation": {name: int(planner_counters.get(name, 0)) for name in
+                                ("candidates", "prepared_hits", "prepared_misses", "preparation_failures")},
     }
     measured = {"streamer_period_jitter_p99": stats["streamer_period_jitter_ms"]["p99"],
                 "pose_to_vehicle_p99": stats["pose_to_vehicle_ms"]["p99"],

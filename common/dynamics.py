@@ -6,6 +6,7 @@ linear polynomial in time; their Bézier control points bound them over the whol
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 STATE_DIM = 9
@@ -37,13 +38,26 @@ def step(x: np.ndarray, jerk: np.ndarray, dt: float) -> np.ndarray:
 
 
 def rollout(x0: np.ndarray, jerks: np.ndarray, dt: float) -> np.ndarray:
-    """States x_0..x_N, shape (N+1, 9), for jerks (N, 3)."""
-    jerks = np.asarray(jerks, dtype=np.float64).reshape(-1, 3)
+    """States x_0..x_N, shape (N+1, 9), for jerks (N, 3): `step` applied stage after stage, bit for bit (one
+    compiled loop: the planner and the validator roll out several horizons per cycle)."""
+    jerks = np.ascontiguousarray(np.asarray(jerks, dtype=np.float64).reshape(-1, 3))
     out = np.empty((len(jerks) + 1, STATE_DIM))
     out[0] = x0
-    for k, j in enumerate(jerks):
-        out[k + 1] = step(out[k], j, dt)
+    dt = float(dt)
+    # The coefficients as `step` computes them, so that every sum below is the same floating-point operation.
+    _rollout(out, jerks, dt, dt * dt / 2.0, dt ** 3 / 6.0)
     return out
+
+
+@numba.njit(cache=True)
+def _rollout(out, jerks, dt, half_dt2, dt3_sixth):
+    for k in range(jerks.shape[0]):
+        x, y = out[k], out[k + 1]
+        for i in range(3):
+            p, v, a, j = x[i], x[3 + i], x[6 + i], jerks[k, i]
+            y[i] = p + v * dt + a * half_dt2 + j * dt3_sixth
+            y[3 + i] = v + a * dt + j * half_dt2
+            y[6 + i] = a + j * dt
 
 
 def stage_control_points(x: np.ndarray, jerk: np.ndarray, dt: float

@@ -211,13 +211,13 @@ class Trajectory:
         """Exact per-axis min and max of p over each segment: two (M, 3) arrays."""
         c = np.moveaxis(self.position_coefficients(), 2, 1).reshape(-1, 4)        # (3M, 4), axis fastest
         ends = np.repeat(self.dt_s, 3)
-        hi = polynomial_max(c, 0.0, ends).reshape(-1, 3)
-        lo = -polynomial_max(-c, 0.0, ends).reshape(-1, 3)
+        hi = _segment_max(c, ends).reshape(-1, 3)
+        lo = -_segment_max(-c, ends).reshape(-1, 3)
         return lo, hi
 
     def max_speed_mps(self) -> np.ndarray:
         """Exact max |v| over each segment: (M,)."""
-        return np.sqrt(np.maximum(polynomial_max(self.speed_squared_coefficients(), 0.0, self.dt_s), 0.0))
+        return np.sqrt(np.maximum(_segment_max(self.speed_squared_coefficients(), self.dt_s), 0.0))
 
     def max_acceleration_mps2(self) -> np.ndarray:
         """Exact max |a| over each segment: (M,). a is linear in tau, so its norm (convex) peaks at an end."""
@@ -256,6 +256,12 @@ def polynomial_roots(coeffs: np.ndarray, lo: float | np.ndarray, hi: float | np.
     out = np.full((len(c), c.shape[1] - 1), np.nan)
     _batch_roots(c, a, b, out)
     return out
+
+
+def _segment_max(coeffs: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+    """polynomial_max on [0, dt_s] of coefficients made from a Trajectory's own arrays: finite and dt_s > 0 by
+    construction, so they skip the validation (the validator asks for these on every candidate)."""
+    return _batch_max(np.ascontiguousarray(coeffs), np.zeros(len(coeffs)), np.ascontiguousarray(dt_s))
 
 
 def polynomial_max(coeffs: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.ndarray:

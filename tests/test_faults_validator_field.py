@@ -43,16 +43,16 @@ def test_the_flight_succeeds_despite_four_outages(flight):
     assert_flight_succeeded(flight)
 
 
-# one planner period and a little: the last cycle that can use directions fetched before the field went away
-PREFETCHED_CYCLE_NS = 110_000_000
+# one planner period and a little: the last cycle that can use a plan prepared before the field went away
+PREPARED_CYCLE_NS = 110_000_000
 
 
 @pytest.mark.parametrize("service, kind", OUTAGES)
 def test_outage_hover_then_resume(flight, rec, service, kind):
     fault = flight.fault(service, kind)
-    # The cycle after a field outage begins may still plan with the directions fetched ahead before it
-    # (services/planner/prefetch.py): they are the field's answer for exactly those points.
-    grace_ns = PREFETCHED_CYCLE_NS if service == "field" else 10_000_000
+    # The cycle after a field outage begins may still publish the plan prepared before it (PlannerNode.prepare),
+    # with the field's answer for exactly its points.
+    grace_ns = PREPARED_CYCLE_NS if service == "field" else 10_000_000
     assert rec.accepted_between(fault.start_ns + grace_ns, fault.end_ns) == [], "a plan was accepted"
     hover = assert_hover(rec, fault)
     resumed = assert_resumed(rec, fault, hover)

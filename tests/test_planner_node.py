@@ -437,54 +437,104 @@ def test_bad_configuration_is_refused(scene, counters):
     assert raised.value.field == "planner.dt_s"
 
 
-# ---------------------------------------------------------------------------------------------------- prefetch
+# ------------------------------------------------------------------------------------------------- preparation
 
-def test_the_predicted_query_points_are_those_the_next_cycle_asks_for(node, scene, directions, counters):
-    """What the process fetches ahead is exactly what the next cycle queries, while the vehicle follows the plan;
-    after a deviation beyond the replan threshold the cycle asks for other points (and must query itself)."""
-    asked: list[np.ndarray] = []
+def fly_cycles(node: PlannerNode, directions, *, prepare: bool, cycles: int = 8,
+               deviate_at: int | None = None) -> list[Trajectory]:
+    """A first plan, then `cycles` cycles on perfect tracking (each answered accepted), preparing each cycle once
+    the previous answer is in when `prepare`; at cycle `deviate_at` the pose is 0.3 m off (a measured replan)."""
+    scene = node._scene
+    out = [first_plan(node, scene, directions)]
+    answer(node, out[-1])
+    for k in range(1, cycles + 1):
+        now = T_START_NS + k * PERIOD_NS
+        follow(node, now - 70_000_000)                   # the latest pose when the answer came
+        if prepare:
+            node.prepare(now, directions)
+        follow(node, now)
+        if k == deviate_at:
+            state = node.reference.state_at(now)
+            node.on_pose(pose(now, state[0:3] + np.array([0.0, 0.3, 0.0]), state[3:6]))
+        out.append(node.cycle(now, directions))
+        answer(node, out[-1])
+    return out
 
-    def recording(points):
-        asked.append(np.array(points))
+
+def assert_same_candidates(a: list[Trajectory], b: list[Trajectory]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert (x.t0_ns, x.x0_source, x.plan_id) == (y.t0_ns, y.x0_source, y.plan_id)
+        assert np.array_equal(x.x0, y.x0) and np.array_equal(x.jerk_mps3, y.jerk_mps3)
+
+
+def test_a_prepared_cycle_publishes_the_plan_the_cycle_would_make(scene, directions):
+    """Bit for bit the candidates of a node that plans in its cycles; the prepared cycles ask the field nothing."""
+    asked: list[str] = []
+
+    def counting(points):
+        asked.append("query")
         return directions(points)
 
-    assert node.next_query_points(T_START_NS + PERIOD_NS) is None        # no plan yet
-    answer(node, first_plan(node, scene, directions))
-    for k in range(1, 6):
-        now = T_START_NS + k * PERIOD_NS
-        follow(node, now - 30_000_000)                                     # the latest pose before the prediction
-        predicted = node.next_query_points(now)
-        follow(node, now)
-        answer(node, node.cycle(now, recording))
-        assert np.array_equal(asked[-1], predicted), k
-    now = T_START_NS + 6 * PERIOD_NS
-    predicted = node.next_query_points(now)
+    plain = fly_cycles(PlannerNode(scene, Counters(logging.getLogger("plain")), field_id="arena-hf"), directions,
+                       prepare=False)
+    counters = Counters(logging.getLogger("prepared"))
+    node = PlannerNode(scene, counters, field_id="arena-hf")
+    original_cycle = node.cycle
+    node.cycle = lambda now, fn: original_cycle(now, counting)     # what the cycles themselves ask the field
+    prepared = fly_cycles(node, directions, prepare=True)
+    assert_same_candidates(prepared, plain)
+    assert counters.get("prepared_hits") == 8 and counters.get("prepared_misses") == 0
+    assert asked == ["query"]               # the first plan only: nothing to prepare it from
+
+
+def test_a_cycle_whose_inputs_changed_plans_itself(scene, directions):
+    """A pose beyond the replan threshold after the preparation: the cycle plans from the measurement, exactly as
+    without preparation, and the preparation after it is used again."""
+    plain = fly_cycles(PlannerNode(scene, Counters(logging.getLogger("plain")), field_id="arena-hf"), directions,
+                       prepare=False, deviate_at=4)
+    counters = Counters(logging.getLogger("prepared"))
+    prepared = fly_cycles(PlannerNode(scene, counters, field_id="arena-hf"), directions, prepare=True,
+                          deviate_at=4)
+    assert prepared[4].x0_source == "measured"
+    assert_same_candidates(prepared, plain)
+    assert counters.get("prepared_misses") == 1 and counters.get("prepared_hits") == 7
+
+
+def test_a_plan_accepted_after_the_preparation_makes_it_stale(node, scene, directions, counters):
+    first = first_plan(node, scene, directions)
+    now = T_START_NS + PERIOD_NS
+    assert not node.prepare(now, directions)        # no plan accepted yet: the start is the measurement's
+    answer(node, first)
+    follow(node, now)
+    assert node.prepare(now, directions)
+    second = node.cycle(now, directions)
+    assert counters.get("prepared_hits") == 1
+    answer(node, second)
+    later = T_START_NS + 2 * PERIOD_NS
+    assert node.prepare(later, directions)
+    follow(node, later)
+    node.on_accepted(dataclasses.replace(second, plan_id=second.plan_id + 100, t0_ns=second.t0_ns + STAGE_NS,
+                                         x0=node.reference.state_at(second.t0_ns + STAGE_NS)))
+    node.cycle(later, directions)
+    assert counters.get("prepared_misses") == 1
+
+
+def test_nothing_is_prepared_when_the_next_start_is_not_foreseeable(node, scene, directions, counters):
+    first = first_plan(node, scene, directions)
+    answer(node, first)
+    now = T_START_NS + PERIOD_NS
     state = node.reference.state_at(now)
-    node.on_pose(pose(now, state[0:3] + np.array([0.0, 0.3, 0.0]), state[3:6]))      # 0.3 m off: measured replan
-    assert node.cycle(now, recording).x0_source == "measured"
-    assert not np.array_equal(asked[-1], predicted)
+    node.on_pose(pose(now, state[0:3] + np.array([0.0, 0.3, 0.0]), state[3:6]))
+    assert not node.prepare(now, directions)        # the latest pose already asks for a measured replan
 
+    def failing(points):
+        raise FieldTimeout("no answer")
 
-def test_a_prefetched_answer_serves_only_the_same_points_of_the_same_field(counters):
-    from services.planner.prefetch import PrefetchedDirections
-    points = np.arange(36, dtype=float).reshape(12, 3)
-    stored = np.tile([1.0, 0.0, 0.0], (12, 1))
-    fetched = []
-
-    def fetch(p):
-        fetched.append(p)
-        return np.tile([0.0, 1.0, 0.0], (12, 1))
-
-    cache = PrefetchedDirections(counters)
-    cache.store("arena-hf", points, stored)
-    assert np.array_equal(cache.provider("arena-hf", fetch)(points.copy()), stored) and not fetched
-    assert counters.get("prefetch_hits") == 1
-    # used once: the same points again are fetched
-    assert np.array_equal(cache.provider("arena-hf", fetch)(points), fetch(points)) and len(fetched) == 2
-    cache.store("arena-hf", points, stored)
-    assert not np.array_equal(cache.provider("other", fetch)(points), stored)             # another field
-    cache.store("arena-hf", points, stored)
-    moved = points.copy()
-    moved[3, 1] += 1e-12
-    assert not np.array_equal(cache.provider("arena-hf", fetch)(moved), stored)            # other points
-    assert counters.get("prefetch_misses") == 3
+    follow(node, now)
+    with pytest.raises(FieldTimeout):
+        node.prepare(now, failing)
+    assert node.cycle(now, directions) is not None
+    assert counters.get("prepared_hits") == 0 and counters.get("prepared_misses") == 0
+    with pytest.raises(InputError) as raised:
+        node.prepare(-1, directions)
+    assert raised.value.field == "cycle_ns"

@@ -84,7 +84,8 @@ class FakeVehicle:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(2.0)
+        if self._thread.is_alive():
+            self._thread.join(2.0)
 
     def _run(self) -> None:
         loop = RateLoop(POSE_PERIOD_S, stop=self._stop)
@@ -302,3 +303,14 @@ def test_bad_input_exits_2_with_one_line(service, flags, fragment):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"{service}: error:") and fragment in lines[0]
+
+
+def test_a_planner_whose_field_is_of_the_other_method_exits_2(rig):
+    """The start-up check of its own field: `--method dijkstra` refuses the served harmonic field by name."""
+    rig.launch("field", "--field", f"{FIELD_ID}={rig.field_file}")
+    rig.wait_alive("field")
+    planner = rig.launch("planner", "--scene", str(ARENA), "--field-id", FIELD_ID, "--method", "dijkstra")
+    _out, err = planner.communicate(timeout=60)
+    assert planner.returncode == 2, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("planner: error: field_id=") and FIELD_ID in last and "harmonic field" in last, last

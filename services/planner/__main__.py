@@ -3,8 +3,9 @@ process (SPEC §8.1).
 
 At 10 Hz (absolute deadlines) it runs one PlannerNode cycle from the latest pose on `hfmpc/<v>/mocap/pose`, with
 directions from the field service (`hfmpc/field/<ID>/query`), and publishes the candidate on
-`hfmpc/<v>/planner/candidate`. Once the candidate's answer is in, it fetches the next cycle's directions ahead
-(services/planner/prefetch.py), so that the query is usually off the cycle's critical path. The executing plan comes from `hfmpc/<v>/validator/accepted` (what the streamer
+`hfmpc/<v>/planner/candidate`. Once the candidate's answer is in, it prepares the next cycle's plan
+(PlannerNode.prepare: field query and QP), so that a cycle whose inputs are as foreseen only checks them and
+publishes. The executing plan comes from `hfmpc/<v>/validator/accepted` (what the streamer
 flies), verdicts (bookkeeping) from `hfmpc/<v>/validator/verdict`, goals from `hfmpc/<v>/mission/goal`.
 Liveliness `hfmpc/<v>/planner/alive`; Status at 1 Hz and on change. SIGINT/SIGTERM: exit 0. Bad flags or scene:
 one line on stderr, exit 2.
@@ -17,6 +18,7 @@ import sys
 import time
 from collections.abc import Callable
 
+import numpy as np
 import zenoh
 
 from common.errors import InputError
@@ -26,18 +28,18 @@ from common.runtime import (RateLoop, ServiceContext, add_realtime_flag, decode_
 from common.scene import load_scene
 from services.field.client import FieldClient, FieldQueryError
 from services.planner.node import FIELD_METHOD, PlannerNode
-from services.planner.prefetch import PrefetchedDirections
 
 STATUS_PERIOD_S = 1.0
 FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
 GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
+FIELD_CHECK_TIMEOUT_S = 1.0     # the start-up check of the planner's own field (start-up may take a little)
 # At a cycle's start the answer to the previous candidate may still be on its way (a loaded core): wait this long
 # for it rather than count it unanswered — the plan still starts one period after the cycle, so there is time.
 VERDICT_GRACE_S = 0.04
 # Counters every Status carries from the start, so that a zero is visible as a zero.
 REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered", "failed_solves",
                      "field_timeouts", "field_errors", "malformed", "missed_deadlines", "mocap_stale_cycles",
-                     "missions_completed", "internal_errors", "prefetch_hits", "prefetch_misses")
+                     "missions_completed", "internal_errors", "prepared_hits", "prepared_misses")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,11 +82,11 @@ class _Mailbox:
 
 
 def _take_answers(node: PlannerNode, answers: _Mailbox, grace_s: float) -> None:
-    """Hand every waiting accepted plan and verdict to the node (in arrival order: the validator publishes the
-    plan first), waiting up to `grace_s` for the answer to the last candidate."""
+    """Hand every waiting accepted plan and verdict to the node (in arrival order), waiting up to `grace_s` for
+    the whole answer to the last candidate (`PlannerNode.answer_pending`)."""
     deadline = time.monotonic() + grace_s
     while True:
-        wait_s = max(0.0, deadline - time.monotonic()) if node.awaiting_verdict is not None else 0.0
+        wait_s = max(0.0, deadline - time.monotonic()) if node.answer_pending else 0.0
         message = answers.get(wait_s)
         if message is None:
             return
@@ -109,24 +111,39 @@ def _take_goals(ctx: ServiceContext, node: PlannerNode, goals: _Mailbox) -> None
         ctx.log.info("new goal %s r=%.2f guided by field %r", goal.center_m.tolist(), goal.radius_m, goal.field_id)
 
 
-def _prefetch(ctx: ServiceContext, node: PlannerNode, prefetched: PrefetchedDirections, fetch,
-              next_cycle_ns: int) -> None:
+def _prepare(ctx: ServiceContext, node: PlannerNode, directions, next_cycle_ns: int) -> None:
     try:
-        points = node.next_query_points(next_cycle_ns)
-        if points is not None:
-            prefetched.store(node.field_id, points, fetch(points))
+        node.prepare(next_cycle_ns, directions)
     except FieldQueryError:     # the cycle will ask the field itself, and count what goes wrong then
-        ctx.counters.increment("prefetch_failures")
+        ctx.counters.increment("preparation_failures")
     except Exception:           # a bug must not ground the mission
         ctx.counters.increment("internal_errors")
-        ctx.log.exception("prefetching directions failed")
+        ctx.log.exception("preparing the next plan failed")
+
+
+def _check_field(ctx: ServiceContext, node: PlannerNode, client: FieldClient) -> None:
+    """Before the first cycle, ask the field service about the planner's field: one of the other method or leading
+    to another goal is refused (InputError, exit 2), as a goal naming it would be; one that does not answer yet is
+    only logged (the cycles count its failures until it does). A directions query follows, so that the first
+    cycle's is not the session's first (measured: ~10 ms instead of ~2)."""
+    try:
+        info = client.info(timeout_s=FIELD_CHECK_TIMEOUT_S)
+    except FieldQueryError as exc:
+        ctx.log.warning("field %r not confirmed before the first cycle: %s", node.field_id, exc)
+        return
+    node.check_field(info)
+    try:
+        client.directions(np.tile(node.goal.center, (node.config.planner.horizon_stages, 1)),
+                          timeout_s=FIELD_CHECK_TIMEOUT_S)
+    except FieldQueryError as exc:
+        ctx.log.warning("field %r: %s", node.field_id, exc)
 
 
 def serve(ctx: ServiceContext, node: PlannerNode) -> None:
     for name in REPORTED_COUNTERS:
         ctx.counters.increment(name, 0)
-    clients: dict[str, FieldClient] = {}
-    prefetched = PrefetchedDirections(ctx.counters)
+    clients = {node.field_id: FieldClient(ctx.session, node.field_id)}
+    _check_field(ctx, node, clients[node.field_id])
 
     def directions(points):
         if node.field_id not in clients:
@@ -151,17 +168,17 @@ def serve(ctx: ServiceContext, node: PlannerNode) -> None:
             _take_goals(ctx, node, goals)
             _take_answers(node, answers, VERDICT_GRACE_S)
             try:
-                candidate = node.cycle(cycle_start_ns, prefetched.provider(node.field_id, directions))
+                candidate = node.cycle(cycle_start_ns, directions)
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling
                 ctx.counters.increment("internal_errors")
                 ctx.log.exception("planning cycle failed")
                 candidate = None
             if candidate is not None:
                 publisher.put(encode(candidate))
-                # Idle until the next deadline anyway: take this candidate's answer now and fetch the next
-                # cycle's directions (services/planner/prefetch.py).
+                # Idle until the next deadline anyway: take this candidate's answer now and prepare the next
+                # cycle's plan.
                 _take_answers(node, answers, VERDICT_GRACE_S)
-                _prefetch(ctx, node, prefetched, directions, cycle_start_ns + node.config.period_ns)
+                _prepare(ctx, node, directions, cycle_start_ns + node.config.period_ns)
             if loop.missed > reported_missed:
                 ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
                 reported_missed = loop.missed

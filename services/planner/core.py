@@ -387,11 +387,6 @@ class PlannerCore:
             directions=directions, speeds_mps=speeds, terminal_weight=terminal_weight, halfspaces=halfspaces,
             violations=solution.violations)
 
-
-    def query_points(self, x0: np.ndarray, prev_jerks: np.ndarray | None) -> np.ndarray:
-        """The (N, 3) points `plan(x0, prev_jerks, ...)` asks its direction provider for (bit for bit)."""
-        return self._nominal(_finite_array("x0", x0, (9,)), prev_jerks)[2]
-
     def _nominal(self, x0: np.ndarray, prev_jerks: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(nominal jerks, nominal states, query points) of a cycle from x0."""
         c = self.config

@@ -22,6 +22,15 @@ streamer does not have that plan either). Without an answer by the next cycle a 
 cycle continues the previous plan. An accepted record that arrives later still counts (`late_verdicts`): the
 streamer has it, so the reference follows it from its t0 on. An accepted verdict whose plan has not come by the
 time the candidate is forgotten (`candidates_kept` cycles) is counted (`accepted_verdicts_without_plan`).
+
+Preparation (the real-time iteration idea: do before the new measurement arrives all the work that does not need
+it). Once the answer to a candidate is in, everything the next cycle will compute is known but for one input:
+whether the pose it finds deviates beyond the replan threshold. `prepare` runs that cycle's plan now, from the
+reference; the cycle then only checks that its own inputs (t0, x0, the nominal, the applied jerk, goal and field)
+are bit for bit those of the prepared plan, and takes its result (`prepared_hits`) or plans itself
+(`prepared_misses`). A plan depends on its inputs only (services/planner/qp.py), so the candidate is the one the
+cycle would have computed: what moves is when the work is done, off the path from the measurement to the
+validated plan.
 """
 from __future__ import annotations
 
@@ -48,7 +57,7 @@ from common.topics import validate_id
 from common.trajectory import Trajectory as Segments
 from services.field.client import FieldQueryError, FieldTimeout
 from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore, aligned_previous, select_initial_state
+from services.planner.core import PlannerCore, PlanResult, aligned_previous, select_initial_state
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}   # planner method -> the field it is guided by
@@ -106,6 +115,26 @@ class PlannerNodeConfig:
         return round(self.planner.period_s * 1e9)
 
 
+@dataclass(frozen=True)
+class _Prepared:
+    """A plan made ahead for the cycle whose inputs are these (see the module docstring)."""
+    core: PlannerCore                   # the goal and field it is for (a new goal makes a new core)
+    t0_ns: int
+    x0: np.ndarray
+    prev_jerks: np.ndarray | None
+    applied_jerk: np.ndarray | None
+    result: PlanResult
+
+    def serves(self, core: PlannerCore, t0_ns: int, x0: np.ndarray, prev_jerks: np.ndarray | None,
+               applied_jerk: np.ndarray | None) -> bool:
+        return (core is self.core and t0_ns == self.t0_ns and np.array_equal(x0, self.x0)
+                and _same(prev_jerks, self.prev_jerks) and _same(applied_jerk, self.applied_jerk))
+
+
+def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+
+
 def _wall_ns(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         raise InputError(name, value, "must be an integer >= 0 (wall clock ns)")
@@ -118,7 +147,8 @@ class PlannerNode:
     (answers after that), `unknown_verdicts`, `foreign_accepted` (another planner's plan: other epoch),
     `accepted_verdicts_without_plan` (its plan never came), `out_of_order_verdicts`, `failed_solves`,
     `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `stale_poses` (older than the latest), `goals`,
-    `goals_rejected`, `missions_completed`."""
+    `goals_rejected`, `missions_completed`, `prepared_hits` / `prepared_misses` (a cycle that found a prepared
+    plan took it / had other inputs)."""
 
     def __init__(self, scene: Scene, counters: EventCounter, *, field_id: str, method: str = "hf",
                  config: PlannerNodeConfig = PlannerNodeConfig()):
@@ -141,12 +171,16 @@ class PlannerNode:
         self._candidates: OrderedDict[int, str] = OrderedDict()
         self._made_at: dict[int, int] = {}           # plan_id → its index among the plans made
         self.awaiting_verdict: int | None = None     # the last cycle's candidate, until its accepted record or verdict
+        self._last_candidate: int | None = None
         self._silent_cycles = 0                      # consecutive cycles whose previous candidate got no verdict
         self.epoch_ns: int | None = None
         self._plans_made = 0
         self._seq = itertools.count()
         self.mission_complete = False
         self.health: tuple[str, str] = ("starting", "")      # (Status.state, Status.fault)
+        self._prepared: _Prepared | None = None
+        # (t0_ns, executing plan, goal) → the success rule's answer: the exact check costs milliseconds
+        self._goal_checked: tuple[int, Trajectory, GoalRegion, bool] | None = None
 
     # --- the goal -----------------------------------------------------------------------------------------------
     @property
@@ -181,21 +215,31 @@ class PlannerNode:
         if len(self._scene.obstacles_lo) and box_distances(center[None, :], self._scene.obstacles_lo,
                                                            self._scene.obstacles_hi).min() <= r:
             raise InputError("goal.center_m", center.tolist(), "inside an inflated obstacle")
-        if field_info is None or field_info.field_id != goal.field_id:
-            raise InputError("goal.field_id", goal.field_id, "no field service serves this field")
+        self._check_field_info("goal.field_id", goal.field_id, field_info, center, goal.radius_m)
+        return GoalRegion(center=center, radius=goal.radius_m)
+
+    def check_field(self, field_info: FieldInfo) -> None:
+        """Raise InputError (naming `field_id`) unless `field_info` is the FieldInfo of this planner's own field,
+        of its method's kind and leading to its goal: what the process confirms before it plans."""
+        if not isinstance(field_info, FieldInfo):
+            raise InputError("field_info", type(field_info).__name__, "must be a common.messages.FieldInfo")
+        goal = self._scene.goal
+        self._check_field_info("field_id", self.field_id, field_info, np.asarray(goal.center), float(goal.radius))
+
+    def _check_field_info(self, name: str, field_id: str, field_info: FieldInfo | None, center: np.ndarray,
+                          radius_m: float) -> None:
+        if field_info is None or field_info.field_id != field_id:
+            raise InputError(name, field_id, "no field service serves this field")
         wanted = FIELD_METHOD[self.method]
         if field_info.method != wanted:
-            raise InputError("goal.field_id", goal.field_id,
-                             f"is a {field_info.method} field; --method {self.method} needs {wanted}")
+            raise InputError(name, field_id, f"is a {field_info.method} field; --method {self.method} needs {wanted}")
         meta = json.loads(field_info.meta_json)
         field_center, field_radius = meta.get("goal_center"), meta.get("goal_radius")
         if field_center is None or field_radius is None \
                 or not np.allclose(field_center, center, rtol=0.0, atol=_GOAL_MATCH_TOL_M) \
-                or abs(field_radius - goal.radius_m) > _GOAL_MATCH_TOL_M:
-            raise InputError("goal.field_id", goal.field_id,
-                             f"guides to the goal {field_center} r={field_radius}, not to {center.tolist()} "
-                             f"r={goal.radius_m}")
-        return GoalRegion(center=center, radius=goal.radius_m)
+                or abs(field_radius - radius_m) > _GOAL_MATCH_TOL_M:
+            raise InputError(name, field_id, f"guides to the goal {field_center} r={field_radius}, not to "
+                                             f"{center.tolist()} r={radius_m}")
 
     # --- inputs -------------------------------------------------------------------------------------------------
     def on_pose(self, pose: Pose) -> None:
@@ -250,6 +294,13 @@ class PlannerNode:
         if not verdict.accepted:
             self._counters.increment("rejected")
 
+    @property
+    def answer_pending(self) -> bool:
+        """The answer to the last candidate is not complete: nothing came yet, or an accepted verdict whose plan
+        has not (the verdict and the plan travel on two keys, so the verdict may come first). Once it is, the
+        reference is what the streamer flies, and the next cycle can be prepared."""
+        return self._last_candidate is not None and self._candidates.get(self._last_candidate) in ("sent", "verdict")
+
     def _answered(self, plan_id: int) -> None:
         self._silent_cycles = 0
         if plan_id == self.awaiting_verdict:
@@ -276,6 +327,7 @@ class PlannerNode:
         """The candidate of the cycle starting at wall time `now_ns`, or None (and `health` says why)."""
         now_ns = _wall_ns("now_ns", now_ns)
         self._counters.increment("cycles")
+        prepared, self._prepared = self._prepared, None     # for this cycle only
         if self.awaiting_verdict is not None:
             self._counters.increment("unanswered")
             self._silent_cycles += 1
@@ -296,7 +348,13 @@ class PlannerNode:
             return None
         x0, source, prev_jerks, applied_jerk = self._initial_state(t0_ns)
         try:
-            result = self._core.plan(x0, prev_jerks, applied_jerk, directions_fn)
+            if prepared is not None and prepared.serves(self._core, t0_ns, x0, prev_jerks, applied_jerk):
+                self._counters.increment("prepared_hits")
+                result = prepared.result
+            else:
+                if prepared is not None:
+                    self._counters.increment("prepared_misses")
+                result = self._core.plan(x0, prev_jerks, applied_jerk, directions_fn)
         except FieldTimeout as exc:
             self._counters.increment("field_timeouts")
             self.health = ("degraded", f"field {self.field_id!r}: {exc}")
@@ -317,7 +375,7 @@ class PlannerNode:
         self._candidates[candidate.plan_id] = "sent"
         self._made_at[candidate.plan_id] = self._plans_made
         self._forget_old()
-        self.awaiting_verdict = candidate.plan_id
+        self.awaiting_verdict = self._last_candidate = candidate.plan_id
         self._counters.increment("candidates")
         if self._silent_cycles >= SILENT_VALIDATOR_CYCLES:
             self.health = ("degraded", f"validator silent: no verdict for {SILENT_VALIDATOR_CYCLES} or more "
@@ -326,14 +384,26 @@ class PlannerNode:
             self.health = ("ok", "")
         return candidate
 
-    def next_query_points(self, cycle_ns: int) -> np.ndarray | None:
-        """The points the cycle starting at wall time `cycle_ns` will ask the field for if nothing changes before
-        it (no new plan, no pose that moves its start to the measured state): what the planner process fetches
-        ahead. None before the first accepted plan and once the mission is complete."""
+    def prepare(self, cycle_ns: int, directions_fn: DirectionsFn) -> bool:
+        """Plan now for the cycle starting at wall time `cycle_ns`, as it will if no input changes before it (no
+        new plan or goal, no pose that moves its start to the measured state); that cycle takes the result if its
+        inputs are exactly these. False (nothing prepared) before the first accepted plan, once the mission is
+        complete, when the next start depends on the measurement, or when the mission ends there. A field that
+        fails raises FieldQueryError: the cycle will ask it again itself (and count what goes wrong then)."""
+        cycle_ns = _wall_ns("cycle_ns", cycle_ns)
+        self._prepared = None
         if self.epoch_ns is None or self.reference.latest is None or self.mission_complete or self._pose is None:
-            return None
-        x0, _source, prev_jerks, _applied = self._initial_state(self._start_ns(_wall_ns("cycle_ns", cycle_ns)))
-        return self._core.query_points(x0, prev_jerks)
+            return False
+        t0_ns = self._start_ns(cycle_ns)
+        if self._reached_goal(t0_ns):
+            return False
+        x0, source, prev_jerks, applied_jerk = self._initial_state(t0_ns)
+        if source != "reference":
+            return False
+        core = self._core
+        result = core.plan(x0, prev_jerks, applied_jerk, directions_fn)
+        self._prepared = _Prepared(core, t0_ns, x0, prev_jerks, applied_jerk, result)
+        return True
 
     def _mocap_problem(self, now_ns: int) -> str:
         if self._pose is None:
@@ -360,9 +430,19 @@ class PlannerNode:
         """The success rule, on the reference committed up to t0. The exact check costs milliseconds, so it runs
         only while the reference at t0 is inside the goal and slow (a dwell completing now ends in that state;
         one that ended a little earlier is caught by the next dwell: the planner holds still in the goal)."""
-        if self.reference.latest is None:
+        executing = self.reference.latest
+        if executing is None:
             return False
-        goal, rule = self._scene.goal, self.config.success
+        goal = self._scene.goal
+        checked = self._goal_checked
+        if checked is not None and checked[0] == t0_ns and checked[1] is executing and checked[2] is goal:
+            return checked[3]
+        reached = self._dwell_complete(t0_ns, goal)
+        self._goal_checked = (t0_ns, executing, goal, reached)
+        return reached
+
+    def _dwell_complete(self, t0_ns: int, goal: GoalRegion) -> bool:
+        rule = self.config.success
         state = self.reference.state_at(t0_ns)
         if np.linalg.norm(state[0:3] - goal.center) > goal.radius or np.linalg.norm(state[3:6]) > rule.speed_max_mps \
                 or np.linalg.norm(state[6:9]) > rule.accel_max_mps2:
