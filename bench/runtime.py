@@ -2,7 +2,7 @@
 process, loopback Zenoh) with a benchmark peer of its own attached to the running mesh; and, separately, a small
 experiment on how fast a stalled or restarted Zenoh peer carries data again.
 
-    .venv/bin/python bench/runtime.py [--log DIR] [--out FILE] [--field-queries N]
+    .venv/bin/python bench/runtime.py [--log DIR] [--out FILE] [--field-queries N] [--no-prepare]
     .venv/bin/python bench/runtime.py --reconnect [--out FILE]
 
 JSON on stdout (and in --out). Every time is a wall-clock stamp (`stamp_ns`, time.time_ns) of one host, so
@@ -31,6 +31,7 @@ differences between processes are meaningful. Definitions (flight):
   once the previous answer is in (PlannerNode.prepare); a cycle whose inputs are as foreseen only checks them and
   publishes, one that is not (the first, a measured replan, a new goal) plans on this path: how many of each
   (`planner_preparation`, from the planner's last Status) says which path the distribution describes.
+  `--no-prepare` flies the planner with its `--no-prepare`: every cycle on the critical path (the baseline).
 Reconnect (`--reconnect`): a publisher peer in a child process, the benchmark's session subscribing, linked
 either both ways (`mesh`: each listens and connects to the other, as the stack's services) or one way
 (`connect_only`: the subscriber connects, the publisher only listens, as a client of a router or of a peer on
@@ -143,13 +144,14 @@ def _wait_listening(ports: list[int], timeout_s: float, stop: threading.Event) -
     return not pending
 
 
-def measure(log_dir: Path, field_queries: int) -> dict:
+def measure(log_dir: Path, field_queries: int, *, prepare: bool = True) -> dict:
     scene = load_scene(ARENA)
     log_dir.mkdir(parents=True, exist_ok=True)
     field_path = log_dir / "arena.harmonic.npz"
     save_field(field_path, build_field(scene, "harmonic"))
     link_log = log_dir / LINK_LOG
     config = StackConfig(scene_path=ARENA, scene=scene, field_path=field_path, log_dir=log_dir,
+                         planner_args=() if prepare else ("--no-prepare",),
                          mocap_args=("--link-log", str(link_log)))
     stop, flight_done = threading.Event(), threading.Event()
     result: dict = {}
@@ -397,6 +399,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log", help="flight folder (default: a temporary one)")
     parser.add_argument("--out", help="also write the JSON here")
     parser.add_argument("--field-queries", type=int, default=300, help="field round trips to time (default 300)")
+    parser.add_argument("--no-prepare", action="store_true",
+                        help="fly the planner with --no-prepare: every cycle plans on its critical path (baseline)")
     parser.add_argument("--reconnect", action="store_true", help="only the reconnect experiment (no flight)")
     parser.add_argument("--reconnect-peer", nargs=3, help=argparse.SUPPRESS)   # the experiment's child process
     args = parser.parse_args(argv)
@@ -409,7 +413,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.reconnect:
             report = reconnect_experiment(Path(tmp))
         else:
-            report = measure(Path(args.log).resolve() if args.log else Path(tmp), args.field_queries)
+            report = measure(Path(args.log).resolve() if args.log else Path(tmp), args.field_queries,
+                             prepare=not args.no_prepare)
+            report["planner_prepares"] = not args.no_prepare
             if not args.log:
                 report["log"] = None
     text = json.dumps(report, indent=2)

@@ -16,6 +16,9 @@ A state from which no grid T satisfies the limits (e.g. ‖v‖ at v_max and sti
 exceeds v_max) still gets a tail to rest: the grid T with the smallest worst ratio max(‖v‖/v_max, ‖a‖/a_max,
 ‖j‖/j_max), flagged `within_limits = False`. A state at rest gets the empty tail, and so does one within
 REST_TOL of rest (the rounding residue of a rest-to-rest plan, ~1e-16): holding it steps v and a by less than that.
+
+The grid search runs in one numba kernel (`common._braking_kernels`, the same arithmetic in the same order);
+`braking_tail_reference` is the same search over numpy `limit_ratios`, kept as the slow reference.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common import dynamics
+from common._braking_kernels import _search_stage
 from common.errors import InputError
 from common.limits import VehicleLimits
 from common.trajectory import Trajectory, polynomial_max
@@ -103,20 +107,33 @@ def braking_jerks(velocity_mps: np.ndarray, acceleration_mps2: np.ndarray, stage
 
 
 def braking_tail(state: np.ndarray, config: BrakingConfig = BrakingConfig()) -> BrakingTail:
-    """The braking tail of `state` [p, v, a] (9,) under `config` (deterministic: same state, same tail)."""
-    if not isinstance(config, BrakingConfig):
-        raise InputError("config", type(config).__name__, "must be a BrakingConfig")
-    try:
-        x = np.array(state, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise InputError("state", state, "must be 9 numbers [p, v, a]") from None
-    if x.shape != (dynamics.STATE_DIM,) or not np.isfinite(x).all():
-        raise InputError("state", state, "must be 9 finite numbers [p, v, a]")
+    """The braking tail of `state` [p, v, a] (9,) under `config` (deterministic: same state, same tail).
+
+    The grid search runs in one numba kernel; `braking_tail_reference` is the same search in numpy."""
+    x = _checked_state(state, config)
     if np.abs(x[3:9]).max() <= REST_TOL:
-        return BrakingTail(x, 0.0, np.zeros((0, 3)), x[None, :].copy(), True, 0.0)
+        return _empty_tail(x)
+    n, step, limits = config.grid_size, config.grid_step_s, config.limits
+    with np.errstate(over="ignore"):       # an overflow is refused by _first_grid_index, by name
+        accel0 = float(np.linalg.norm(x[6:9]))
+    k_low = _first_grid_index(state, x, accel0, config)
+    jerks = np.empty((2, 3))
+    k, ratio, within = _search_stage(x, accel0, step, n, k_low, 1.0 + config.limit_rel_tol, limits.v_max_mps,
+                                     limits.a_max_mps2, limits.j_max_mps3, jerks)
+    if k == 0:
+        raise InputError("state", state, "too large to brake: the tail's limit ratios overflow float64")
+    stage_s = float(k * step)
+    return BrakingTail(x, stage_s, jerks, dynamics.rollout(x, jerks, stage_s), bool(within), float(ratio))
+
+
+def braking_tail_reference(state: np.ndarray, config: BrakingConfig = BrakingConfig()) -> BrakingTail:
+    """`braking_tail` by numpy alone: `limit_ratios` over chunks of grid values (the slow reference)."""
+    x = _checked_state(state, config)
+    if np.abs(x[3:9]).max() <= REST_TOL:
+        return _empty_tail(x)
     n, step, limits = config.grid_size, config.grid_step_s, config.limits
     bound = 1.0 + config.limit_rel_tol
-    k_low = min(max(int(math.floor(_stage_lower_bound_s(x[3:6], x[6:9], limits) / step)) - 1, 1), n)
+    k_low = _first_grid_index(state, x, float(np.linalg.norm(x[6:9])), config)
     best_ratio, best_k = math.inf, 1
     first, size = k_low, _FIRST_CHUNK
     while first <= n:
@@ -133,10 +150,33 @@ def braking_tail(state: np.ndarray, config: BrakingConfig = BrakingConfig()) -> 
     return _tail(x, float(best_k * step), best_ratio, False)
 
 
-def _stage_lower_bound_s(v0: np.ndarray, a0: np.ndarray, limits: VehicleLimits) -> float:
+def _checked_state(state: object, config: object) -> np.ndarray:
+    if not isinstance(config, BrakingConfig):
+        raise InputError("config", type(config).__name__, "must be a BrakingConfig")
+    try:
+        x = np.array(state, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError("state", state, "must be 9 numbers [p, v, a]") from None
+    if x.shape != (dynamics.STATE_DIM,) or not np.isfinite(x).all():
+        raise InputError("state", state, "must be 9 finite numbers [p, v, a]")
+    return x
+
+
+def _first_grid_index(state: object, x: np.ndarray, accel0_mps2: float, config: BrakingConfig) -> int:
+    """k_low: one grid step under the lower bound of T, within 1..n."""
+    with np.errstate(over="ignore"):       # an overflow is refused below, by name
+        speed0 = float(np.linalg.norm(x[3:6]))
+    lower_s = _stage_lower_bound_s(speed0, accel0_mps2, config.limits)
+    if not (math.isfinite(speed0) and math.isfinite(accel0_mps2) and math.isfinite(lower_s)):
+        raise InputError("state", state, "too large to brake: its norms overflow float64")
+    steps = min(lower_s / config.grid_step_s, config.grid_size + 2.0)      # the clip keeps a tiny grid step finite
+    return min(max(int(math.floor(steps)) - 1, 1), config.grid_size)
+
+
+def _stage_lower_bound_s(speed0_mps: float, accel0_mps2: float, limits: VehicleLimits) -> float:
     """No T below this satisfies the limits (triangle inequality on a(T) = −v0/T − a0/2 and j2 = v0/T² + a0/(2T)):
     ‖v0‖/T − ‖a0‖/2 <= a_max and ‖v0‖/T² − ‖a0‖/(2T) <= j_max."""
-    v, a = float(np.linalg.norm(v0)), float(np.linalg.norm(a0))
+    v, a = speed0_mps, accel0_mps2
     by_acceleration = v / (limits.a_max_mps2 + 0.5 * a)
     by_jerk = (-0.5 * a + math.sqrt(0.25 * a * a + 4.0 * limits.j_max_mps3 * v)) / (2.0 * limits.j_max_mps3)
     return max(by_acceleration, by_jerk)
@@ -175,6 +215,10 @@ def _speed_squared_max(v: np.ndarray, a: np.ndarray, j: np.ndarray, t: np.ndarra
     coeffs = np.stack([dot(v, v), 2.0 * dot(v, a), dot(a, a) + 2.0 * dot(v, c2), 2.0 * dot(a, c2), dot(c2, c2)],
                       axis=1)
     return polynomial_max(coeffs, 0.0, t)
+
+
+def _empty_tail(x: np.ndarray) -> BrakingTail:
+    return BrakingTail(x, 0.0, np.zeros((0, 3)), x[None, :].copy(), True, 0.0)
 
 
 def _tail(x: np.ndarray, stage_s: float, ratio: float, within: bool) -> BrakingTail:

@@ -112,6 +112,7 @@ class StackConfig:
     vehicle: str = "cf1"
     log_level: str = "info"
     mocap_args: tuple[str, ...] = ()    # extra mocap_sim flags (noise, dropouts) for experiments and tests
+    planner_args: tuple[str, ...] = ()  # extra planner flags (e.g. --no-prepare for the runtime benchmark)
     monitor_port: int = field(default_factory=free_tcp_port)
     udp_port: int = field(default_factory=free_udp_port)
     ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in SERVICE_ORDER})
@@ -147,7 +148,7 @@ def service_args(config: StackConfig, name: str) -> list[str]:
                       *config.mocap_args],
         "crazyflie": ["--backend", config.backend, f"--start={_xyz(start)}"]
                      + (["--uri", f"udp://127.0.0.1:{config.udp_port}"] if config.backend == "sim" else []),
-        "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method],
+        "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method, *config.planner_args],
     }[name]
     return ["--vehicle", config.vehicle, "--log-level", config.log_level, *_zenoh_args(config, name), *specific]
 

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.braking import REST_TOL, BrakingConfig, braking_jerks, braking_tail, limit_ratios
+from common.braking import (REST_TOL, BrakingConfig, _first_grid_index, braking_jerks, braking_tail,
+                            braking_tail_reference, limit_ratios)
 from common.errors import InputError
 from common.limits import VehicleLimits
 from common.trajectory import Trajectory
@@ -220,3 +221,101 @@ def test_bad_configs_are_refused(kwargs, field):
     assert info.value.field == field
     with pytest.raises(InputError):
         braking_tail(state((1.0, 0.0, 0.0)), config="default")
+
+
+# --- the numba kernel against the numpy reference (braking_tail_reference: limit_ratios over chunks) ----------------
+def assert_same_tail(fast, slow):
+    """The same decision (T, within_limits) and, to rounding, the same ratio, jerks and states."""
+    assert fast.stage_s == slow.stage_s and fast.within_limits == slow.within_limits
+    assert fast.limit_ratio == pytest.approx(slow.limit_ratio, rel=1e-12, abs=0.0)
+    np.testing.assert_allclose(fast.jerks, slow.jerks, rtol=1e-12, atol=0.0)
+    np.testing.assert_allclose(fast.states, slow.states, rtol=1e-12, atol=1e-15)
+
+
+def end_state(v_dir, a_dir, speed_mps, accel_mps2) -> np.ndarray:
+    """A realistic candidate end state: speed and acceleration magnitudes along (normalised) directions."""
+    v, a = np.asarray(v_dir, dtype=float), np.asarray(a_dir, dtype=float)
+    v = v / np.linalg.norm(v) * speed_mps if np.linalg.norm(v) > 1e-6 else np.zeros(3)
+    a = a / np.linalg.norm(a) * accel_mps2 if np.linalg.norm(a) > 1e-6 else np.zeros(3)
+    return state(v, a)
+
+
+CONFIGS = [CONFIG, BrakingConfig(grid_step_s=0.01, max_stage_s=0.3),        # a short grid: often no feasible T
+           BrakingConfig(limits=VehicleLimits(0.5, 0.5, 1.0), grid_step_s=0.02, limit_rel_tol=0.0)]
+
+
+@settings(max_examples=150, deadline=None)
+@given(vectors, vectors, st.floats(0.0, 1.5), st.floats(0.0, 3.0), st.sampled_from(range(len(CONFIGS))))
+def test_the_kernel_decides_as_the_numpy_reference(v_dir, a_dir, speed, accel, config_index):
+    config = CONFIGS[config_index]
+    x = end_state(v_dir, a_dir, speed, accel)
+    assert_same_tail(braking_tail(x, config), braking_tail_reference(x, config))
+
+
+def test_the_kernel_decides_as_the_numpy_reference_on_seeded_end_states():
+    rng = np.random.default_rng(20261213)
+    directions = rng.normal(size=(300, 2, 3))
+    speeds, accels = rng.uniform(0.0, 1.5, 300), rng.uniform(0.0, 3.0, 300)
+    outcomes = set()
+    for (v_dir, a_dir), speed, accel in zip(directions, speeds, accels):
+        x = end_state(v_dir, a_dir, speed, accel)
+        fast = braking_tail(x)
+        assert_same_tail(fast, braking_tail_reference(x))
+        outcomes.add(fast.within_limits)
+    assert outcomes == {True, False}            # both the first-feasible search and the fallback were compared
+
+
+def test_the_kernel_at_rest_and_within_rest_tol():
+    for x in (state((0, 0, 0)), state((0.5 * REST_TOL, 0.0, 0.0), (0.0, 0.0, -REST_TOL))):
+        fast, slow = braking_tail(x), braking_tail_reference(x)
+        assert fast.empty and slow.empty and fast.limit_ratio == 0.0 and np.array_equal(fast.states, slow.states)
+
+
+@pytest.mark.parametrize("v, a", [
+    ((LIMITS.v_max_mps, 0.0, 0.0), (1.0, 0.0, 0.0)),       # at v_max and still speeding up: one least violation
+    ((1.2, 0.3, 0.0), (2.5, 0.0, 0.0)),
+    ((1.45, 0.0, 0.0), (-1.0, 0.0, 0.0)),                 # above v_max: ‖v0‖/v_max for ~300 T, a tie to the smallest
+    ((1.45, 0.0, 0.0), (0.0, 0.0, 0.0)),
+    ((1.5, 0.0, 0.0), (0.0, 1.0, 0.0)),
+])
+def test_the_kernel_fallback_when_no_grid_value_is_feasible(v, a):
+    x = state(v, a)
+    fast = braking_tail(x)
+    assert not fast.within_limits and fast.limit_ratio > 1.0
+    assert_same_tail(fast, braking_tail_reference(x))
+    every = limit_ratios(x[3:6], x[6:9], np.arange(1, CONFIG.grid_size + 1) * CONFIG.grid_step_s, LIMITS)
+    assert fast.stage_s == (int(np.argmin(every)) + 1) * CONFIG.grid_step_s
+    assert fast.limit_ratio == pytest.approx(every.min(), rel=1e-12)
+
+
+def test_the_kernel_finds_a_first_feasible_value_beyond_the_first_chunk():
+    """Acceleration along the velocity: the lower bound (jerk and acceleration only) is 40 grid steps short."""
+    x = state((0.6, 0.0, 0.0), (1.0, 0.0, 0.0))
+    k_low = _first_grid_index(x, x, 1.0, CONFIG)
+    fast = braking_tail(x)
+    k = round(fast.stage_s / CONFIG.grid_step_s)
+    assert fast.within_limits and k >= k_low + 16           # the numpy reference's first chunk holds 16 values
+    assert_same_tail(fast, braking_tail_reference(x))
+    below = limit_ratios(x[3:6], x[6:9], np.arange(k_low, k) * CONFIG.grid_step_s, LIMITS)
+    assert (below > 1.0 + CONFIG.limit_rel_tol).all()
+
+
+@pytest.mark.parametrize("speed", [1e-4, 0.3, 0.95, 1.4])
+def test_the_kernel_matches_the_analytic_pure_velocity_ratio(speed):
+    """v0 alone: ‖j‖ = ‖v0‖/T², peak ‖a‖ = ‖v0‖/T, speed falls from ‖v0‖ monotonically."""
+    v0 = speed * np.array([0.48, -0.6, 0.64])
+    fast, slow = braking_tail(state(v0)), braking_tail_reference(state(v0))
+    t = fast.stage_s
+    expected = max(speed / t ** 2 / LIMITS.j_max_mps3, speed / t / LIMITS.a_max_mps2, speed / LIMITS.v_max_mps)
+    assert fast.limit_ratio == pytest.approx(expected, rel=1e-12) and fast.within_limits
+    assert_same_tail(fast, slow)
+
+
+@pytest.mark.parametrize("speed", [1e150, 1e200])
+def test_a_state_too_large_to_brake_is_refused_naming_the_state(speed):
+    """1e150 m/s: the quartic's coefficients overflow; 1e200 m/s: already ‖v‖ does."""
+    with pytest.raises(InputError) as info, np.errstate(over="raise"):     # and no overflow warning on the way
+        braking_tail(state((speed, 0.0, 0.0)))
+    assert info.value.field == "state"
+    with pytest.raises(InputError), np.errstate(over="ignore"):     # numpy's reference overflows on the way
+        braking_tail_reference(state((speed, 0.0, 0.0)))

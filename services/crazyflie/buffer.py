@@ -262,9 +262,11 @@ class TrajectoryBuffer:
 
 
 def warm_up() -> None:
-    """Run the exact-extrema kernels the range check uses once, so their compilation (or cache load) happens before
-    the first plan arrives rather than inside a 10 ms tick."""
-    _range_violation(Trajectory.from_plan(np.zeros(9), 0.0, 0.05, np.ones((2, 3))), BufferConfig())
+    """Run the kernels every incoming plan needs once (the range check's exact extrema, its braking tail), so that
+    their compilation (or cache load) happens before the first plan arrives rather than inside a 10 ms tick."""
+    config = BufferConfig()
+    _range_violation(Trajectory.from_plan(np.zeros(9), 0.0, 0.05, np.ones((2, 3))), config)
+    braking_tail(np.array([0.0, 0.0, 1.0, 0.5, 0.2, 0.0, 0.3, 0.0, 0.0]), config.braking)
 
 
 def _range_violation(traj: Trajectory, config: BufferConfig) -> str:

@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
     parser.add_argument("--field-id", required=True, metavar="ID", help="id of the served guidance field")
     parser.add_argument("--method", choices=sorted(FIELD_METHOD), default="hf")
+    parser.add_argument("--no-prepare", action="store_true",
+                        help="plan every cycle on its own critical path instead of preparing it once the previous "
+                             "answer is in (the baseline of bench/runtime.py --no-prepare)")
     add_realtime_flag(parser, "planner")
     return parser
 
@@ -139,7 +142,7 @@ def _check_field(ctx: ServiceContext, node: PlannerNode, client: FieldClient) ->
         ctx.log.warning("field %r: %s", node.field_id, exc)
 
 
-def serve(ctx: ServiceContext, node: PlannerNode) -> None:
+def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> None:
     for name in REPORTED_COUNTERS:
         ctx.counters.increment(name, 0)
     clients = {node.field_id: FieldClient(ctx.session, node.field_id)}
@@ -178,7 +181,8 @@ def serve(ctx: ServiceContext, node: PlannerNode) -> None:
                 # Idle until the next deadline anyway: take this candidate's answer now and prepare the next
                 # cycle's plan.
                 _take_answers(node, answers, VERDICT_GRACE_S)
-                _prepare(ctx, node, directions, cycle_start_ns + node.config.period_ns)
+                if prepare:
+                    _prepare(ctx, node, directions, cycle_start_ns + node.config.period_ns)
             if loop.missed > reported_missed:
                 ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
                 reported_missed = loop.missed
@@ -204,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             node.warm_up()
             ctx.log.info("planning %s on %s toward %s, guided by field %r", args.method, scene.name,
                          node.goal.center.tolist(), node.field_id)
-            serve(ctx, node)
+            serve(ctx, node, prepare=not args.no_prepare)
     except InputError as exc:
         print(f"planner: error: {exc}", file=sys.stderr)
         return 2
