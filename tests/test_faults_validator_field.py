@@ -81,8 +81,8 @@ def test_validator_outage_candidates_go_unanswered_and_the_planner_says_so(fligh
 @pytest.mark.parametrize("kind", ["kill", "stall"])
 def test_field_outage_no_candidates_and_the_planner_counts_failed_queries(flight, rec, kind):
     fault = flight.fault("field", kind)
-    # A planner cycle without directions yields no candidate (one cycle with directions fetched ahead may still).
-    assert len(rec.candidates_between(fault.start_ns + PREFETCHED_CYCLE_NS, fault.end_ns)) == 0
+    # A planner cycle without directions yields no candidate (one with a plan prepared before the outage may still).
+    assert len(rec.candidates_between(fault.start_ns + PREPARED_CYCLE_NS, fault.end_ns)) == 0
     missed = sum(rec.counter_rise("planner", name, fault.start_ns, fault.end_ns + 1_000_000_000)
                  for name in ("field_timeouts", "field_errors"))
     assert missed >= 10, missed
