@@ -97,8 +97,9 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
 
     Runtime defaults (peer mode, 1 s lease, reconnect every 100 ms) replace Zenoh's built-in values only where the
     file does not set them.
-    Explicit --connect/--listen endpoints replace the file's and switch multicast scouting off: the topology is
-    then exactly what the flags say.
+    Explicit --connect/--listen endpoints replace the file's and switch scouting off, multicast and gossip (whose
+    autoconnect would dial peers the flags leave to the other side): the topology is then exactly what the flags
+    say.
     """
     if args.config:
         try:
@@ -120,6 +121,7 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
                 raise InputError(flag, endpoints, _first_line(exc)) from None
     if args.connect or args.listen:
         config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", "false")
     return config
 
 

@@ -157,8 +157,13 @@ def _zenoh_args(config: StackConfig, name: str) -> list[str]:
     if config.routing is not None:
         host = config.routing.host_of(name)
         return ["--config", str(config.routing.clients_dir / f"{name}.json5"), "--connect", host.local_endpoint]
-    others = [endpoint(p) for other, p in config.ports.items() if other != name] + [endpoint(config.monitor_port)]
-    return ["--listen", endpoint(config.ports[name])] + [arg for e in others for arg in ("--connect", e)]
+    # One connection per pair, dialled by the later of the two in the start order (each listens on its own port, a
+    # restarted one dials the earlier ones again, the later ones redial it): two peers that dial each other race on
+    # every reconnect. Measured after a 2.5 s SIGSTOP of one of two peers: queries answered again within 0.2 s in
+    # 30 of 30 trials dialled one way, 2.2–2.4 s in 2 of 35 dialled both ways; in the stack, once, never.
+    earlier = config.order[:config.order.index(name)]
+    dialled = [endpoint(config.ports[other]) for other in earlier] + [endpoint(config.monitor_port)]
+    return ["--listen", endpoint(config.ports[name])] + [arg for e in dialled for arg in ("--connect", e)]
 
 
 def _prefix(config: StackConfig, name: str) -> list[str]:

@@ -24,12 +24,23 @@ def test_routed_services_are_clients_of_their_hosts_router_with_their_role_confi
         assert spare.count("--config") == 1 and "spare-zenoh.json5" not in " ".join(spare)
 
 
-def test_the_default_mesh_is_unchanged(tmp_path):
+def test_the_default_mesh_dials_each_pair_once(tmp_path):
+    """Without routing: every service listens on its own port and dials the services started before it and the
+    launcher, so each pair has exactly one connection, opened by the later one."""
     config = arena_config(tmp_path)
     command = service_command(config, "planner")
     assert "--config" not in command and command.count("--listen") == 1
-    assert command.count("--connect") == len(SERVICE_ORDER)       # the five others and the launcher
     assert spare_command(config, "planner")[-2:] == ["--config", str(tmp_path / "spare-zenoh.json5")]
+    dialled_by = {}
+    for name in config.order:
+        command = service_command(config, name)
+        assert command[command.index("--listen") + 1] == f"tcp/127.0.0.1:{config.ports[name]}"
+        dialled_by[name] = {command[i + 1] for i, arg in enumerate(command) if arg == "--connect"}
+        assert f"tcp/127.0.0.1:{config.monitor_port}" in dialled_by[name]
+    for i, a in enumerate(config.order):
+        for b in config.order[i + 1:]:
+            assert f"tcp/127.0.0.1:{config.ports[a]}" in dialled_by[b], (b, a)
+            assert f"tcp/127.0.0.1:{config.ports[b]}" not in dialled_by[a], (a, b)
 
 
 def test_a_host_prefix_wraps_its_services_and_its_router(tmp_path):

@@ -75,8 +75,12 @@ def test_config_explicit_endpoints_switch_scouting_off():
     assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7000"]
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7001"]
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(config.get_json("scouting/gossip/enabled")) is False      # no autoconnect beyond the flags
     only_listen = rt.zenoh_config(parse("--listen", "tcp/127.0.0.1:7001"))
     assert json.loads(only_listen.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(only_listen.get_json("scouting/gossip/enabled")) is False
+    assert rt.zenoh_config(parse()).get_json("scouting/gossip/enabled") \
+        == zenoh.Config().get_json("scouting/gossip/enabled")                    # no flags: Zenoh's default
 
 
 def test_config_file_first_then_flags(tmp_path):
