@@ -33,9 +33,10 @@ differences between processes are meaningful. Definitions (flight):
   (`planner_preparation`, from the planner's last Status) says which path the distribution describes.
   `--no-prepare` flies the planner with its `--no-prepare`: every cycle on the critical path (the baseline).
 Reconnect (`--reconnect`): a publisher peer in a child process, the benchmark's session subscribing, linked
-either both ways (`mesh`: each listens and connects to the other, as the stack's services) or one way
-(`connect_only`: the subscriber connects, the publisher only listens, as a client of a router or of a peer on
-another host that cannot connect back). The child is stalled (SIGSTOP for longer than the lease, SIGCONT) and
+either both ways (`mesh`: each listens and connects to the other, as the stack's services did until they dialled
+each pair once) or one way (`connect_only`: the subscriber connects, the publisher only listens, as the stack's
+services now — the later-started dials — and a client of a router or a peer on another host that cannot connect
+back). The child is stalled (SIGSTOP for longer than the lease, SIGCONT) and
 restarted on the same port (kill -9, down 1.5 s, started again); reported: time from SIGCONT / from the new
 process's session open to the first sample received, with Zenoh's default connect retry (1 s, doubling to 4 s)
 and with the runtime's (common.runtime.RETRY_PERIOD_MS).

@@ -150,9 +150,12 @@ def test_published_traffic_reaches_a_foxglove_client(processes, field_file):
     endpoint = free_endpoint()
     session = listening_session(endpoint)
     try:
-        processes.start("services.field", "--connect", endpoint, "--field", f"main={field_file}",
-                        "--log-level", "warning")
-        proc = processes.start("services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
+        # The topology is exactly the flags (no gossip): the viz dials the field it queries as well as the test.
+        field_endpoint = free_endpoint()
+        processes.start("services.field", "--connect", endpoint, "--listen", field_endpoint,
+                        "--field", f"main={field_file}", "--log-level", "warning")
+        proc = processes.start("services.viz", "--connect", endpoint, "--connect", field_endpoint,
+                               "--host", "127.0.0.1", "--port", "0",
                                "--scene", str(ARENA), "--slice-period", "0.2", "--log-level", "warning")
         port = serving_port(proc)
         wanted = {"viz/cf1/vehicle", "viz/cf1/planned_path", "viz/scene", "viz/cf1/field_slice", "viz/cf1/status",
