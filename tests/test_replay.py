@@ -3,10 +3,10 @@ times as its explicit clock and an in-process direction provider built from the 
 planner process published (same t0, x0 source, x0 and jerks to 1e-9; plan ids aside).
 
 What the node saw, and when. The planner process stamps a cycle (`candidate.stamp_ns` = the `now_ns` it passes to
-`PlannerNode.cycle`), then takes the latest pose it has received and the verdicts waiting, waiting up to
-VERDICT_GRACE_S for the verdict of its previous candidate. Which messages had reached it is not recorded, so it is
-reconstructed from the publishers' own stamps (`stamp_ns`: wall clock, one host): a pose published by the cycle's
-stamp, a verdict by the stamp (by the stamp + grace for the awaited one). The recorder's log times cannot stand in:
+`PlannerNode.cycle`), then takes the latest pose it has received and the answers waiting, without waiting (it
+waited for the previous candidate's answer right after publishing it). Which messages had reached it is not
+recorded, so it is reconstructed from the publishers' own stamps (`stamp_ns`: wall clock, one host): a pose or a
+verdict published by the cycle's stamp. The recorder's log times cannot stand in:
 they are its receive times, and a recorder starved of CPU receives in bursts (measured: 115 ms late on a loaded
 2-core machine, verdicts logged after the next candidate). A message published less than DELIVERY_BOUND_S before its
 cutoff may still have been in flight; when the first diverging cycle has such an input, the replay is re-run with
@@ -39,7 +39,6 @@ from common.scene import Scene, load_scene
 from common.topics import render, status_key
 from services.field.build import build_field
 from services.field.fieldfile import Field
-from services.planner.__main__ import VERDICT_GRACE_S
 from services.field.client import FieldTimeout
 from services.planner.config import PlannerConfig
 from services.planner.node import PlannerNode, PlannerNodeConfig
@@ -53,7 +52,6 @@ FIELD_ID = "main"                   # services.stack.FIELD_ID: the id the planne
 EXACT = 1e-9
 # Publish → receive on loopback Zenoh: median 0.1–0.2 ms, p99 ≤ 0.5 ms idle; a few ms on a loaded machine.
 DELIVERY_BOUND_NS = 5_000_000
-GRACE_NS = round(VERDICT_GRACE_S * 1e9)
 MAX_FLIPS = 8
 
 
@@ -113,15 +111,13 @@ def cycle_inputs(log: FlightLog) -> list[CycleInputs]:
         now = candidate.stamp_ns
         upto = int(np.searchsorted(pose_stamps, now, side="right"))
         ambiguous = ["pose"] if upto > 0 and now - pose_stamps[upto - 1] < DELIVERY_BOUND_NS else []
-        awaited = log.candidates[k - 1].plan_id if k > 0 else None
         delivered = []
         for i, verdict in enumerate(log.verdicts):
             if i in given:
                 continue
-            cutoff = now + GRACE_NS if verdict.plan_id == awaited else now
-            if verdict.stamp_ns <= cutoff:
+            if verdict.stamp_ns <= now:
                 delivered.append(i)
-            if abs(cutoff - verdict.stamp_ns) < DELIVERY_BOUND_NS:
+            if abs(now - verdict.stamp_ns) < DELIVERY_BOUND_NS:
                 ambiguous.append(f"verdict:{i}")
         given.update(delivered)
         out.append(CycleInputs(upto, tuple(delivered), tuple(ambiguous)))

@@ -33,8 +33,9 @@ STATUS_PERIOD_S = 1.0
 FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
 GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
 FIELD_CHECK_TIMEOUT_S = 1.0     # the start-up check of the planner's own field (start-up may take a little)
-# At a cycle's start the answer to the previous candidate may still be on its way (a loaded core): wait this long
-# for it rather than count it unanswered — the plan still starts one period after the cycle, so there is time.
+# After publishing a candidate the loop waits this long for its whole answer, then prepares the next cycle from
+# what it has. The next cycle takes what has come since without waiting: an answer later than a period is the
+# validator's stall, and a second wait there would only delay every cycle while the validator is gone.
 VERDICT_GRACE_S = 0.04
 # Counters every Status carries from the start, so that a zero is visible as a zero.
 REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered", "failed_solves",
@@ -169,7 +170,7 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
             for pose in drain(poses, Pose, ctx.counters):
                 node.on_pose(pose)
             _take_goals(ctx, node, goals)
-            _take_answers(node, answers, VERDICT_GRACE_S)
+            _take_answers(node, answers, 0.0)
             try:
                 candidate = node.cycle(cycle_start_ns, directions)
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling
