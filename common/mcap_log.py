@@ -18,6 +18,7 @@ framing is walked first, so the half-written record at the cut is never parsed).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import struct
@@ -202,8 +203,17 @@ def read_messages(path: str | os.PathLike) -> Iterator[LoggedMessage]:
     A truncated file yields everything up to its last complete chunk and then ends; a file that is not MCAP or
     is damaged within its complete records raises InputError naming it.
     """
+    yield from _iter_messages(path, decoded=True)
+
+
+def read_raw_messages(path: str | os.PathLike) -> Iterator[LoggedMessage]:
+    """Like `read_messages`, with every payload as the bytes recorded (for readers that gate them themselves)."""
+    yield from _iter_messages(path, decoded=False)
+
+
+def _iter_messages(path: str | os.PathLike, decoded: bool) -> Iterator[LoggedMessage]:
     source = _checked_path(path)
-    factories = [HfmpcDecoderFactory()]
+    factories = [HfmpcDecoderFactory()] if decoded else []
     with open(source, "rb") as f:
         opened = _open_records(f, source)
         if opened is None:
@@ -212,8 +222,12 @@ def read_messages(path: str | os.PathLike) -> Iterator[LoggedMessage]:
         reader = make_reader(stream, decoder_factories=factories) if complete else NonSeekingReader(
             stream, decoder_factories=factories)
         try:
-            for _schema, channel, message, value in reader.iter_decoded_messages(log_time_order=False):
-                yield LoggedMessage(channel.topic, message.log_time, value)
+            if decoded:
+                for _schema, channel, message, value in reader.iter_decoded_messages(log_time_order=False):
+                    yield LoggedMessage(channel.topic, message.log_time, value)
+            else:
+                for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                    yield LoggedMessage(channel.topic, message.log_time, bytes(message.data))
         except EndOfFile:
             return      # the end of the complete records of a file cut short
         except _CORRUPTION as exc:
@@ -258,10 +272,17 @@ def topic_rates(path: str | os.PathLike) -> dict[str, float]:
             for topic, n in count.items()}
 
 
-def messages_on(path: str | os.PathLike, key: str, message_type: type[M]) -> list[tuple[int, M]]:
-    """(log_time_ns, message) of every well-formed `message_type` message recorded on `key`, in file order."""
+def messages_on(path: str | os.PathLike, key: str, message_type: type[M], gate: Any = None
+                ) -> list[tuple[int, M]]:
+    """(log_time_ns, message) of every well-formed `message_type` message recorded on `key`, in file order. With
+    `gate` (a `common.inbound.InboundGate`) only those it admits at their receive time, as the receiving service's
+    own gate would have: a hostile message in the log is counted there, not used."""
     if message_type not in MESSAGE_TYPES:
         raise InputError("message_type", message_type, "not a message type")
+    if gate is not None:
+        admitted = ((log_ns, gate.admit_bytes(topic, payload, message_type, now_ns=log_ns))
+                    for topic, log_ns, payload in read_raw_messages(path) if topic == key)
+        return [(log_ns, msg) for log_ns, msg in admitted if msg is not None]
     return [(log_ns, value) for topic, log_ns, value in read_messages(path)
             if topic == key and isinstance(value, message_type)]
 
@@ -278,13 +299,18 @@ class PoseLog:
     position_m: np.ndarray          # (M, 3)
     orientation_xyzw: np.ndarray    # (M, 4)
     velocity_mps: np.ndarray        # (M, 3)
+    messages: tuple[Pose, ...]
 
     def __len__(self) -> int:
         return len(self.log_ns)
 
+    def subset(self, keep: np.ndarray) -> PoseLog:
+        """The rows where `keep` (M,) bool is true."""
+        return _subset(self, keep)
 
-def poses(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE) -> PoseLog:
-    rows = messages_on(path, render("pose", vehicle=vehicle), Pose)
+
+def poses(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE, gate: Any = None) -> PoseLog:
+    rows = messages_on(path, render("pose", vehicle=vehicle), Pose, gate)
     msgs = [m for _t, m in rows]
     return PoseLog(
         log_ns=np.array([t for t, _m in rows], dtype=np.int64),
@@ -294,6 +320,7 @@ def poses(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE) -> PoseLog:
         position_m=np.array([m.position_m for m in msgs]).reshape(-1, 3),
         orientation_xyzw=np.array([m.orientation_xyzw for m in msgs]).reshape(-1, 4),
         velocity_mps=np.array([m.velocity_mps for m in msgs]).reshape(-1, 3),
+        messages=tuple(msgs),
     )
 
 
@@ -313,9 +340,25 @@ class PlanLog:
     def __len__(self) -> int:
         return len(self.log_ns)
 
+    def subset(self, keep: np.ndarray) -> PlanLog:
+        """The rows where `keep` (K,) bool is true."""
+        return _subset(self, keep)
 
-def accepted_plans(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE) -> PlanLog:
-    rows = messages_on(path, render("accepted", vehicle=vehicle), Trajectory)
+
+def _subset(log: Any, keep: np.ndarray) -> Any:
+    keep = np.asarray(keep, dtype=bool)
+    if keep.shape != (len(log),):
+        raise InputError("keep", keep.shape, f"must be ({len(log)},) booleans")
+    values = {}
+    for f in dataclasses.fields(log):
+        value = getattr(log, f.name)
+        values[f.name] = value[keep] if isinstance(value, np.ndarray) else tuple(
+            v for v, k in zip(value, keep) if k)
+    return type(log)(**values)
+
+
+def accepted_plans(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE, gate: Any = None) -> PlanLog:
+    rows = messages_on(path, render("accepted", vehicle=vehicle), Trajectory, gate)
     msgs = tuple(m for _t, m in rows)
     return PlanLog(
         log_ns=np.array([t for t, _m in rows], dtype=np.int64),

@@ -8,6 +8,7 @@ it hands its sample or query over (a Zenoh channel, or `QueryWorker`) and return
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import json
 import logging
@@ -26,7 +27,8 @@ from typing import Any, TypeVar
 import zenoh
 
 from common.errors import InputError
-from common.messages import Message, Status, decode, encode, wall_clock_ns
+from common.inbound import EnvelopeConfig, InboundGate
+from common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
 from common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
 
 LEASE_MS = 1000     # a stalled peer is detected after ~lease (SPEC §8.4); Zenoh's own default is 10 s
@@ -36,6 +38,7 @@ LEASE_MS = 1000     # a stalled peer is detected after ~lease (SPEC §8.4); Zeno
 # was up (up to 4 s after a longer outage); with 100 ms, 11-100 ms (bench/runtime.py --reconnect). In the local
 # full mesh both sides connect and the restarted one connects at once: there it was fast either way.
 RETRY_PERIOD_MS = 100
+MAX_ZENOH_MESSAGE_BYTES = MAX_PAYLOAD_BYTES + 65536     # a payload plus the key and Zenoh's own headers
 LOG_LEVELS = ("debug", "info", "warning", "error")
 REALTIME_MODES = ("fifo", "nice", "off")
 # SCHED_FIFO priority of each service whose latency matters (the others run as ordinary processes): the streamer's
@@ -49,6 +52,9 @@ _RUNTIME_DEFAULTS = {
     "transport/link/tx/lease": str(LEASE_MS),
     "connect/retry": json.dumps({"period_init_ms": RETRY_PERIOD_MS, "period_max_ms": RETRY_PERIOD_MS,
                                  "period_increase_factor": 1.0}),
+    # Zenoh drops a bigger message at the receiving link (measured: the link stays up, later messages arrive);
+    # the inbound gate refuses what is bigger than a payload may be.
+    "transport/link/rx/max_message_size": str(MAX_ZENOH_MESSAGE_BYTES),
 }
 
 M = TypeVar("M", bound=Message)
@@ -209,23 +215,68 @@ class Counters:
         return total
 
 
-def decode_or_count(payload: bytes, expected_type: type[M], counters: Counters, key: str) -> M | None:
-    """The decoded message, or None after counting and logging a malformed payload."""
-    try:
-        return decode(payload, expected_type)
-    except InputError as exc:
-        counters.malformed(key, exc)
-        return None
+def admit(gate: InboundGate, sample: Any, expected_type: type[M], now_ns: int | None = None) -> M | None:
+    """The message of a Zenoh sample through `gate`: its size is read before the payload is copied."""
+    payload = sample.payload
+    return gate.admit(str(sample.key_expr), len(payload), payload.to_bytes, expected_type, now_ns)
 
 
-def drain(subscriber: Any, expected_type: type[M], counters: Counters) -> list[M]:
-    """Every sample waiting in a channel subscriber (FifoChannel/RingChannel), decoded; malformed ones counted."""
-    out = []
-    while (sample := subscriber.try_recv()) is not None:
-        msg = decode_or_count(sample.payload.to_bytes(), expected_type, counters, str(sample.key_expr))
-        if msg is not None:
-            out.append(msg)
-    return out
+def guarded(counters: Counters, log: logging.Logger, what: str, handler: Callable[..., None]
+            ) -> Callable[..., None]:
+    """`handler` such that an exception it raises is counted (`internal_errors`) and logged, never propagated:
+    one message must not end a Zenoh callback thread or a service loop."""
+    def run(*args: Any) -> None:
+        try:
+            handler(*args)
+        except Exception:
+            total = counters.increment("internal_errors")
+            if total <= Counters.LOG_FIRST or total % Counters.LOG_EVERY == 0:
+                log.exception("%s failed (internal error #%d)", what, total)
+    return run
+
+
+class Inbox:
+    """Admitted messages handed from Zenoh callbacks to a service loop: bounded, and full it keeps the newest
+    (the oldest is dropped and counted as `dropped_<name>`), so that a flood can delay nothing by more than the
+    inbox's length and the latest real message is never the one lost. The callback only gates and appends."""
+
+    def __init__(self, ctx: ServiceContext, name: str, capacity: int):
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise InputError("capacity", capacity, "must be an integer >= 1")
+        self._ctx, self._name = ctx, name
+        self._items: collections.deque = collections.deque()
+        self._capacity = capacity
+        self._ready = threading.Condition()
+        ctx.counters.increment(f"dropped_{name}", 0)
+
+    def callback(self, expected_type: type[M]) -> Callable[[Any], None]:
+        """A subscriber callback that admits samples of `expected_type` through the context's gate."""
+        def on_sample(sample: Any) -> None:
+            message = admit(self._ctx.gate, sample, expected_type)
+            if message is not None:
+                self.put(message)
+        return guarded(self._ctx.counters, self._ctx.log, f"receiving on {self._name}", on_sample)
+
+    def put(self, item: Any) -> None:
+        with self._ready:
+            if len(self._items) >= self._capacity:
+                self._items.popleft()
+                self._ctx.counters.increment(f"dropped_{self._name}")
+            self._items.append(item)
+            self._ready.notify()
+
+    def get(self, timeout_s: float = 0.0) -> Any | None:
+        """The oldest waiting item, waiting up to `timeout_s` for one; None when none came."""
+        with self._ready:
+            if not self._items and timeout_s > 0:
+                self._ready.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+    def take_all(self) -> list:
+        with self._ready:
+            items = list(self._items)
+            self._items.clear()
+            return items
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -240,6 +291,7 @@ class ServiceContext:
     counters: Counters
     log: logging.Logger
     scheduling: str = "off"          # what apply_realtime could apply: fifo, nice or off
+    gate: InboundGate | None = None  # every inbound message passes it (common.inbound)
     _status_seq: Iterator[int] = field(default_factory=itertools.count)
     _alive_token: Any = None
 
@@ -265,7 +317,8 @@ class ServiceContext:
 
 
 @contextmanager
-def service_session(service: str, args: argparse.Namespace, *, alive: bool = True) -> Iterator[ServiceContext]:
+def service_session(service: str, args: argparse.Namespace, *, alive: bool = True,
+                    envelope: EnvelopeConfig | None = None) -> Iterator[ServiceContext]:
     """Open the Zenoh session of `service`, declare `hfmpc/<v>/<service>/alive`, route SIGINT/SIGTERM to `stop`.
 
     With `alive=False` the token waits for `ctx.declare_alive()`: a service whose peers take the token to mean
@@ -273,7 +326,7 @@ def service_session(service: str, args: argparse.Namespace, *, alive: bool = Tru
     The session is closed on every way out (a process with declared callbacks hangs at exit otherwise), and the
     previous signal handlers are restored. Signal handlers can only be installed from the main thread; from any
     other thread the caller sets `stop` itself. `args.realtime` (`add_realtime_flag`), when there, is applied
-    before the session opens.
+    before the session opens. `envelope` configures `ctx.gate` (default: no workspace known, packet bounds only).
     """
     validate_service(service)
     vehicle = validate_vehicle(args.vehicle)
@@ -288,7 +341,9 @@ def service_session(service: str, args: argparse.Namespace, *, alive: bool = Tru
         except zenoh.ZError as exc:
             raise InputError("zenoh", {"connect": args.connect, "listen": args.listen}, _first_line(exc)) from None
         try:
-            ctx = ServiceContext(service, vehicle, session, stop, Counters(log), log, scheduling)
+            counters = Counters(log)
+            gate = InboundGate(envelope or EnvelopeConfig(), counters, log)
+            ctx = ServiceContext(service, vehicle, session, stop, counters, log, scheduling, gate)
             if alive:
                 ctx.declare_alive()
             yield ctx

@@ -9,14 +9,24 @@ Everything comes from what the recorder wrote, so the summary can be recomputed 
   with no measured pose of the planned span inside an obstacle or outside the workspace (body clearance ≥ 0);
 - QP solve times from the candidates' solve_ms; rejected updates from the verdicts; missed deadlines from the
   last Status counters of the planner and the streamer.
+
+Every recorded message is read through the inbound gate (`common.inbound`) at its receive time, as the services
+read it, and the reference is built from the accepted plans the streamer flew (a setpoint names its plan; a log
+without setpoints: every accepted plan), so a hostile message in the log is counted under `refused_in_log`, never
+used or a traceback. Poses do not pass the pose gate here: a measured pose far from the last one may be a real
+crash, which the summary must see.
 """
 from __future__ import annotations
+
+import collections
+import logging
 
 import numpy as np
 
 from common.geometry import clearance
+from common.inbound import EnvelopeConfig, InboundGate
 from common.mcap_log import accepted_plans, messages_on, poses
-from common.messages import Status, Trajectory, Verdict
+from common.messages import Setpoint, Status, Trajectory, Verdict
 from common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
 from common.reference import ReferenceHistory, plan_tail
 from common.scene import Scene
@@ -30,18 +40,32 @@ def _stats(values: np.ndarray) -> dict[str, float | None]:
             "max": float(np.max(values))}
 
 
-def _last_counters(path, vehicle: str, service: str) -> dict[str, int]:
-    rows = messages_on(path, status_key(vehicle, service), Status)
-    return dict(rows[-1][1].counters) if rows else {}
+class _Tally:
+    def __init__(self):
+        self.counts: collections.Counter = collections.Counter()
+
+    def increment(self, name: str, n: int = 1) -> int:
+        self.counts[name] += n
+        return self.counts[name]
+
+
+def _last_counters(path, vehicle: str, service: str, gate: InboundGate) -> dict[str, int]:
+    rows = [m for _t, m in messages_on(path, status_key(vehicle, service), Status, gate) if m.service == service]
+    return dict(rows[-1].counters) if rows else {}
 
 
 def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
-    plans = accepted_plans(path, vehicle)
-    pose_log = poses(path, vehicle)
-    candidates = [m for _t, m in messages_on(path, render("candidate", vehicle=vehicle), Trajectory)]
-    verdicts = [m for _t, m in messages_on(path, render("verdict", vehicle=vehicle), Verdict)]
-    planner_counters = _last_counters(path, vehicle, "planner")
-    streamer_counters = _last_counters(path, vehicle, "crazyflie")
+    tally = _Tally()
+    gate = InboundGate(EnvelopeConfig.for_scene(scene), tally, logging.getLogger("hfmpc.flight_summary"))
+    flown = {m.plan_id for _t, m in messages_on(path, render("setpoint", vehicle=vehicle), Setpoint, gate)}
+    plans = accepted_plans(path, vehicle, gate)
+    if flown:
+        plans = plans.subset(np.array([pid in flown for pid in plans.plan_id], dtype=bool))
+    pose_log = poses(path, vehicle, gate)
+    candidates = [m for _t, m in messages_on(path, render("candidate", vehicle=vehicle), Trajectory, gate)]
+    verdicts = [m for _t, m in messages_on(path, render("verdict", vehicle=vehicle), Verdict, gate)]
+    planner_counters = _last_counters(path, vehicle, "planner", gate)
+    streamer_counters = _last_counters(path, vehicle, "crazyflie", gate)
     summary: dict = {
         "scene": scene.name,
         "vehicle": vehicle,
@@ -53,6 +77,7 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
                              "crazyflie": int(streamer_counters.get("missed_deadlines", 0))},
         "missions_completed": int(planner_counters.get("missions_completed", 0)),
         "poses": len(pose_log),
+        "refused_in_log": {name: n for name, n in sorted(tally.counts.items()) if n},
     }
     if len(plans) == 0 or len(pose_log) == 0:
         summary.update(success=False, reason="no accepted plan or no pose was recorded")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 import threading
@@ -24,8 +25,9 @@ from pathlib import Path
 import zenoh
 
 from common.errors import InputError
-from common.messages import Status, decode
-from common.runtime import zenoh_config
+from common.inbound import EnvelopeConfig, InboundGate
+from common.messages import Status
+from common.runtime import Counters, admit, guarded, zenoh_config
 from common.scene import load_scene
 from services.field.build import build_field
 from services.field.fieldfile import load_field, save_field
@@ -40,22 +42,30 @@ SCRIPT_JOIN_TIMEOUT_S = 60.0    # a fault script still running this long after t
 
 
 class Monitor:
-    """Latest Status per service and the set of live services, from a Zenoh session (no work in callbacks)."""
+    """Latest Status per service and the set of live services, from a Zenoh session (no work in callbacks). Status
+    messages pass the inbound gate, and one whose `service` is not the one its key names is refused
+    (`status_service_mismatch`): a service speaks only for itself."""
 
     def __init__(self, session: zenoh.Session, vehicle: str):
         self.session = session      # fault scripts declare their own (non-blocking) subscribers on it
         self._lock = threading.Lock()
         self.status: dict[str, Status] = {}
         self.alive: set[str] = set()
+        log = logging.getLogger("hfmpc.launch")
+        self.counters = Counters(log)
+        self._gate = InboundGate(EnvelopeConfig(), self.counters, log)
         self._subs = [
-            session.declare_subscriber(f"hfmpc/{vehicle}/*/status", self._on_status),
+            session.declare_subscriber(f"hfmpc/{vehicle}/*/status",
+                                       guarded(self.counters, log, "reading a status", self._on_status)),
             session.liveliness().declare_subscriber(f"hfmpc/{vehicle}/*/alive", self._on_alive, history=True),
         ]
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            status = decode(sample.payload.to_bytes(), Status)
-        except InputError:
+        status = admit(self._gate, sample, Status)
+        if status is None:
+            return
+        if status.service != str(sample.key_expr).split("/")[2]:
+            self.counters.increment("status_service_mismatch")
             return
         with self._lock:
             self.status[status.service] = status
@@ -224,7 +234,10 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     if stop.is_set() and not failure:
         failure = "interrupted"
     bad_exit = {n: c for n, c in codes.items() if c not in (0, None) and n not in stack.killed}
-    summary = flight_summary(config.log_dir / "flight.mcap", config.scene, config.vehicle)
+    try:
+        summary = flight_summary(config.log_dir / "flight.mcap", config.scene, config.vehicle)
+    except Exception as exc:    # a log the summary cannot read is reported, never a traceback instead of a summary
+        summary = {"success": False, "reason": f"the flight log could not be summarised: {exc!r}"}
     summary["exit_codes"] = codes
     if stack.killed:
         summary["killed_on_purpose"] = sorted(stack.killed)

@@ -146,7 +146,7 @@ def service_args(config: StackConfig, name: str) -> list[str]:
         "validator": ["--scene", scene],
         "mocap_sim": ["--udp", f"127.0.0.1:{config.udp_port}", f"--initial={_xyz([start[0], start[1], 0.0])}",
                       *config.mocap_args],
-        "crazyflie": ["--backend", config.backend, f"--start={_xyz(start)}"]
+        "crazyflie": ["--backend", config.backend, "--scene", scene, f"--start={_xyz(start)}"]
                      + (["--uri", f"udp://127.0.0.1:{config.udp_port}"] if config.backend == "sim" else []),
         "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method, *config.planner_args],
     }[name]

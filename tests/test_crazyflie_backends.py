@@ -219,14 +219,15 @@ def test_radio_flight_sequence_through_the_streamer():
     backend.connect()
     streamer = Streamer(FlightConfig(start_m=(0.0, 0.0, 1.0), takeoff_duration_s=2.0, land_duration_s=2.0),
                         backend, counters(), 1_700_000_000_000_000_000)
-    on_floor = Pose(stamp_ns=1, seq=0, capture_ns=1, position_m=np.array([0.05, -0.05, 0.0]),
+    def on_floor(k: int) -> Pose:
+        return Pose(stamp_ns=k + 1, seq=k, capture_ns=k + 1, position_m=np.array([0.05, -0.05, 0.0]),
                     orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]), velocity_mps=np.zeros(3))
     wall_ns = 1_700_000_000_000_000_000
     manager = MagicMock()
     manager.attach_mock(radio.cf.high_level_commander, "hl")
     manager.attach_mock(radio.cf.commander, "commander")
     for k in range(5):
-        streamer.on_pose(on_floor, k * 0.01)
+        streamer.on_pose(on_floor(k), k * 0.01)
         assert streamer.tick(k * 0.01, wall_ns) is None
     assert streamer.phase == "wait_estimator" and radio.cf.extpos.send_extpose.call_count == 5
     radio.variances({"kalman.varPX": 1e-4, "kalman.varPY": 1e-4, "kalman.varPZ": 1e-4}, n=10)

@@ -303,7 +303,8 @@ def test_every_rejection_names_one_of_the_reasons():
                buffer.offer(plan(buffer.state_at(1.05), 1.05, move_x()), now_s=1.0).reason,          # ok
                buffer.offer(plan(buffer.state_at(1.02), 1.02, move_x()), now_s=1.03).reason,         # out of order
                buffer.offer(plan(off, 1.2, move_x()), now_s=1.1).reason,                             # discontinuous
-               buffer.offer(plan(buffer.state_at(1.2), 1.2, [[0, 0, 99.0]] * 2), now_s=1.1).reason}  # out of range
+               buffer.offer(plan(buffer.state_at(1.2), 1.2, [[0, 0, 99.0]] * 2), now_s=1.1).reason,  # out of range
+               buffer.offer(plan(buffer.state_at(1.6), 1.6, move_x()), now_s=1.1).reason}            # future
     assert reasons == {""} | set(REJECT_REASONS)
 
 

@@ -179,7 +179,7 @@ def test_the_streamer_forwards_every_pose_it_receives_to_the_simulated_vehicle(t
              "--link-log", str(link_log), "--listen", sim_at, "--connect", own, "--log-level", "info"],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["mocap_sim"]),
         "crazyflie": subprocess.Popen(
-            [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--uri", f"udp://127.0.0.1:{udp}",
+            [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
              "--start", "0.5,0.5,0.8", "--takeoff-duration", "1.0", "--connect", own, "--connect", sim_at,
              "--log-level", "info"],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["crazyflie"]),
@@ -255,6 +255,6 @@ def test_real_datagrams_carry_kernel_timestamps():
 @pytest.mark.parametrize("spin_ms", ["-1", "10", "nan"])
 def test_a_bad_spin_is_one_line_and_exit_2(spin_ms, capsys):
     from services.crazyflie.__main__ import main
-    code = main(["--backend", "sim", "--start", "0.5,0.5,0.8", f"--spin-ms={spin_ms}"])
+    code = main(["--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--start", "0.5,0.5,0.8", f"--spin-ms={spin_ms}"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--spin-ms" in err[0]

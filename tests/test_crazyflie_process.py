@@ -67,7 +67,7 @@ class Vehicle:
              "--listen", sim_endpoint, "--connect", self.endpoint, *common],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=self.logs["mocap_sim"])
         self.crazyflie = subprocess.Popen(
-            [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--uri", f"udp://127.0.0.1:{udp}",
+            [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
              "--start", ",".join(map(str, START)), "--takeoff-duration", str(takeoff_s), "--land-duration",
              str(land_s), "--connect", self.endpoint,
              "--connect", sim_endpoint, *common],
@@ -210,8 +210,8 @@ def test_sigterm_lands_the_vehicle_and_exits_cleanly(tmp_path):
 
 @pytest.mark.process
 @pytest.mark.parametrize("module, argv, fragment", [
-    ("services.crazyflie", ["--backend", "sim", "--start", "1,2"], "--start"),
-    ("services.crazyflie", ["--backend", "sim", "--start", "0,0,1", "--uri", "radio://0/80/2M"], "--uri"),
+    ("services.crazyflie", ["--backend", "sim", "--scene", "scenes/arena.toml", "--start", "1,2"], "--start"),
+    ("services.crazyflie", ["--backend", "sim", "--scene", "scenes/arena.toml", "--start", "0,0,1", "--uri", "radio://0/80/2M"], "--uri"),
     ("services.mocap_sim", ["--initial", "0,0,-1"], "floor"),
     ("services.mocap_sim", ["--blackout", "3"], "--blackout"),
 ])

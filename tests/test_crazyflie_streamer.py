@@ -209,12 +209,19 @@ def test_stale_mocap_is_reported(hovering_at_start):
     assert loop.streamer.health(loop.now_s, loop.wall_ns()) == ("ok", "")
 
 
-def test_a_wall_clock_stepped_back_samples_the_oldest_kept_reference(hovering_at_start):
+@pytest.mark.parametrize("step_s", [-5.0, 5.0, 3600.0])
+def test_a_wall_clock_step_never_steps_the_setpoints(hovering_at_start, step_s):
     loop = hovering_at_start
     msg = loop.plan(np.concatenate([START, np.zeros(6)]), loop.now_s, straight_move())
     assert loop.streamer.on_plan(msg, loop.wall_ns()).accepted
-    setpoint = loop.streamer.tick(loop.now_s, loop.wall_ns(loop.now_s - 5.0))
-    assert loop.counters.get("wall_clock_behind") == 1 and np.array_equal(setpoint.position_m, START)
+    before = loop.streamer.tick(loop.now_s, loop.wall_ns())
+    loop.now_s += 0.01
+    after = loop.streamer.tick(loop.now_s, loop.wall_ns(loop.now_s + step_s))
+    step = float(np.linalg.norm(after.position_m - before.position_m))
+    assert step <= 1.4 * 0.01 + 0.005, step
+    assert loop.counters.get("wall_clock_steps") == 1
+    state, fault = loop.streamer.health(loop.now_s, loop.wall_ns(loop.now_s + step_s))
+    assert state == "degraded" and "wall clock" in fault
 
 
 def test_flight_config_is_validated():

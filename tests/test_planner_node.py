@@ -232,6 +232,7 @@ def test_an_accepted_verdict_without_its_plan_changes_nothing(node, scene, direc
         now += PERIOD_NS
         follow(node, now)
         later = node.cycle(now, directions)
+        assert later is not None, (k, node.health, counters.snapshot())
         if k == 0:                                  # still the plan before it
             assert np.allclose(later.x0, state_after(first, 4), rtol=0.0, atol=1e-12)
         node.on_verdict(verdict(later, accepted=False))
@@ -282,7 +283,7 @@ def test_stale_mocap_stops_candidates_until_poses_return(node, scene, directions
     assert node.cycle(T_START_NS + 3 * PERIOD_NS, directions) is None
     assert counters.get("mocap_stale_cycles") == 3 and counters.get("candidates") == 1
     node.on_pose(pose(T_START_NS - 250_000_000, scene.starts[0]))        # older than the latest: ignored
-    assert counters.get("stale_poses") == 1
+    assert counters.get("poses_refused_non_monotone") == 1
 
 
 def test_a_measured_deviation_beyond_the_threshold_replans_from_the_measurement(node, scene, directions):
@@ -291,8 +292,8 @@ def test_a_measured_deviation_beyond_the_threshold_replans_from_the_measurement(
     now = T_START_NS + PERIOD_NS
     capture = now - 20_000_000
     reference = node.reference.state_at(capture)
-    for offset_m, source in ((0.14, "reference"), (0.16, "measured")):
-        node.on_pose(pose(capture, reference[0:3] + [0.0, offset_m, 0.0], reference[3:6]))
+    for k, (offset_m, source) in enumerate(((0.14, "reference"), (0.16, "measured"))):
+        node.on_pose(pose(capture + k, reference[0:3] + [0.0, offset_m, 0.0], reference[3:6]))
         candidate = node.cycle(now, directions)
         assert candidate.x0_source == source
         if source == "reference":
@@ -364,11 +365,13 @@ def closed_loop(node: PlannerNode, scene, directions, cycles: int, *, lose_candi
     now = T_START_NS
     for k in range(cycles):
         if node.reference.latest is None:
-            node.on_pose(pose(now, scene.starts[0]))
+            measured = pose(now, scene.starts[0])
         else:
             state = node.reference.state_at(now)
             offset = [0.0, 0.0, 0.2] if k == kick_at else [0.0, 0.0, 0.0]
-            node.on_pose(pose(now, state[0:3] + offset, state[3:6]))
+            measured = pose(now, state[0:3] + offset, state[3:6])
+        node.on_pose(measured)
+        validator.on_pose(measured)
         candidate = node.cycle(now, directions)
         if candidate is not None:
             candidates.append(candidate)
@@ -442,7 +445,7 @@ def test_bad_configuration_is_refused(scene, counters):
 def fly_cycles(node: PlannerNode, directions, *, prepare: bool, cycles: int = 8,
                deviate_at: int | None = None) -> list[Trajectory]:
     """A first plan, then `cycles` cycles on perfect tracking (each answered accepted), preparing each cycle once
-    the previous answer is in when `prepare`; at cycle `deviate_at` the pose is 0.3 m off (a measured replan)."""
+    the previous answer is in when `prepare`; at cycle `deviate_at` the pose is 0.25 m off (a measured replan)."""
     scene = node._scene
     out = [first_plan(node, scene, directions)]
     answer(node, out[-1])
@@ -454,7 +457,7 @@ def fly_cycles(node: PlannerNode, directions, *, prepare: bool, cycles: int = 8,
         follow(node, now)
         if k == deviate_at:
             state = node.reference.state_at(now)
-            node.on_pose(pose(now, state[0:3] + np.array([0.0, 0.3, 0.0]), state[3:6]))
+            node.on_pose(pose(now + 1, state[0:3] + np.array([0.0, 0.25, 0.0]), state[3:6]))
         out.append(node.cycle(now, directions))
         answer(node, out[-1])
     return out
@@ -524,7 +527,7 @@ def test_nothing_is_prepared_when_the_next_start_is_not_foreseeable(node, scene,
     answer(node, first)
     now = T_START_NS + PERIOD_NS
     state = node.reference.state_at(now)
-    node.on_pose(pose(now, state[0:3] + np.array([0.0, 0.3, 0.0]), state[3:6]))
+    node.on_pose(pose(now - 1, state[0:3] + np.array([0.0, 0.25, 0.0]), state[3:6]))
     assert not node.prepare(now, directions)        # the latest pose already asks for a measured replan
 
     def failing(points):

@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 
 from common import runtime as rt
 from common.errors import InputError
-from common.messages import Goal, Status, decode, encode
+from common.inbound import EnvelopeConfig, InboundGate
+from common.messages import Goal, Status, decode, encode, wall_clock_ns
 from loopback import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -265,13 +266,19 @@ def test_counters_are_thread_safe():
     assert counters.get("n") == 20000
 
 
-def test_decode_or_count():
+def test_guarded_counts_an_exception_and_goes_on():
     counters = rt.Counters(logging.getLogger("hfmpc.test"))
-    goal = Goal(stamp_ns=1, seq=2, center_m=[1, 2, 3], radius_m=0.3, field_id="f")
-    assert rt.decode_or_count(encode(goal), Goal, counters, "k") == goal
-    assert rt.decode_or_count(b"\xff\x00", Goal, counters, "k") is None
-    assert rt.decode_or_count(encode(goal), Status, counters, "k") is None
-    assert counters.get("malformed") == 2
+    calls = []
+
+    def handler(x):
+        calls.append(x)
+        if x < 0:
+            raise ValueError("boom")
+
+    guarded = rt.guarded(counters, logging.getLogger("hfmpc.test"), "handling", handler)
+    for x in (1, -1, 2):
+        guarded(x)
+    assert calls == [1, -1, 2] and counters.get("internal_errors") == 1
 
 
 # ---------------------------------------------------------------------------------------------------- sessions
@@ -314,7 +321,8 @@ def _published(ctx: rt.ServiceContext, statuses) -> bool:
         return False
     status = decode(sample.payload.to_bytes(), Status)
     assert str(sample.key_expr) == "hfmpc/cf9/planner/status"
-    assert (status.service, status.state, status.counters) == ("planner", "degraded", {"cycles": 7})
+    assert (status.service, status.state) == ("planner", "degraded")
+    assert status.counters["cycles"] == 7 and status.counters["refused_replay"] == 0
     assert status.fault == "x" * 2000
     return True
 
@@ -360,24 +368,30 @@ def test_service_session_refuses_busy_listen_port_and_unknown_service():
     assert info.value.field == "service"
 
 
-def test_drain_decodes_samples_and_counts_malformed():
+def test_an_inbox_admits_through_the_gate_and_keeps_the_newest():
     endpoint = free_endpoint()
-    counters = rt.Counters(logging.getLogger("hfmpc.test"))
-    goal = Goal(stamp_ns=1, seq=0, center_m=[1, 2, 3], radius_m=0.3, field_id="f")
+    log = logging.getLogger("hfmpc.test")
+    counters = rt.Counters(log)
+    ctx = argparse.Namespace(counters=counters, log=log, gate=InboundGate(EnvelopeConfig(), counters, log))
+    inbox = rt.Inbox(ctx, "goals", capacity=2)
+    key = "hfmpc/cf1/mission/goal"
+
+    def goal(seq: int) -> Goal:
+        return Goal(stamp_ns=wall_clock_ns(), seq=seq, center_m=[1, 2, 3], radius_m=0.3, field_id="f")
+
     with peer(listen=endpoint) as sub_side, peer(connect=endpoint) as pub_side:
-        sub = sub_side.declare_subscriber("hfmpc/cf1/mission/goal", zenoh.handlers.FifoChannel(64))
+        sub_side.declare_subscriber(key, inbox.callback(Goal))
         # until the subscription has reached the publisher, puts go nowhere: probe first
-        assert wait_for(lambda: pub_side.put("hfmpc/cf1/mission/goal", encode(goal)) or bool(
-            rt.drain(sub, Goal, counters)))
+        assert wait_for(lambda: pub_side.put(key, encode(goal(0))) or inbox.get() is not None)
         time.sleep(0.05)
-        rt.drain(sub, Goal, counters)
-        pub_side.put("hfmpc/cf1/mission/goal", encode(goal))
-        pub_side.put("hfmpc/cf1/mission/goal", b"\x93hostile")
-        pub_side.put("hfmpc/cf1/mission/goal", encode(goal))
-        received: list[Goal] = []
-        assert wait_for(lambda: received.extend(rt.drain(sub, Goal, counters)) or len(received) >= 2)
-        assert received == [goal, goal] and counters.get("malformed") == 1
-        assert rt.drain(sub, Goal, counters) == []
+        inbox.take_all()
+        first = goal(1)
+        for payload in (encode(first), b"\x93hostile", encode(first), encode(goal(2)), encode(goal(3))):
+            pub_side.put(key, payload)
+        assert wait_for(lambda: counters.get("dropped_goals") >= 1)
+        assert [g.seq for g in inbox.take_all()] == [2, 3]     # full: the oldest went
+        assert counters.get("malformed") == 1 and counters.get("refused_replay") == 1
+        assert inbox.get() is None
 
 
 # ---------------------------------------------------------------------------------------------------- query worker

@@ -10,7 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.messages import Status, Trajectory, Verdict, decode, encode
+from common.messages import Pose, Status, Trajectory, Verdict, decode, encode
 from common.runtime import Counters
 from common.scene import load_scene
 from common.reference import plan_tail
@@ -46,9 +46,17 @@ def counters() -> Counters:
     return Counters(logging.getLogger("hfmpc.test-validator-node"))
 
 
+def hover_pose(capture_ns: int, position=START) -> Pose:
+    return Pose(stamp_ns=capture_ns, seq=0, capture_ns=capture_ns, position_m=np.asarray(position, float),
+                orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]), velocity_mps=np.zeros(3))
+
+
 @pytest.fixture
 def node(geometry, counters) -> ValidatorNode:
-    return ValidatorNode(geometry, counters)
+    """A validator that has seen the vehicle hover at START (replans from the measured state start there)."""
+    node = ValidatorNode(geometry, counters)
+    node.on_pose(hover_pose(EPOCH_NS + 10 * STAGE_NS))
+    return node
 
 
 # ---------------------------------------------------------------------------------------------------- verdicts
@@ -105,8 +113,33 @@ def test_stale_and_future_candidates(node):
     assert not stale.accepted and stale.failed == ("stale",)
     assert stale.worst["stale"] == pytest.approx(0.06, abs=1e-9)
     assert node.on_candidate(plan(2, t0, at_rest(START), source="measured"), t0 + 40_000_000)[0].accepted
-    future = node.on_candidate(plan(3, t0 + 6 * STAGE_NS, at_rest(START), source="measured"), t0)[0]
-    assert future.accepted and future.worst["stale"] == pytest.approx(-0.3, abs=1e-9)
+    ahead = node.on_candidate(plan(3, t0 + 3 * STAGE_NS, at_rest(START), source="measured"), t0)[0]
+    assert ahead.accepted and ahead.worst["future"] == pytest.approx(0.15, abs=1e-9)
+    future = node.on_candidate(plan(4, t0 + 3600 * 10 ** 9, at_rest(START), source="measured"), t0)[0]
+    assert not future.accepted and future.failed == ("future",)
+
+
+def test_a_measured_start_must_lie_at_the_latest_pose(node, counters):
+    t0 = EPOCH_NS + 10 * STAGE_NS
+    far = plan(1, t0, at_rest(START + [0.2, 0.0, 0.0]), source="measured")
+    verdict, accepted = node.on_candidate(far, t0)
+    assert not verdict.accepted and verdict.failed == ("measured_start",) and accepted is None
+    assert verdict.worst["measured_start"] == pytest.approx(0.2, abs=1e-9)
+    near = plan(2, t0, at_rest(START + [0.1, 0.0, 0.0]), source="measured")
+    assert node.on_candidate(near, t0)[0].accepted
+    blind = ValidatorNode(node.geometry, counters)           # no pose yet: nothing to compare a measured start with
+    assert blind.on_candidate(near, t0)[0].failed == ("measured_start",)
+    old = plan(3, t0 + 20 * STAGE_NS, at_rest(START), source="measured")
+    assert node.on_candidate(old, t0 + 20 * STAGE_NS)[0].failed == ("measured_start",)   # the pose is 1 s old
+
+
+def test_teleported_and_replayed_poses_are_refused(node, counters):
+    node.on_pose(hover_pose(EPOCH_NS + 10 * STAGE_NS))                       # a replay
+    node.on_pose(hover_pose(EPOCH_NS + 11 * STAGE_NS, START + [1.0, 0, 0]))  # a teleport
+    node.on_pose(hover_pose(EPOCH_NS + 11 * STAGE_NS, [9.0, 0.0, 0.5]))      # outside the arena
+    assert counters.get("poses_refused_non_monotone") == 1
+    assert counters.get("poses_refused_teleport") == 1
+    assert counters.get("poses_refused_outside_workspace") == 1
 
 
 def test_a_candidate_starting_before_the_executing_plan_is_out_of_order(node, counters):
@@ -124,16 +157,24 @@ def test_limits_and_obstacles_are_checked(node):
     verdict = node.on_candidate(plan(1, EPOCH_NS, at_rest(START), too_hard, "measured"), EPOCH_NS)[0]
     assert not verdict.accepted and "jerk" in verdict.failed and verdict.worst["jerk"] == pytest.approx(7.0)
     in_box = at_rest(np.array([-0.6, -0.6, 0.5]))          # inside straw-box-1
+    node = seen_at(node.geometry, in_box[0:3])
     verdict = node.on_candidate(plan(2, EPOCH_NS, in_box, source="measured"), EPOCH_NS)[0]
     assert not verdict.accepted and "obstacles" in verdict.failed and verdict.worst["obstacles"] < 0.0
 
 
 # ---------------------------------------------------------------------------------------------------- payloads
 
+def seen_at(geometry: ValidatorGeometry, position=START, capture_ns: int = EPOCH_NS) -> ValidatorNode:
+    """A fresh validator whose latest pose is a hover at `position`."""
+    node = ValidatorNode(geometry, Counters(logging.getLogger("hfmpc.test-validator-node")))
+    node.on_pose(hover_pose(capture_ns, position))
+    return node
+
+
 def test_payloads_decode_to_the_same_verdicts(geometry):
     first = plan(1, EPOCH_NS, at_rest(START), source="measured")
-    by_message = ValidatorNode(geometry, Counters(logging.getLogger("a"))).on_candidate(first, EPOCH_NS)
-    by_payload = ValidatorNode(geometry, Counters(logging.getLogger("b"))).on_payload(encode(first), EPOCH_NS)
+    by_message = seen_at(geometry).on_candidate(first, EPOCH_NS)
+    by_payload = seen_at(geometry).on_payload(encode(first), EPOCH_NS)
     assert by_payload[0].accepted and by_payload[1] == first
     assert by_payload[0].worst == by_message[0].worst
 
@@ -164,7 +205,7 @@ def test_same_inputs_give_the_same_verdicts(geometry):
               (encode(plan(3, EPOCH_NS + 4 * STAGE_NS, at_rest(START))), EPOCH_NS + 4 * STAGE_NS)]
 
     def replay():
-        node = ValidatorNode(geometry, Counters(logging.getLogger("replay")))
+        node = seen_at(geometry)
         out = []
         for payload, now_ns in inputs:
             verdict, accepted = node.on_payload(payload, now_ns)
@@ -195,10 +236,11 @@ def test_a_continuity_refusal_repeats_the_accepted_record(node):
 
     verdicts, accepted = Recording(), Recording()
     now = time.time_ns()
+    node.on_pose(hover_pose(now))
     first = plan(1, now + 100_000_000, at_rest(START), source="measured")
-    _answer(Context(), node, encode(first), verdicts, accepted)
+    _answer(Context(), node, first, verdicts, accepted)
     assert [decode(p, Trajectory).plan_id for p in accepted.payloads] == [1]
     jumped = plan(2, now + 200_000_000, at_rest(START + [0.3, 0.0, 0.0]))
-    _answer(Context(), node, encode(jumped), verdicts, accepted)
+    _answer(Context(), node, jumped, verdicts, accepted)
     assert decode(verdicts.payloads[-1], Verdict).failed == ("continuity",)
     assert [decode(p, Trajectory).plan_id for p in accepted.payloads] == [1, 1]

@@ -14,17 +14,17 @@ from __future__ import annotations
 
 import argparse
 import math
-import queue
 import sys
 import threading
 import time
 
-import zenoh
-
 from common.errors import InputError
+from common.inbound import EnvelopeConfig
 from common.messages import Pose, Trajectory, encode, wall_clock_ns
-from common.runtime import (RateLoop, ServiceContext, add_realtime_flag, decode_or_count, drain, service_flags,
+from common.pose_gate import PoseGateConfig
+from common.runtime import (Inbox, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
                             service_session)
+from common.scene import Scene, load_scene
 from services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
 from services.crazyflie.buffer import BufferConfig, warm_up
 from services.crazyflie.streamer import FlightConfig, Streamer
@@ -32,17 +32,19 @@ from services.crazyflie.streamer import FlightConfig, Streamer
 RATE_HZ = 100.0
 STATUS_PERIOD_S = 1.0
 SPIN_MS = 1.0               # a timed sleep wakes late by up to ~1 ms on a loaded host: spin the rest
-POSE_INBOX = 16             # poses waiting for the forwarder; beyond that dropped (counted): it has fallen behind
+POSE_INBOX = 16             # poses waiting for the forwarder; beyond that the oldest are dropped (counted)
+PLAN_INBOX = 8              # plans waiting for the next tick (one comes per 100 ms); full, the newest are kept
 # A thread waiting for the GIL gets it after at most this (Python's default is 5 ms): a pose that arrives while the
 # tick runs Python, or a tick due while a pose is forwarded, waits no longer than that.
 SWITCH_INTERVAL_S = 0.0005
-_STOP = object()
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m services.crazyflie", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--backend", choices=BACKENDS, required=True)
+    parser.add_argument("--scene", required=True, metavar="PATH",
+                        help="scene TOML file: its workspace bounds every pose and plan the streamer takes")
     parser.add_argument("--uri", help=f"link URI (default: {DEFAULT_URIS['sim']} for sim, "
                                       f"{DEFAULT_URIS['radio']} for radio)")
     parser.add_argument("--start", required=True, metavar="X,Y,Z",
@@ -68,10 +70,11 @@ def parse_xyz(flag: str, text: str) -> tuple[float, float, float]:
     return values
 
 
-def flight_config(args: argparse.Namespace) -> FlightConfig:
+def flight_config(args: argparse.Namespace, scene: Scene) -> FlightConfig:
     return FlightConfig(start_m=parse_xyz("--start", args.start), yaw_rad=math.radians(args.yaw_deg),
                         takeoff_duration_s=args.takeoff_duration, land_duration_s=args.land_duration,
-                        buffer=BufferConfig(staleness_limit_s=args.staleness_ms / 1e3))
+                        buffer=BufferConfig(staleness_limit_s=args.staleness_ms / 1e3),
+                        pose_gate=PoseGateConfig.for_scene(scene))
 
 
 def spin_seconds(spin_ms: float) -> float:
@@ -81,44 +84,42 @@ def spin_seconds(spin_ms: float) -> float:
 
 
 class PoseForwarder:
-    """Mocap poses to the vehicle on arrival: the Zenoh callback enqueues the payload (never blocks), this thread
-    decodes it and hands it to `streamer.on_pose`, which forwards it to the backend at once."""
+    """Mocap poses to the vehicle on arrival: the Zenoh callback admits the pose (the inbound gate) into an inbox
+    that keeps the newest, this thread hands each to `streamer.on_pose`, which forwards it to the backend at once."""
 
     def __init__(self, ctx: ServiceContext, streamer: Streamer):
         self._ctx, self._streamer = ctx, streamer
-        self._key = ctx.key("pose")
-        self._inbox: queue.Queue = queue.Queue(POSE_INBOX)
+        self.inbox = Inbox(ctx, "poses", POSE_INBOX)
+        self._closing = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pose-forwarder", daemon=True)
         self._thread.start()
 
-    def callback(self, sample: zenoh.Sample) -> None:
-        try:
-            self._inbox.put_nowait(sample.payload.to_bytes())
-        except queue.Full:
-            self._ctx.counters.increment("dropped_poses")
-
     def close(self, timeout_s: float = 2.0) -> None:
         """Forward what is queued, then stop (call it once the subscriber is undeclared)."""
-        self._inbox.put(_STOP, timeout=timeout_s)
+        self._closing.set()
         self._thread.join(timeout_s)
 
     def _run(self) -> None:
-        while (payload := self._inbox.get()) is not _STOP:
-            pose = decode_or_count(payload, Pose, self._ctx.counters, self._key)
-            if pose is None:
-                continue
-            try:
-                self._streamer.on_pose(pose, time.monotonic())
-            except Exception:   # e.g. a radio link that broke: keep forwarding the next ones, but say so
-                self._ctx.counters.increment("pose_forward_errors")
-                self._ctx.log.exception("forwarding pose %d failed", pose.seq)
+        forward = guarded(self._ctx.counters, self._ctx.log, "forwarding a pose",
+                          lambda pose: self._streamer.on_pose(pose, time.monotonic()))
+        while True:
+            pose = self.inbox.get(timeout_s=0.05)
+            if pose is not None:
+                forward(pose)
+            elif self._closing.is_set():
+                return
 
 
 def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3) -> None:
-    plans = ctx.session.declare_subscriber(ctx.key("accepted"), zenoh.handlers.FifoChannel(64))
+    plans = Inbox(ctx, "plans", PLAN_INBOX)
     forwarder = PoseForwarder(ctx, streamer)
-    poses = ctx.session.declare_subscriber(ctx.key("pose"), forwarder.callback)
+    declared = [ctx.session.declare_subscriber(ctx.key("accepted"), plans.callback(Trajectory)),
+                ctx.session.declare_subscriber(ctx.key("pose"), forwarder.inbox.callback(Pose))]
     setpoints = ctx.session.declare_publisher(ctx.key("setpoint"))
+    offer = guarded(ctx.counters, ctx.log, "taking a plan", streamer.on_plan)
+    sent: list = []
+    tick = guarded(ctx.counters, ctx.log, "the 100 Hz tick",
+                   lambda now_s, now_wall_ns: sent.append(streamer.tick(now_s, now_wall_ns)))
     try:
         # Its own stop event: SIGINT/SIGTERM (ctx.stop) starts the landing, the loop ends when the streamer is done.
         loop = RateLoop(1.0 / RATE_HZ, stop=threading.Event(), spin_s=spin_s if ctx.scheduling == "fifo" else 0.0)
@@ -127,11 +128,12 @@ def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3
             now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
             if ctx.stop.is_set() and streamer.phase not in ("landing", "done"):
                 streamer.request_stop(now_s)
-            for plan in drain(plans, Trajectory, ctx.counters):
-                streamer.on_plan(plan, now_wall_ns)
-            setpoint = streamer.tick(now_s, now_wall_ns)
-            if setpoint is not None:
-                setpoints.put(encode(setpoint))
+            for plan in plans.take_all():
+                offer(plan, now_wall_ns, now_s)
+            sent.clear()
+            tick(now_s, now_wall_ns)
+            if sent and sent[0] is not None:
+                setpoints.put(encode(sent[0]))
             if loop.missed > reported_missed:
                 ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
                 reported_missed = loop.missed
@@ -145,20 +147,21 @@ def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3
                 break
     finally:
         setpoints.undeclare()
-        poses.undeclare()
+        for subscriber in declared:
+            subscriber.undeclare()
         forwarder.close()
-        plans.undeclare()
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config = flight_config(args)
+        scene = load_scene(args.scene)
+        config = flight_config(args, scene)
         spin_s = spin_seconds(args.spin_ms)
         uri = check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend])
         warm_up()       # before the liveliness token: alive means ready to stream at full rate
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        with service_session("crazyflie", args) as ctx:
+        with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
             backend = make_backend(args.backend, uri, ctx.counters)
             try:
                 backend.connect()

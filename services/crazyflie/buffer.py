@@ -4,7 +4,8 @@ seconds since the buffer's epoch (a wall-clock instant), then the braking tail o
 
 Semantics (SPEC §8.4):
 - An accepted plan replaces the buffered future from its start time t0 on; what lies before t0 is kept.
-- A plan is rejected when it is stale (t0 older than `staleness_limit_s`, or its horizon already over), out of
+- A plan is rejected when it is stale (t0 older than `staleness_limit_s`, or its horizon already over), for the
+  future (t0 more than `max_lead_s` ahead: taken, it would make every real plan after it out of order), out of
   order (t0 before the start of the plan accepted last), out of range (|p|, |v| beyond the 32.767 m, m/s a
   full-state packet carries; |a| beyond `max_acceleration_mps2`, which keeps the thrust axis within 30° of
   vertical so that attitude and body rates are defined; |j| beyond `max_jerk_mps3`, which with that keeps the body
@@ -40,7 +41,7 @@ from common.reference import at_rest
 from common.trajectory import Trajectory
 from services.crazyflie.flatness import GRAVITY_MPS2
 
-REJECT_REASONS = ("stale", "out_of_order", "out_of_range", "discontinuous")
+REJECT_REASONS = ("stale", "future", "out_of_order", "out_of_range", "discontinuous")
 MODES = ("track", "brake", "hold")          # ReferenceSample.mode, per buffered segment as an index into this
 _TRACK, _BRAKE, _HOLD = range(3)
 PACKABLE_LIMIT = 32.767         # int16 in mm (mm/s, mm/s²): the range of the full-state setpoint packet
@@ -52,6 +53,7 @@ _MAX_JERK_MPS3 = 50.0
 @dataclass(frozen=True)
 class BufferConfig:
     staleness_limit_s: float = 0.1      # a plan whose t0 lies further in the past is stale
+    max_lead_s: float = 0.2             # two planner periods: a plan starting later than that is refused
     continuity_tol: float = 1e-6        # max |x0 − reference(t0)| per state entry (m, m/s, m/s²)
     history_s: float = 1.0              # how much of the past the buffer keeps
     max_acceleration_mps2: float = _MAX_ACCELERATION_MPS2
@@ -61,7 +63,8 @@ class BufferConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.braking, BrakingConfig):
             raise InputError("braking", self.braking, "must be a BrakingConfig")
-        for name in ("staleness_limit_s", "continuity_tol", "history_s", "max_acceleration_mps2", "max_jerk_mps3"):
+        for name in ("staleness_limit_s", "max_lead_s", "continuity_tol", "history_s", "max_acceleration_mps2",
+                     "max_jerk_mps3"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
                     or value <= 0.0:
@@ -190,6 +193,9 @@ class TrajectoryBuffer:
             return Decision(False, "stale", f"plan {plan.plan_id} starts {now_s - t0:.3f} s ago and ends "
                                             f"{now_s - incoming.end_s:+.3f} s from now (limit "
                                             f"{self.config.staleness_limit_s} s)")
+        if t0 > now_s + self.config.max_lead_s:
+            return Decision(False, "future", f"plan {plan.plan_id} starts {t0 - now_s:.3f} s from now (at most "
+                                             f"{self.config.max_lead_s} s)")
         if t0 < self._last_start_s - _TIME_TOL_S:
             return Decision(False, "out_of_order", f"plan {plan.plan_id} starts at {t0:.3f} s, before the plan "
                                                    f"accepted last ({self._last_start_s:.3f} s)")
@@ -212,6 +218,35 @@ class TrajectoryBuffer:
         self._last_start_s = t0
         return Decision(True, "", f"plan {plan.plan_id} replaces the reference from {t0:.3f} s to "
                                   f"{incoming.end_s:.3f} s")
+
+    def brake_from(self, t_s: float) -> None:
+        """Replace the buffered future from `t_s` on with the braking tail of the reference state there (then the
+        hold where it ends): the way out when the reference can no longer be trusted from `t_s` on."""
+        seg = self._segments
+        state = self.state_at(t_s)
+        if seg is None or t_s > seg.end_s - _TIME_TOL_S:
+            return          # holding at rest already
+        tail = braking_tail(state, self.config.braking)
+        kept = seg.truncate(t_s) if t_s > seg.start_s + _TIME_TOL_S else None
+        plan_id = int(self.sample(t_s).plan_id)
+        parts = [] if kept is None else [kept]
+        ids = [] if kept is None else [self._plan_ids[:len(kept)]]
+        modes = [] if kept is None else [self._modes[:len(kept)]]
+        if tail.empty:
+            parts.append(Trajectory(np.array([t_s]), np.array([1e-3]), at_rest(state[0:3])[None, :],
+                                    np.zeros((1, 3))))
+            ids.append(np.array([plan_id]))
+            modes.append(np.array([_HOLD], dtype=np.int8))
+        else:
+            parts.append(tail.trajectory(t_s))
+            ids.append(np.full(len(tail.jerks), plan_id, dtype=np.int64))
+            modes.append(np.full(len(tail.jerks), _BRAKE, dtype=np.int8))
+        self._segments = Trajectory.concatenate(parts)
+        self._plan_ids = np.concatenate(ids).astype(np.int64)
+        self._modes = np.concatenate(modes)
+        self._horizon_end_s = t_s
+        self._hold_state = at_rest(tail.rest_position_m)
+        self._hold_plan_id = plan_id
 
     def prune(self, now_s: float) -> None:
         """Keep between `history_s` and twice that of the past (pruning in batches, not at every call)."""

@@ -24,12 +24,15 @@ import numpy as np
 
 from common.errors import InputError
 from common.messages import Pose, Setpoint, Trajectory
+from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
+from common.inbound import PACKET_LIMIT_M
 from services.crazyflie.backends import Backend
 from services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
 from services.crazyflie.setpoints import make_setpoint
 
 PHASES = ("wait_pose", "wait_estimator", "takeoff", "streaming", "landing", "done")
-NOT_STREAMING = "not_streaming"     # the streamer's own reason to refuse a plan (the buffer has the others)
+NOT_STREAMING = "not_streaming"     # the streamer's own reasons to refuse a plan (the buffer has the others)
+MEASURED_START = "measured_start"
 _LOG_FIRST, _LOG_EVERY = 5, 100     # rejected plans: log the first few, then every n-th
 
 
@@ -42,8 +45,13 @@ class FlightConfig:
     floor_z_m: float = 0.0
     start_xy_tolerance_m: float = 0.3       # how far from below the start the vehicle may stand to take off
     airborne_above_m: float = 0.10          # a first pose this far above the floor: already flying
-    pose_timeout_s: float = 0.25            # mocap older than this is stale (SPEC §8.4)
+    pose_timeout_s: float = 0.25            # mocap older than this is stale
     buffer: BufferConfig = field(default_factory=BufferConfig)
+    pose_gate: PoseGateConfig = field(default_factory=lambda: PoseGateConfig((-PACKET_LIMIT_M,) * 3,
+                                                                             (PACKET_LIMIT_M,) * 3))
+    measured_start_tol_m: float = 0.15      # a replan from the measured state must start this close to the pose
+    step_margin_m: float = 0.005            # setpoint steps: what v_max allows in the elapsed time, plus this
+    clock_slew: float = 0.05                # the sample clock follows the wall clock at most this fast (s/s)
 
     def __post_init__(self) -> None:
         start = np.asarray(self.start_m, dtype=float) if _numeric_sequence(self.start_m) else None
@@ -53,13 +61,15 @@ class FlightConfig:
         for name in ("yaw_rad", "floor_z_m"):
             _finite(name, getattr(self, name))
         for name in ("takeoff_duration_s", "land_duration_s", "start_xy_tolerance_m", "airborne_above_m",
-                     "pose_timeout_s"):
+                     "pose_timeout_s", "measured_start_tol_m", "step_margin_m", "clock_slew"):
             if _finite(name, getattr(self, name)) <= 0.0:
                 raise InputError(name, getattr(self, name), "must be > 0")
         if self.start_m[2] <= self.floor_z_m + self.airborne_above_m:
             raise InputError("start_m", self.start_m, f"z must be above floor + {self.airborne_above_m} m")
         if not isinstance(self.buffer, BufferConfig):
             raise InputError("buffer", self.buffer, "must be a BufferConfig")
+        if not isinstance(self.pose_gate, PoseGateConfig):
+            raise InputError("pose_gate", self.pose_gate, "must be a PoseGateConfig")
 
 
 def _numeric_sequence(value: object) -> bool:
@@ -71,6 +81,40 @@ def _finite(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise InputError(name, value, "must be a finite number")
     return float(value)
+
+
+class SampleClock:
+    """The wall-clock instant the reference is sampled at: monotonic time plus an offset that follows the wall
+    clock at most `slew` seconds per second. A step of the wall clock (NTP, a wrong clock set by hand) therefore
+    never steps the setpoints: it is absorbed gradually, and while the two disagree by more than `STEP_S` plans
+    stamped by the stepped clock are refused as stale or early by the buffer, so the vehicle brakes and holds."""
+
+    STEP_S = 0.05
+
+    def __init__(self, slew: float):
+        self._slew = slew
+        self._offset_ns: int | None = None
+        self._last_s = -math.inf
+        self._now_ns = 0
+        self.stepped = False        # the wall clock is further than STEP_S from the sample clock
+
+    def latest(self, now_wall_ns: int) -> int:
+        return now_wall_ns if self._offset_ns is None else self._now_ns
+
+    def at(self, now_s: float, now_wall_ns: int) -> int:
+        """The sample instant (wall clock ns) of monotonic `now_s`; the offset moves only when time advances."""
+        mono_ns = round(now_s * 1e9)
+        if self._offset_ns is None:
+            self._offset_ns = now_wall_ns - mono_ns
+        elif now_s > self._last_s:
+            error_ns = now_wall_ns - (mono_ns + self._offset_ns)
+            limit_ns = round(self._slew * (now_s - self._last_s) * 1e9)
+            self._offset_ns += max(-limit_ns, min(limit_ns, error_ns))
+            self.stepped = abs(error_ns) > self.STEP_S * 1e9
+        if now_s >= self._last_s:
+            self._last_s = now_s
+            self._now_ns = mono_ns + self._offset_ns
+        return self._now_ns
 
 
 class Streamer:
@@ -89,6 +133,9 @@ class Streamer:
         self._seq = 0
         self._last_plan_id: int | None = None  # the last plan the buffer took
         self._start_fault = ""
+        self._pose_gate = PoseGate(config.pose_gate)
+        self._clock = SampleClock(config.clock_slew)
+        self._last_sample: tuple[float, np.ndarray] | None = None     # (t_s, position) of the last setpoint sent
 
     @property
     def phase(self) -> str:
@@ -108,21 +155,31 @@ class Streamer:
         return self._latest_pose[1]
 
     def on_pose(self, pose: Pose, now_s: float) -> None:
-        """Keep the pose as the latest and forward it to the vehicle (its estimator) at once."""
+        """Keep the pose as the latest and forward it to the vehicle (its estimator) at once, if the pose gate
+        takes it (common.pose_gate: a teleport, a replay or a pose outside the workspace is counted, not used)."""
+        refusal = self._pose_gate.judge(pose)
+        if refusal:
+            self._counters.increment(f"poses_refused_{refusal}")
+            return
         self._latest_pose = (pose, now_s)
         self._counters.increment("poses")
         if self._phase != "done":
             self.backend.forward_pose(pose)
 
-    def on_plan(self, plan: Trajectory, now_wall_ns: int) -> Decision:
+    def on_plan(self, plan: Trajectory, now_wall_ns: int, now_s: float | None = None) -> Decision:
+        """Offer `plan` to the buffer at the sample clock's instant of `now_s` (monotonic; without it, the instant
+        of the last tick, or the wall clock before the first)."""
+        now_ns = self._clock.at(now_s, now_wall_ns) if now_s is not None else self._clock.latest(now_wall_ns)
         if plan.plan_id == self._last_plan_id:
             # the validator said again which plan it holds (it does after a continuity refusal): nothing new
             self._counters.increment("repeated_plans")
             return Decision(True, "", f"plan {plan.plan_id} is the one held already")
         if self._phase != "streaming":
             decision = Decision(False, NOT_STREAMING, f"plan {plan.plan_id} arrived in phase {self._phase}")
+        elif plan.x0_source == "measured" and (problem := self._measured_start_problem(plan, now_ns)):
+            decision = Decision(False, MEASURED_START, f"plan {plan.plan_id}: {problem}")
         else:
-            decision = self.buffer.offer(plan, self.buffer.seconds(now_wall_ns))
+            decision = self.buffer.offer(plan, self.buffer.seconds(now_ns))
         if decision.accepted:
             self._last_plan_id = plan.plan_id
             self._counters.increment("plans_accepted")
@@ -131,6 +188,12 @@ class Streamer:
             if count <= _LOG_FIRST or count % _LOG_EVERY == 0:
                 self._log.warning("rejected (%s #%d): %s", decision.reason, count, decision.detail)
         return decision
+
+    def _measured_start_problem(self, plan: Trajectory, now_ns: int) -> str:
+        problem, _distance = measured_start_problem(plan, self._pose, now_ns,
+                                                    tolerance_m=self.config.measured_start_tol_m,
+                                                    max_pose_age_s=2 * self.config.pose_timeout_s)
+        return problem
 
     def request_stop(self, now_s: float) -> None:
         """Land (if flying) and finish."""
@@ -156,15 +219,19 @@ class Streamer:
             self.backend.stop_motors()
             self._enter("done")
         if self._phase != "streaming":
+            self._last_sample = None
             return None
-        now_b = self.buffer.seconds(now_wall_ns)
-        kept_from = self.buffer.start_s
-        if kept_from is not None and now_b < kept_from:     # the wall clock stepped back behind the kept past
-            self._counters.increment("wall_clock_behind")
-            now_b = kept_from
+        stepped = self._clock.stepped
+        now_b = self.buffer.seconds(self._clock.at(now_s, now_wall_ns))
+        if self._clock.stepped and not stepped:
+            self._counters.increment("wall_clock_steps")
         self.buffer.prune(now_b)
+        sample = self.buffer.sample(now_b)
+        if self._step_refused(sample):
+            self.buffer.brake_from(self._last_sample[0])
+            sample = self.buffer.sample(now_b)
         try:
-            setpoint = make_setpoint(self.buffer.sample(now_b), now_wall_ns, self._seq, self.config.yaw_rad)
+            setpoint = make_setpoint(sample, now_wall_ns, self._seq, self.config.yaw_rad)
             self.backend.send(setpoint)
         except InputError as exc:       # validated plans never get here; say so loudly if one does
             count = self._counters.increment("unsendable_setpoints")
@@ -172,8 +239,32 @@ class Streamer:
                 self._log.error("setpoint not sent (#%d): %s", count, exc)
             return None
         self._seq += 1
+        self._last_sample = (sample.t_s, sample.position_m)
         self._counters.increment("setpoints")
         return setpoint
+
+    def _step_refused(self, sample) -> bool:
+        """The last line: a setpoint may move from the last one only as far as v_max allows in the time between
+        them (+ `step_margin_m`), or onto the vehicle (a replan from the measured state starts where it is). A
+        step beyond that is refused and counted; the reference then brakes from the last setpoint sent."""
+        if self._last_sample is None:
+            return False
+        t_prev, p_prev = self._last_sample
+        allowed = self.config.buffer.braking.limits.v_max_mps * max(sample.t_s - t_prev, 0.0) \
+            + self.config.step_margin_m
+        if float(np.linalg.norm(sample.position_m - p_prev)) <= allowed:
+            return False
+        pose = self._pose
+        if pose is not None:
+            at_t = self.buffer.epoch_ns + round(sample.t_s * 1e9)
+            if float(np.linalg.norm(sample.position_m - predicted_position(pose, at_t))) \
+                    <= self.config.measured_start_tol_m:
+                return False
+        count = self._counters.increment("setpoint_steps_refused")
+        if count <= _LOG_FIRST or count % _LOG_EVERY == 0:
+            self._log.error("setpoint step of %.3f m in %.3f s refused (#%d): braking from the last setpoint",
+                            float(np.linalg.norm(sample.position_m - p_prev)), sample.t_s - t_prev, count)
+        return True
 
     def _enter(self, phase: str, end_s: float = math.inf) -> None:
         self._phase, self._phase_end_s = phase, end_s
@@ -220,10 +311,13 @@ class Streamer:
             return "starting", ""
         if now_s - self._pose_s > self.config.pose_timeout_s:
             return "degraded", f"mocap stale: no pose for more than {self.config.pose_timeout_s} s"
-        if self.buffer.exhausted(self.buffer.seconds(now_wall_ns)):
+        now_b = self.buffer.seconds(self._clock.at(now_s, now_wall_ns))
+        if self._clock.stepped:
+            return "degraded", "the wall clock stepped away from the sample clock: plans wait until it is absorbed"
+        if self.buffer.exhausted(now_b):
             # The text names the hold where the braking tail ends, not the moving reference: Status goes out on
             # every change of the text, and a moving position would make that 100 Hz.
-            sample = self.buffer.sample(self.buffer.seconds(now_wall_ns))
+            sample = self.buffer.sample(now_b)
             hold = self.buffer.sample(self.buffer.rest_s).position_m
             return "degraded", (f"no validated plan: the horizon of plan {sample.plan_id} ran out; braking to a hold "
                                 f"at {np.round(hold, 3).tolist()}")

@@ -13,18 +13,15 @@ one line on stderr, exit 2.
 from __future__ import annotations
 
 import argparse
-import queue
 import sys
 import time
-from collections.abc import Callable
 
 import numpy as np
-import zenoh
 
 from common.errors import InputError
-from common.messages import Goal, Message, Pose, Trajectory, Verdict, encode, wall_clock_ns
-from common.runtime import (RateLoop, ServiceContext, add_realtime_flag, decode_or_count, drain, service_flags,
-                            service_session)
+from common.inbound import EnvelopeConfig
+from common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
+from common.runtime import Inbox, RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
 from common.scene import load_scene
 from services.field.client import FieldClient, FieldQueryError
 from services.planner.node import FIELD_METHOD, PlannerNode
@@ -56,36 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class _Mailbox:
-    """Messages handed over by Zenoh callbacks to the main loop, in arrival order. A callback runs on zenoh-python's
-    own thread for it, never on the main loop's: it decodes there (malformed payloads counted and dropped), so that
-    the cycle finds the messages ready, and never blocks (full: dropped, counted)."""
-
-    def __init__(self, ctx: ServiceContext, name: str, capacity: int = 64):
-        self._queue: queue.Queue[Message] = queue.Queue(capacity)
-        self._ctx, self._name = ctx, name
-
-    def callback(self, topic: str, kind: type[Message]) -> Callable[[zenoh.Sample], None]:
-        key = self._ctx.key(topic)
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            message = decode_or_count(sample.payload.to_bytes(), kind, self._ctx.counters, key)
-            if message is None:
-                return
-            try:
-                self._queue.put_nowait(message)
-            except queue.Full:
-                self._ctx.counters.increment(f"dropped_{self._name}")
-        return on_sample
-
-    def get(self, timeout_s: float) -> Message | None:
-        try:
-            return self._queue.get(timeout=timeout_s) if timeout_s > 0 else self._queue.get_nowait()
-        except queue.Empty:
-            return None
-
-
-def _take_answers(node: PlannerNode, answers: _Mailbox, grace_s: float) -> None:
+def _take_answers(node: PlannerNode, answers: Inbox, grace_s: float) -> None:
     """Hand every waiting accepted plan and verdict to the node (in arrival order), waiting up to `grace_s` for
     the whole answer to the last candidate (`PlannerNode.answer_pending`)."""
     deadline = time.monotonic() + grace_s
@@ -100,8 +68,13 @@ def _take_answers(node: PlannerNode, answers: _Mailbox, grace_s: float) -> None:
             node.on_verdict(message)
 
 
-def _take_goals(ctx: ServiceContext, node: PlannerNode, goals: _Mailbox) -> None:
-    while (goal := goals.get(0.0)) is not None:
+def _take_goals(ctx: ServiceContext, node: PlannerNode, goals: Inbox) -> None:
+    """The newest goal that came since the last cycle (each asks the field service once: a flood of goals must
+    cost one query per cycle, and an older goal is overridden by a newer one anyway)."""
+    waiting = goals.take_all()
+    if waiting:
+        ctx.counters.increment("goals_superseded", len(waiting) - 1)
+    for goal in waiting[-1:]:
         try:
             info = FieldClient(ctx.session, goal.field_id).info(timeout_s=GOAL_INFO_TIMEOUT_S)
         except (FieldQueryError, InputError) as exc:    # no answer, or an id that is no key: the node refuses it
@@ -154,11 +127,11 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
             clients[node.field_id] = FieldClient(ctx.session, node.field_id)
         return clients[node.field_id].directions(points, timeout_s=FIELD_TIMEOUT_S)
 
-    answers, goals = _Mailbox(ctx, "answers"), _Mailbox(ctx, "goals", capacity=16)
-    poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
-    declared = [poses, ctx.session.declare_subscriber(ctx.key("accepted"), answers.callback("accepted", Trajectory)),
-                ctx.session.declare_subscriber(ctx.key("verdict"), answers.callback("verdict", Verdict)),
-                ctx.session.declare_subscriber(ctx.key("goal"), goals.callback("goal", Goal))]
+    answers, goals, poses = Inbox(ctx, "answers", 64), Inbox(ctx, "goals", 4), Inbox(ctx, "poses", 32)
+    declared = [ctx.session.declare_subscriber(ctx.key("pose"), poses.callback(Pose)),
+                ctx.session.declare_subscriber(ctx.key("accepted"), answers.callback(Trajectory)),
+                ctx.session.declare_subscriber(ctx.key("verdict"), answers.callback(Verdict)),
+                ctx.session.declare_subscriber(ctx.key("goal"), goals.callback(Goal))]
     publisher = ctx.session.declare_publisher(ctx.key("candidate"))
     try:
         ctx.declare_alive()
@@ -167,21 +140,25 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
         last_status_s, last_health, reported_missed = time.monotonic(), node.health, 0
         while loop.wait():
             cycle_start_ns = wall_clock_ns()
-            for pose in drain(poses, Pose, ctx.counters):
-                node.on_pose(pose)
-            _take_goals(ctx, node, goals)
-            _take_answers(node, answers, 0.0)
+            candidate = None
             try:
+                for pose in poses.take_all():
+                    node.on_pose(pose)
+                _take_goals(ctx, node, goals)
+                _take_answers(node, answers, 0.0)
                 candidate = node.cycle(cycle_start_ns, directions)
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling
                 ctx.counters.increment("internal_errors")
                 ctx.log.exception("planning cycle failed")
-                candidate = None
             if candidate is not None:
                 publisher.put(encode(candidate))
                 # Idle until the next deadline anyway: take this candidate's answer now and prepare the next
                 # cycle's plan.
-                _take_answers(node, answers, VERDICT_GRACE_S)
+                try:
+                    _take_answers(node, answers, VERDICT_GRACE_S)
+                except Exception:
+                    ctx.counters.increment("internal_errors")
+                    ctx.log.exception("taking the validator's answer failed")
                 if prepare:
                     _prepare(ctx, node, directions, cycle_start_ns + node.config.period_ns)
             if loop.missed > reported_missed:
@@ -204,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         scene = load_scene(args.scene)
-        with service_session("planner", args, alive=False) as ctx:
+        with service_session("planner", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
             node = PlannerNode(scene, ctx.counters, field_id=args.field_id, method=args.method)
             node.warm_up()
             ctx.log.info("planning %s on %s toward %s, guided by field %r", args.method, scene.name,

@@ -50,6 +50,7 @@ from common.geometry import box_distances
 from common.limits import VehicleLimits
 from common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
 from common.metrics import SuccessRule, goal_dwell_end_s
+from common.pose_gate import PoseGate, PoseGateConfig
 from common.reference import ReferenceHistory, at_rest
 from common.scene import Goal as GoalRegion
 from common.scene import Scene
@@ -146,7 +147,7 @@ class PlannerNode:
     (accepted records taken as executing), `rejected`, `unanswered` (no answer by the next cycle), `late_verdicts`
     (answers after that), `unknown_verdicts`, `foreign_accepted` (another planner's plan: other epoch),
     `accepted_verdicts_without_plan` (its plan never came), `out_of_order_verdicts`, `failed_solves`,
-    `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `stale_poses` (older than the latest), `goals`,
+    `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `poses_refused_<why>` (common.pose_gate), `goals`,
     `goals_rejected`, `missions_completed`, `prepared_hits` / `prepared_misses` (a cycle that found a prepared
     plan took it / had other inputs)."""
 
@@ -165,7 +166,7 @@ class PlannerNode:
         self._core = PlannerCore(config.planner, config.limits, scene)
         self._counters = counters
         self.reference = ReferenceHistory(config.history_s)
-        self._pose: Pose | None = None
+        self._pose_gate = PoseGate(PoseGateConfig.for_scene(scene))
         # recent candidates by plan_id, until both answers are in: "sent"; "plan" (the accepted record came, its
         # verdict is pending) or "verdict" (an accepted verdict came, the plan is pending)
         self._candidates: OrderedDict[int, str] = OrderedDict()
@@ -242,14 +243,16 @@ class PlannerNode:
                                              f"{center.tolist()} r={radius_m}")
 
     # --- inputs -------------------------------------------------------------------------------------------------
+    @property
+    def _pose(self) -> Pose | None:
+        return self._pose_gate.last
+
     def on_pose(self, pose: Pose) -> None:
-        """Keep the latest measurement (by capture time)."""
-        if not isinstance(pose, Pose):
-            raise InputError("pose", type(pose).__name__, "must be a common.messages.Pose")
-        if self._pose is not None and pose.capture_ns < self._pose.capture_ns:
-            self._counters.increment("stale_poses")
-            return
-        self._pose = pose
+        """Keep the latest measurement the pose gate takes (common.pose_gate: capture times after the last one,
+        inside the workspace, no teleport); a refused one is counted as `poses_refused_<why>`."""
+        refusal = self._pose_gate.judge(pose)
+        if refusal:
+            self._counters.increment(f"poses_refused_{refusal}")
 
     def on_accepted(self, plan: Trajectory) -> None:
         """The validator's accepted record of one of our plans (what the streamer received): it becomes the

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from common.errors import InputError
+from common.runtime import MAX_ZENOH_MESSAGE_BYTES
 from services.router.roles import GROUND_SIDE, ROLES, VEHICLE_SIDE, AclItem, check_roles, client_items, link_items
 
 ROUTER_PORT = 7447
@@ -74,7 +75,7 @@ def access_control(roles: tuple[str, ...], links: list[tuple[dict, list[AclItem]
 
 
 def _link() -> dict:
-    return {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}}
+    return {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}, "rx": {"max_message_size": MAX_ZENOH_MESSAGE_BYTES}}
 
 
 def ground_router(dictionary_file: str) -> dict:

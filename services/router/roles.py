@@ -38,7 +38,7 @@ ROLES: dict[str, Role] = {r.name: r for r in (
     Role("field", serves=("field_query", "field_info")),
     Role("planner", publishes=("candidate",), reads=("pose", "accepted", "verdict", "goal"),
          asks=("field_query", "field_info")),
-    Role("validator", publishes=("verdict", "accepted"), reads=("candidate",)),
+    Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose")),
     Role("crazyflie", publishes=("setpoint",), reads=("accepted", "pose")),
     Role("mocap_sim", publishes=("pose",)),
     Role("mocap", publishes=("pose",)),

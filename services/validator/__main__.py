@@ -8,22 +8,22 @@ candidates are counted, logged and dropped. SIGINT/SIGTERM: exit 0. Bad flags or
 from __future__ import annotations
 
 import argparse
-import queue
 import sys
 import time
 
 import zenoh
 
 from common.errors import InputError
-from common.messages import encode, wall_clock_ns
-from common.runtime import ServiceContext, add_realtime_flag, service_flags, service_session
+from common.inbound import EnvelopeConfig
+from common.messages import Pose, Trajectory, encode, wall_clock_ns
+from common.runtime import Inbox, ServiceContext, add_realtime_flag, admit, guarded, service_flags, service_session
 from common.scene import load_scene
 from services.validator.node import ValidatorNode
 from services.validator.validate import ValidatorGeometry
 
 STATUS_PERIOD_S = 1.0
 POLL_S = 0.05               # how often the loop looks at the stop flag and the status clock while idle
-INBOX_CAPACITY = 64         # candidates waiting to be checked; beyond that they are dropped (and counted)
+INBOX_CAPACITY = 8          # candidates waiting to be checked; full, the oldest are dropped (and counted)
 REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped_candidates", "internal_errors")
 
 
@@ -35,14 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _answer(ctx: ServiceContext, node: ValidatorNode, payload: bytes, verdict_pub: zenoh.Publisher,
+def _answer(ctx: ServiceContext, node: ValidatorNode, candidate: Trajectory, verdict_pub: zenoh.Publisher,
             accepted_pub: zenoh.Publisher) -> None:
-    try:
-        verdict, accepted = node.on_payload(payload, wall_clock_ns())
-    except Exception:   # a bug must not stop validation: count it, say it loudly, keep serving
-        ctx.counters.increment("internal_errors")
-        ctx.log.exception("validating a candidate failed")
-        return
+    verdict, accepted = node.on_candidate(candidate, wall_clock_ns())
     if accepted is not None:
         # First: the accepted plan is the record the streamer flies and the planner continues; a validator killed
         # before the verdict leaves both agreeing, only the bookkeeping misses the verdict.
@@ -63,15 +58,17 @@ def _answer(ctx: ServiceContext, node: ValidatorNode, payload: bytes, verdict_pu
 def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     for name in REPORTED_COUNTERS:
         ctx.counters.increment(name, 0)
-    inbox: queue.Queue[bytes] = queue.Queue(INBOX_CAPACITY)
+    inbox = Inbox(ctx, "candidates", INBOX_CAPACITY)
 
-    def on_candidate(sample: zenoh.Sample) -> None:     # Zenoh thread: hand over, never block
-        try:
-            inbox.put_nowait(sample.payload.to_bytes())
-        except queue.Full:
-            ctx.counters.increment("dropped_candidates")
+    def on_pose(sample: zenoh.Sample) -> None:         # Zenoh thread: gate, then one assignment in the node
+        pose = admit(ctx.gate, sample, Pose)
+        if pose is not None:
+            node.on_pose(pose)
 
-    subscriber = ctx.session.declare_subscriber(ctx.key("candidate"), on_candidate)
+    subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"), inbox.callback(Trajectory)),
+                   ctx.session.declare_subscriber(ctx.key("pose"),
+                                                  guarded(ctx.counters, ctx.log, "taking a pose", on_pose))]
+    answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)
     verdict_pub = ctx.session.declare_publisher(ctx.key("verdict"))
     accepted_pub = ctx.session.declare_publisher(ctx.key("accepted"))
     try:
@@ -79,12 +76,9 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
         ctx.publish_status("ok")
         next_status_s = time.monotonic() + STATUS_PERIOD_S
         while not ctx.stop.is_set():
-            try:
-                payload = inbox.get(timeout=max(0.0, min(POLL_S, next_status_s - time.monotonic())))
-            except queue.Empty:
-                payload = None
-            if payload is not None:
-                _answer(ctx, node, payload, verdict_pub, accepted_pub)
+            candidate = inbox.get(timeout_s=max(0.0, min(POLL_S, next_status_s - time.monotonic())))
+            if candidate is not None:
+                answer(ctx, node, candidate, verdict_pub, accepted_pub)
             if time.monotonic() >= next_status_s:
                 ctx.publish_status("ok")
                 next_status_s = time.monotonic() + STATUS_PERIOD_S
@@ -92,14 +86,15 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     finally:
         accepted_pub.undeclare()
         verdict_pub.undeclare()
-        subscriber.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         scene = load_scene(args.scene)
-        with service_session("validator", args, alive=False) as ctx:
+        with service_session("validator", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
             node = ValidatorNode(ValidatorGeometry.from_scene(scene), ctx.counters,
                                  candidate_key=ctx.key("candidate"))
             node.warm_up()

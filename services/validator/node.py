@@ -8,6 +8,10 @@ There is nothing to continue for the first candidate the validator sees, nor for
 state (x0_source = "measured"), so those skip the continuity check. A candidate starting before the last accepted
 plan is out of order (the streamer would refuse it too). `now` is the wall clock in seconds since the
 candidate's epoch, so `stale` compares its t0 with the present.
+
+A replan from the measured state skips continuity, so it is bounded otherwise: its start must lie within
+MEASURED_START_TOL_M of the latest pose (gated by `common.pose_gate`), carried forward to its t0; without a recent
+pose it is refused (`measured_start`).
 """
 from __future__ import annotations
 
@@ -20,11 +24,15 @@ import msgpack
 import numpy as np
 
 from common.errors import InputError
-from common.messages import MAX_PAYLOAD_BYTES, Trajectory, Verdict, decode
+from common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, Verdict, decode
+from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
 from common.reference import plan_state_at
 from services.validator.validate import ValidatorConfig, ValidatorGeometry, validate
 
-OUT_OF_ORDER = "out_of_order"      # a failure of the node itself, next to validate's CHECKS
+OUT_OF_ORDER = "out_of_order"      # failures of the node itself, next to validate's CHECKS
+MEASURED_START = "measured_start"
+MEASURED_START_TOL_M = 0.15         # a replan from the measured state starts this close to the latest pose
+MEASURED_POSE_MAX_AGE_S = 0.5       # and that pose is at most this old
 _INT64_MAX = 2 ** 63 - 1
 
 
@@ -44,7 +52,8 @@ class ValidatorNode:
     """
 
     def __init__(self, geometry: ValidatorGeometry, counters: EventCounter, *,
-                 config: ValidatorConfig = ValidatorConfig(), candidate_key: str = "candidate"):
+                 config: ValidatorConfig = ValidatorConfig(), candidate_key: str = "candidate",
+                 pose_gate: PoseGateConfig | None = None):
         if not isinstance(geometry, ValidatorGeometry):
             raise InputError("geometry", type(geometry).__name__, "must be a ValidatorGeometry")
         if not isinstance(config, ValidatorConfig):
@@ -55,6 +64,14 @@ class ValidatorNode:
         self._candidate_key = candidate_key
         self._seq = itertools.count()
         self.executing: Trajectory | None = None      # the last accepted plan
+        self._poses = PoseGate(pose_gate or PoseGateConfig(tuple(geometry.workspace_min),
+                                                           tuple(geometry.workspace_max)))
+
+    def on_pose(self, pose: Pose) -> None:
+        """The latest motion-capture pose, through the pose gate (refusals counted as `poses_refused_<why>`)."""
+        refusal = self._poses.judge(pose)
+        if refusal:
+            self._counters.increment(f"poses_refused_{refusal}")
 
     def on_payload(self, payload: bytes, now_ns: int) -> tuple[Verdict | None, Trajectory | None]:
         """A received candidate payload: (verdict, accepted plan or None). A malformed payload is counted and
@@ -84,6 +101,14 @@ class ValidatorNode:
             early_s = (last.t0_ns - candidate.t0_ns) * 1e-9
             return self._reject(now_ns, candidate.plan_id, (OUT_OF_ORDER,), {OUT_OF_ORDER: early_s},
                                 time.perf_counter() - start), None
+        if candidate.x0_source == "measured":
+            problem, distance = measured_start_problem(candidate, self._poses.last, int(now_ns),
+                                                       tolerance_m=MEASURED_START_TOL_M,
+                                                       max_pose_age_s=MEASURED_POSE_MAX_AGE_S)
+            if problem:
+                worst = {MEASURED_START: distance} if math.isfinite(distance) else {}
+                return self._reject(now_ns, candidate.plan_id, (MEASURED_START,), worst,
+                                    time.perf_counter() - start), None
         reference = None
         if last is not None and candidate.x0_source == "reference":
             reference = plan_state_at(last, candidate.t0_ns)

@@ -1,9 +1,11 @@
 """Continuous-time validation of planner candidates (SPEC §6). Library only: no Zenoh.
 
 Every check is a certificate over the whole horizon, so a pass implies the constraint holds for all t:
-- well_formed:  shapes x0 (9,), t0 and dt scalars, jerks (N>=1, 3); all finite; dt > 0.
+- well_formed:  shapes x0 (9,), t0 and dt scalars, jerks (1 <= N <= max_stages, 3); all finite;
+                dt in [min_dt_s, max_dt_s].
 - continuity:   |x0 - reference state at t0| (max over the 9 entries) <= continuity_tol.
 - stale:        now_s - t0_s <= staleness_limit_s.
+- future:       t0_s - now_s <= max_lead_s (two planner periods: a plan for the far future is no plan to fly).
 - jerk:         max |j_k| <= j_max (constant per stage).
 - acceleration: max |a| <= a_max; a is linear per stage and |.| convex, so the stage ends are exact.
 - speed:        max |v| <= v_max; |v|² is a quartic per stage, maximised exactly (roots of its cubic derivative).
@@ -20,7 +22,7 @@ Every check is a certificate over the whole horizon, so a pass implies the const
 The limit checks allow a relative tolerance, the geometric ones an absolute one (config).
 
 Verdict.worst holds, per evaluated check, the worst value: well_formed = number of problems; continuity = max
-state mismatch; stale = now_s - t0_s (s); jerk/acceleration/speed = the maximum norm; workspace = min margin to the
+state mismatch; stale = now_s - t0_s (s); future = t0_s - now_s (s); jerk/acceleration/speed = the maximum norm; workspace = min margin to the
 inflated workspace (m, negative outside); obstacles = min of (distance to a raw box - r) in m: a certified lower
 bound when the check passes, the most negative witnessed value when it fails (absent when the scene has no boxes);
 braking_tail = the smaller of the tail's workspace and obstacle values, in the same sense (for an end state at rest,
@@ -43,7 +45,7 @@ from common.limits import VehicleLimits
 from common.scene import Scene
 from common.trajectory import Trajectory
 
-CHECKS = ("well_formed", "continuity", "stale", "jerk", "acceleration", "speed", "workspace", "obstacles",
+CHECKS = ("well_formed", "continuity", "stale", "future", "jerk", "acceleration", "speed", "workspace", "obstacles",
           "braking_tail")
 
 
@@ -54,6 +56,10 @@ class ValidatorConfig:
     geometry_tol_m: float = 1e-6            # the curve may reach this far into the inflated geometry
     continuity_tol: float = 1e-6            # max |x0 - reference| per state entry (m, m/s, m/s²)
     staleness_limit_s: float = 0.05         # a candidate whose t0 lies further in the past is stale
+    max_lead_s: float = 0.2                 # and one whose t0 lies further in the future is refused
+    min_dt_s: float = 1e-3                  # stage lengths outside [min_dt_s, max_dt_s] are not well formed
+    max_dt_s: float = 1.0
+    max_stages: int = 64
     max_subdivision_depth: int = 40         # obstacle certificate: a stage is halved at most this often
     max_obstacle_pieces: int = 100_000      # and at most this many (sub)stage-box pairs are examined per candidate
     braking_tail: bool = True               # certify the fallback braking tail of every candidate's end state
@@ -66,13 +72,16 @@ class ValidatorConfig:
         if not isinstance(self.braking_tail, bool):
             raise InputError("braking_tail", self.braking_tail, "must be True or False")
         self.braking            # the tail's grid values are checked there
-        for name in ("limit_rel_tol", "geometry_tol_m", "continuity_tol", "staleness_limit_s"):
+        for name in ("limit_rel_tol", "geometry_tol_m", "continuity_tol", "staleness_limit_s", "max_lead_s",
+                     "min_dt_s", "max_dt_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
                     or value < 0.0:
                 raise InputError(name, value, "must be a finite number >= 0")
             object.__setattr__(self, name, float(value))
-        for name, hi in (("max_subdivision_depth", 60), ("max_obstacle_pieces", 10 ** 9)):
+        if not 0.0 < self.min_dt_s <= self.max_dt_s:
+            raise InputError("min_dt_s", self.min_dt_s, f"must lie in (0, max_dt_s = {self.max_dt_s}]")
+        for name, hi in (("max_subdivision_depth", 60), ("max_obstacle_pieces", 10 ** 9), ("max_stages", 10 ** 4)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value <= hi:
                 raise InputError(name, value, f"must be an integer in [0, {hi}]")
@@ -140,7 +149,7 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
     now = _finite_scalar("now_s", now_s)
     reference = None if reference_state_at_t0 is None else _reference_state(reference_state_at_t0)
 
-    problems, parsed = _parse_candidate(candidate)
+    problems, parsed = _parse_candidate(candidate, config)
     if parsed is None:
         return Verdict(False, ("well_formed",), {"well_formed": float(problems)}, time.perf_counter() - start)
     x0, t0, dt, jerks = parsed
@@ -159,6 +168,7 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
         record("continuity", jump, jump <= config.continuity_tol)
     age = now - t0
     record("stale", age, age <= config.staleness_limit_s)
+    record("future", -age, -age <= config.max_lead_s)
     j_max = float(traj.jerk_norm_mps3().max())
     record("jerk", j_max, j_max <= limits.j_max_mps3 * rel)
     a_max = float(traj.max_acceleration_mps2().max())
@@ -226,7 +236,8 @@ def _reference_state(value: object) -> np.ndarray:
     return ref
 
 
-def _parse_candidate(candidate: object) -> tuple[int, tuple[np.ndarray, float, float, np.ndarray] | None]:
+def _parse_candidate(candidate: object, config: ValidatorConfig
+                     ) -> tuple[int, tuple[np.ndarray, float, float, np.ndarray] | None]:
     """(number of problems, parsed candidate or None)."""
     try:
         x0, t0, dt, jerks = candidate
@@ -237,11 +248,11 @@ def _parse_candidate(candidate: object) -> tuple[int, tuple[np.ndarray, float, f
     except (TypeError, ValueError):
         return 1, None
     problems = int(x0.shape != (9,)) + int(t0.shape != ()) + int(dt.shape != ())
-    problems += int(jerks.ndim != 2 or jerks.shape[1:] != (3,) or len(jerks) == 0)
+    problems += int(jerks.ndim != 2 or jerks.shape[1:] != (3,) or not 1 <= len(jerks) <= config.max_stages)
     if problems:
         return problems, None
     problems = int((~np.isfinite(x0)).sum() + (~np.isfinite(jerks)).sum()) + int(not np.isfinite(t0))
-    problems += int(not (np.isfinite(dt) and dt > 0.0))
+    problems += int(not (np.isfinite(dt) and config.min_dt_s <= dt <= config.max_dt_s))
     if problems:
         return problems, None
     return 0, (x0, float(t0), float(dt), jerks)

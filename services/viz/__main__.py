@@ -19,7 +19,8 @@ from typing import Any
 
 from common.errors import InputError
 from common.messages import wall_clock_ns
-from common.runtime import ServiceContext, decode_or_count, service_flags, service_session
+from common.inbound import EnvelopeConfig
+from common.runtime import ServiceContext, service_flags, service_session
 from common.scene import load_scene
 from common.topics import SERVICES, parse, render, status_key
 from services.field.client import FieldClient, FieldQueryError, FieldTimeout
@@ -93,7 +94,7 @@ class Viz:
         except InputError:
             self.ctx.counters.increment("unknown_key")
             return
-        msg = decode_or_count(payload, topic.message, self.ctx.counters, key)
+        msg = self.ctx.gate.admit_bytes(key, payload, topic.message, receive_ns)
         if msg is None:
             return
         self.ctx.counters.increment("received")
@@ -166,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         server = VizServer(args.vehicle, args.host, args.port)
         try:
             # No liveliness token: the viz role may only subscribe and query (SPEC §8.5).
-            with service_session("viz", args, alive=False) as ctx:
+            envelope = EnvelopeConfig.for_scene(scene) if scene is not None else EnvelopeConfig()
+            with service_session("viz", args, alive=False, envelope=envelope) as ctx:
                 Viz(ctx, view, server, args).run()
         finally:
             server.stop()
