@@ -2,7 +2,8 @@
 proves a message well formed, the envelope proves it plausible, and the replay window proves it new. No Zenoh:
 `common.runtime` feeds it Zenoh samples, the log readers feed it recorded payloads with their receive times.
 
-Steps, each refusal counted by reason (`refused_oversize`, `malformed`, `refused_time`, `refused_replay`,
+Every payload is counted as `received_<topic>` (the topic-table name of its key), then passes these steps, each
+refusal counted by reason (`refused_oversize`, `malformed`, `refused_time`, `refused_replay`,
 `refused_values`) and logged rate-limited:
 1. size: the payload's length, read before any copy, at most `MAX_PAYLOAD_BYTES` (Zenoh's own
    `max_message_size` stops bigger ones earlier, see `common.runtime`);
@@ -42,6 +43,7 @@ from common.errors import InputError
 from common.limits import VehicleLimits
 from common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Trajectory, decode,
                              wall_clock_ns)
+from common.topics import parse
 from common.trajectory import Trajectory as Segments
 
 PACKET_LIMIT_M = 32.767         # int16 mm: the position range of a full-state setpoint packet
@@ -70,6 +72,7 @@ class EnvelopeConfig:
     max_dt_s: float = 1.0
     max_stages: int = 64
     max_window_entries: int = 65536     # per key
+    live: bool = True                   # False: recorded traffic replayed to a display; no time or replay checks
 
     def __post_init__(self) -> None:
         if (self.workspace_min_m is None) != (self.workspace_max_m is None):
@@ -82,6 +85,8 @@ class EnvelopeConfig:
                 raise InputError("workspace_min_m", self.workspace_min_m, "need two finite corners with min < max")
             object.__setattr__(self, "workspace_min_m", tuple(float(v) for v in lo))
             object.__setattr__(self, "workspace_max_m", tuple(float(v) for v in hi))
+        if not isinstance(self.live, bool):
+            raise InputError("live", self.live, "must be True or False")
         if not isinstance(self.limits, VehicleLimits):
             raise InputError("limits", self.limits, "must be a VehicleLimits")
         for name in ("workspace_margin_m", "limit_factor", "clock_skew_s", "max_age_s", "planner_period_s",
@@ -266,6 +271,7 @@ class InboundGate:
         self._clock = clock
         self._lock = threading.Lock()
         self._windows: dict[str, ReplayWindow] = {}
+        self._received: dict[str, str] = {}     # key → its counter
         # stamps up to clock_skew_s in the future stay in the window that long: keep pairs for twice the skew
         self._window_ns = round(2 * config.clock_skew_s * 1e9)
         for reason in REASONS:
@@ -274,12 +280,16 @@ class InboundGate:
     def admit(self, key: str, size: int, read: Callable[[], bytes], expected_type: type[M],
               now_ns: int | None = None) -> M | None:
         """The message of `expected_type` in the payload of `size` bytes that `read()` returns, or None."""
+        self._counters.increment(self._received_counter(key))
         if size > MAX_PAYLOAD_BYTES:
             return self._refuse("oversize", key, f"{size} bytes, more than {MAX_PAYLOAD_BYTES}")
         try:
             msg = decode(read(), expected_type)
         except InputError as exc:
             return self._refuse("malformed", key, str(exc))
+        if not self.config.live:
+            problem = check_values(msg, self.config)
+            return self._refuse("values", key, problem) if problem else msg
         now = self._clock() if now_ns is None else int(now_ns)
         problem = check_time(msg, now, self.config)
         if problem:
@@ -299,6 +309,26 @@ class InboundGate:
                 return self._refuse("replay", key, f"stamp_ns={msg.stamp_ns} seq={msg.seq} was admitted already")
             window.record(msg.stamp_ns, msg.seq, now)
         return msg
+
+    def _received_counter(self, key: str) -> str:
+        name = self._received.get(key)
+        if name is None:
+            try:
+                name = f"received_{parse(key)[0].name}"
+            except InputError:
+                name = "received_other"
+            if len(self._received) < 1024:      # keys outside the table cannot grow it without bound
+                self._received[key] = name
+        return name
+
+    def warm_up(self) -> None:
+        """Load the kernels the value checks use (compiled or from numba's cache) on a throwaway plan, so that the
+        first real plan is not delayed by them inside a Zenoh callback."""
+        lo, hi = self.config.position_bounds_m
+        x0 = np.concatenate([0.5 * (lo + hi), [0.3, 0.0, 0.0, 0.1, 0.0, 0.0]])
+        check_values(Trajectory(stamp_ns=0, seq=0, plan_id=0, epoch_ns=0, t0_ns=0, dt_s=0.05, x0=x0,
+                                jerk_mps3=np.full((12, 3), 0.1), committed_stages=2, method="hf", solve_ms=0.0,
+                                x0_source="reference"), self.config)
 
     def admit_bytes(self, key: str, payload: bytes, expected_type: type[M], now_ns: int | None = None) -> M | None:
         return self.admit(key, len(payload), lambda: payload, expected_type, now_ns)

@@ -233,7 +233,13 @@ class _Array(_Codec):
         count = math.prod(shape)
         if len(data) != 8 * count:
             raise InputError(where, len(data), f"{len(data)} bytes for {count} float64 values (need {8 * count})")
-        return self.check(where, np.frombuffer(data, dtype="<f8").reshape(shape))
+        # float64 from bytes, read-only already: only finiteness is left to check
+        array = np.frombuffer(data, dtype=np.dtype("<f8")).astype(np.float64, copy=False).reshape(shape)
+        if not np.isfinite(array).all():
+            raise InputError(where, array, "must be finite")
+        if array.flags.writeable:       # a byte-swapped copy (big-endian hosts)
+            array.setflags(write=False)
+        return array
 
 
 def _shape_text(shape: tuple[int | None, ...]) -> str:
@@ -273,6 +279,16 @@ class Message:
 
     def _check_consistency(self, name: str) -> None:
         """Rules between fields; messages that have some override this."""
+
+    @classmethod
+    def _from_checked(cls: type[M], values: dict[str, Any]) -> M:
+        """The message of field values each of which its codec has checked already (decoding): only the rules
+        between fields are left, which is half the cost of constructing it anew."""
+        msg = object.__new__(cls)
+        for key, value in values.items():
+            object.__setattr__(msg, key, value)
+        msg._check_consistency(cls.__name__)
+        return msg
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -462,7 +478,7 @@ def decode(payload: bytes, expected_type: type[M]) -> M:
     if unknown:
         raise InputError(f"{name}.{unknown[0]}", wire[unknown[0]], f"unknown key (unknown: {', '.join(unknown)})")
     values = {spec.name: spec.metadata["codec"].from_wire(f"{name}.{spec.name}", wire[spec.name]) for spec in specs}
-    return expected_type(**values)
+    return expected_type._from_checked(values)
 
 
 def _names() -> list[str]:

@@ -343,6 +343,8 @@ def service_session(service: str, args: argparse.Namespace, *, alive: bool = Tru
         try:
             counters = Counters(log)
             gate = InboundGate(envelope or EnvelopeConfig(), counters, log)
+            if envelope is not None:    # a service that judges plans: before it is alive, not in its first callback
+                gate.warm_up()
             ctx = ServiceContext(service, vehicle, session, stop, counters, log, scheduling, gate)
             if alive:
                 ctx.declare_alive()

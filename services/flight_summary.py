@@ -13,8 +13,9 @@ Everything comes from what the recorder wrote, so the summary can be recomputed 
 Every recorded message is read through the inbound gate (`common.inbound`) at its receive time, as the services
 read it, and the reference is built from the accepted plans the streamer flew (a setpoint names its plan; a log
 without setpoints: every accepted plan), so a hostile message in the log is counted under `refused_in_log`, never
-used or a traceback. Poses do not pass the pose gate here: a measured pose far from the last one may be a real
-crash, which the summary must see.
+used or a traceback. Poses pass the pose gate too (`common.pose_gate`), as every consumer reads them: a hostile
+teleport in the log must not read as a collision. A real crash that throws the vehicle further than the gate
+allows shows as `pose_teleport` (and the tracking error of the poses after it) under `refused_in_log`.
 """
 from __future__ import annotations
 
@@ -25,8 +26,9 @@ import numpy as np
 
 from common.geometry import clearance
 from common.inbound import EnvelopeConfig, InboundGate
-from common.mcap_log import accepted_plans, messages_on, poses
+from common.mcap_log import PoseLog, accepted_plans, messages_on, poses
 from common.messages import Setpoint, Status, Trajectory, Verdict
+from common.pose_gate import PoseGate, PoseGateConfig
 from common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
 from common.reference import ReferenceHistory, plan_tail
 from common.scene import Scene
@@ -54,6 +56,18 @@ def _last_counters(path, vehicle: str, service: str, gate: InboundGate) -> dict[
     return dict(rows[-1].counters) if rows else {}
 
 
+def _gated_poses(pose_log: PoseLog, scene: Scene, tally: _Tally) -> PoseLog:
+    """The poses the pose gate takes, in file order; the refused ones counted as `pose_<why>`."""
+    gate = PoseGate(PoseGateConfig.for_scene(scene))
+    keep = np.zeros(len(pose_log), dtype=bool)
+    for i, pose in enumerate(pose_log.messages):
+        refusal = gate.judge(pose)
+        keep[i] = not refusal
+        if refusal:
+            tally.increment(f"pose_{refusal}")
+    return pose_log.subset(keep)
+
+
 def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
     tally = _Tally()
     gate = InboundGate(EnvelopeConfig.for_scene(scene), tally, logging.getLogger("hfmpc.flight_summary"))
@@ -61,7 +75,7 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
     plans = accepted_plans(path, vehicle, gate)
     if flown:
         plans = plans.subset(np.array([pid in flown for pid in plans.plan_id], dtype=bool))
-    pose_log = poses(path, vehicle, gate)
+    pose_log = _gated_poses(poses(path, vehicle, gate), scene, tally)
     candidates = [m for _t, m in messages_on(path, render("candidate", vehicle=vehicle), Trajectory, gate)]
     verdicts = [m for _t, m in messages_on(path, render("verdict", vehicle=vehicle), Verdict, gate)]
     planner_counters = _last_counters(path, vehicle, "planner", gate)
@@ -77,7 +91,8 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
                              "crazyflie": int(streamer_counters.get("missed_deadlines", 0))},
         "missions_completed": int(planner_counters.get("missions_completed", 0)),
         "poses": len(pose_log),
-        "refused_in_log": {name: n for name, n in sorted(tally.counts.items()) if n},
+        "refused_in_log": {name: n for name, n in sorted(tally.counts.items())
+                           if n and not name.startswith("received_")},
     }
     if len(plans) == 0 or len(pose_log) == 0:
         summary.update(success=False, reason="no accepted plan or no pose was recorded")

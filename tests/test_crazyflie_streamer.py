@@ -4,7 +4,9 @@ the poses back. Flight sequence (takeoff, streaming, landing, resume in flight),
 fallback hover after the horizon, the health the Status reports."""
 from __future__ import annotations
 
+import dataclasses
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,12 +14,14 @@ import pytest
 from common import runtime as rt
 from common.errors import InputError
 from common.messages import Trajectory as PlanMessage
+from common.scene import load_scene
 from common.trajectory import Trajectory
 from services.crazyflie.backends import SimBackend
 from services.crazyflie.streamer import FlightConfig, Streamer
 from services.mocap_sim.mocap import MocapConfig, MotionCapture
 from services.mocap_sim.service import VehicleSim
 from services.mocap_sim.simulator import Simulator
+from services.validator.validate import ValidatorGeometry
 
 WALL0_NS = 1_700_000_000_000_000_000
 START = (0.5, 0.5, 0.8)
@@ -47,7 +51,7 @@ class SimulatorLink:
 
 
 class ClosedLoop:
-    def __init__(self, initial=(0.5, 0.5, 0.0), hovering=False, **flight):
+    def __init__(self, initial=(0.5, 0.5, 0.0), hovering=False, geometry=None, **flight):
         self.now_s = 0.0
         self.link = SimulatorLink(self)
         self.counters = rt.Counters(logging.getLogger("hfmpc.test-streamer"))
@@ -56,8 +60,8 @@ class ClosedLoop:
         backend.connect()
         simulator = Simulator(np.array(initial, float), 0.0, hovering=hovering)
         self.vsim = VehicleSim(simulator, MotionCapture(MocapConfig(seed=5)), self.sim_counters, 0.0)
-        config = FlightConfig(start_m=START, **{"takeoff_duration_s": 1.0, "land_duration_s": 1.5, **flight})
-        self.streamer = Streamer(config, backend, self.counters, WALL0_NS)
+        config = FlightConfig(**{"start_m": START, "takeoff_duration_s": 1.0, "land_duration_s": 1.5, **flight})
+        self.streamer = Streamer(config, backend, self.counters, WALL0_NS, geometry=geometry)
         self.setpoints: list = []
         self.poses: list = []
         self.mocap_on = True
@@ -248,3 +252,72 @@ def test_the_plan_held_already_said_again_changes_nothing(hovering_at_start):
     assert np.array_equal(before.position_m, after.position_m) and before.plan_id == after.plan_id
     assert loop.counters.get("repeated_plans") == 1 and loop.counters.get("plans_accepted") == 1
     assert loop.counters.get("plans_rejected_stale") == 0
+
+
+def test_a_plan_for_the_far_future_is_refused_and_the_next_real_plan_flies(hovering_at_start):
+    loop = hovering_at_start
+    hostile = loop.plan(np.concatenate([START, np.zeros(6)]), loop.now_s + 3600.0, straight_move(), plan_id=9)
+    decision = loop.streamer.on_plan(hostile, loop.wall_ns())
+    assert not decision.accepted and decision.reason == "future"
+    real = loop.plan(np.concatenate([START, np.zeros(6)]), loop.now_s + 0.1, straight_move(), plan_id=10)
+    assert loop.streamer.on_plan(real, loop.wall_ns()).accepted        # no latch
+
+
+def test_a_measured_start_far_from_the_vehicle_is_refused(hovering_at_start):
+    loop = hovering_at_start
+    far = loop.plan(np.concatenate([np.add(START, [0.3, 0.0, 0.0]), np.zeros(6)]), loop.now_s + 0.1, straight_move(),
+                    source="measured")
+    decision = loop.streamer.on_plan(far, loop.wall_ns())
+    assert not decision.accepted and decision.reason == "measured_start"
+    near = loop.plan(np.concatenate([loop.position, np.zeros(6)]), loop.now_s + 0.1, straight_move(), plan_id=2,
+                     source="measured")
+    assert loop.streamer.on_plan(near, loop.wall_ns()).accepted
+
+
+def test_teleported_poses_reach_neither_the_vehicle_nor_the_streamer(hovering_at_start):
+    loop = hovering_at_start
+    latest = loop.poses[-1]
+    teleport = dataclasses.replace(latest, capture_ns=latest.capture_ns + 1, seq=latest.seq + 1,
+                                   position_m=latest.position_m + [1.0, 0.0, 0.0])
+    sent = len(loop.link.pending)
+    loop.streamer.on_pose(teleport, loop.now_s)
+    assert loop.counters.get("poses_refused_teleport") == 1 and len(loop.link.pending) == sent
+    loop.streamer.on_pose(latest, loop.now_s)                           # a replay
+    assert loop.counters.get("poses_refused_non_monotone") == 1
+    loop.run(0.1)
+    assert loop.streamer.health(loop.now_s, loop.wall_ns()) == ("ok", "")
+
+
+def test_a_setpoint_step_the_limits_cannot_make_is_refused_and_the_reference_brakes(hovering_at_start):
+    loop = hovering_at_start
+    msg = loop.plan(np.concatenate([START, np.zeros(6)]), loop.now_s, straight_move())
+    assert loop.streamer.on_plan(msg, loop.wall_ns()).accepted
+    loop.run(0.3)
+    before = loop.setpoints[-1]
+    # corrupt the buffered future behind the buffer's checks: the last line must still hold
+    buffer = loop.streamer.buffer
+    seg = buffer._segments
+    buffer._segments = type(seg)(seg.t0_s, seg.dt_s, seg.x0 + np.array([0.5] + [0.0] * 8), seg.jerk)
+    loop.run(0.01)
+    after = loop.setpoints[-1]
+    assert loop.counters.get("setpoint_steps_refused") == 1
+    assert np.linalg.norm(after.position_m - before.position_m) <= 1.4 * 0.01 + 0.005
+    assert after.mode == "brake"
+
+
+def test_a_plan_the_validator_would_refuse_is_not_flown():
+    """The streamer certifies every plan itself (limits, workspace, obstacles, braking tail): an accepted record
+    that the validator never issued, through a box of the arena, is refused."""
+    arena = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "arena.toml")
+    start = np.array([1.5, 1.5, 0.8])          # clear of the arena's boxes (the other tests' START is in one)
+    loop = ClosedLoop(initial=(1.5, 1.5, 0.0), geometry=ValidatorGeometry.from_scene(arena), start_m=tuple(start))
+    loop.run(2.5)
+    assert loop.streamer.phase == "streaming"
+    box_centre = 0.5 * (arena.obstacles_lo[0] + arena.obstacles_hi[0])
+    toward = np.zeros((36, 3))
+    into_box = loop.plan(np.concatenate([start, np.zeros(6)]), loop.now_s + 0.1, toward, plan_id=3)
+    into_box = dataclasses.replace(into_box, x0=np.concatenate([box_centre, np.zeros(6)]))
+    decision = loop.streamer.on_plan(into_box, loop.wall_ns())
+    assert not decision.accepted and decision.reason == "uncertified" and "obstacles" in decision.detail
+    fine = loop.plan(np.concatenate([start, np.zeros(6)]), loop.now_s + 0.1, -straight_move(), plan_id=4)
+    assert loop.streamer.on_plan(fine, loop.wall_ns()).accepted

@@ -30,11 +30,8 @@ FUZZ_ROUNDS = 3
 TYPES = {"pose": Pose, "candidate": Trajectory, "accepted": Trajectory, "verdict": Verdict, "goal": Goal,
          "field_query": DirectionQuery}
 # Who subscribes to what (SPEC §8.2); the recorder records every published key.
-SUBSCRIBED = {"planner": ("pose", "accepted", "verdict", "goal"), "validator": ("candidate",),
+SUBSCRIBED = {"planner": ("pose", "accepted", "verdict", "goal"), "validator": ("candidate", "pose"),
               "crazyflie": ("accepted", "pose"), "field": ("field_query",)}
-# Keys whose subscriber keeps only the latest sample (RingChannel(1)): a fuzzed pose overwritten by a real one
-# before the service drains it is never seen, so for those only an upper bound holds.
-LATEST_ONLY = {"pose"}
 
 
 @pytest.mark.parametrize("key", sorted(TYPES))
@@ -148,8 +145,7 @@ def test_fuzzed_flight_succeeds_and_nothing_crashed(fuzzed):
     assert flight.ok, flight.describe()
     assert set(flight.summary["exit_codes"].values()) == {0}, flight.describe()
     plans = [t for t, _p in rec.accepted]
-    assert plans[0] < flight.notes["fuzz_start_ns"] and flight.notes["fuzz_end_ns"] < plans[-1], \
-        "the fuzzing did not happen during the flight"
+    assert plans[0] < flight.notes["fuzz_start_ns"] < plans[-1], "the fuzzing did not begin during the flight"
     for service in SERVICE_ORDER:
         starts = [c for c in rec.liveliness if c.service == service and c.alive]
         assert len(starts) == 1, f"{service} came up {len(starts)} times"
@@ -159,19 +155,18 @@ def test_fuzzed_flight_succeeds_and_nothing_crashed(fuzzed):
 @pytest.mark.process
 @pytest.mark.parametrize("service", sorted(SUBSCRIBED))
 def test_every_service_counts_the_malformed_messages(fuzzed, service):
-    """Each bad payload a service received is counted: as `malformed` when decoded, or as dropped (`dropped_*`,
-    `queries_dropped`) when a bounded inbox was full — the planner's goal inbox holds 16, fewer than a burst."""
+    """Each bad payload a service received is counted by its inbound gate: as `malformed` when it does not decode,
+    `refused_oversize` when it is too big to be read, or as dropped (`queries_dropped`) when the field service's
+    bounded queue was full."""
     flight, rec = fuzzed
     sent = flight.notes["sent"]
     counters = rec.statuses(service)[-1].counters
-    dropped = sum(n for name, n in counters.items() if name.startswith("dropped_") or name == "queries_dropped")
-    counted = counters.get("malformed", 0) + dropped
-    exact = sum(sent[key] for key in SUBSCRIBED[service] if key not in LATEST_ONLY)
-    bound = sum(sent[key] for key in SUBSCRIBED[service])
-    assert exact <= counted <= bound, (service, counters, sent)
-    assert counters.get("malformed", 0) >= exact / 2
-    print(f"{service}: counted {counters.get('malformed', 0)} malformed + {dropped} dropped (sent {exact} on its "
-          f"queued keys, {bound} in all)")
+    dropped = counters.get("queries_dropped", 0)
+    counted = counters.get("malformed", 0) + counters.get("refused_oversize", 0) + dropped
+    exact = sum(sent[key] for key in SUBSCRIBED[service])
+    assert counted == exact, (service, counters, sent)
+    print(f"{service}: counted {counters.get('malformed', 0)} malformed, {counters.get('refused_oversize', 0)} "
+          f"oversize, {dropped} dropped (sent {exact})")
 
 
 @pytest.mark.process

@@ -70,10 +70,12 @@ def pose_times() -> np.ndarray:
     return np.arange(EPOCH_NS, T_LAST_NS + 1, POSE_PERIOD_NS, dtype=np.int64)
 
 
-def write_flight(path: Path, scene: Scene, intruder: np.ndarray | None = None) -> None:
+def write_flight(path: Path, scene: Scene, intruder: np.ndarray | None = None,
+                 teleport: np.ndarray | None = None) -> None:
     """The synthetic flight: 13 candidates (the 3rd, 7th and 11th rejected), their verdicts, the 10 accepted plans,
     poses on the reference plus ERRORS_M (and far-off poses outside the planned span, which must not count),
-    Status of planner and streamer. `intruder`: the position of one pose in the middle of the span instead."""
+    Status of planner and streamer. `intruder`: from the middle of the span the poses drift at 2.5 m/s from the
+    reference to this position and stay there (a crash into what is there: continuous, so the pose gate takes it)."""
     v = "cf1"
     rejected_seqs = {2, 6, 10}
     with McapRecorder(path, scene) as rec:
@@ -90,15 +92,21 @@ def write_flight(path: Path, scene: Scene, intruder: np.ndarray | None = None) -
                 rec.record(render("accepted", vehicle=v), encode(candidate), log_ns + 2_000_000)
                 k += 1
         assert k == PLANS
-        before, after = EPOCH_NS - 50 * POSE_PERIOD_NS, T_LAST_NS + 50 * POSE_PERIOD_NS
+        # take-off and landing: seconds away, so that the pose gate takes them up again (no teleport)
+        before, after = EPOCH_NS - 2 * 10 ** 9, T_LAST_NS + 2 * 10 ** 9
         far = np.array([-1.8, -1.8, 0.3])       # take-off / landing: far from the reference, outside the span
         times = pose_times()
         middle = len(times) // 2
         for i, t in enumerate([before, *times, after]):
             if t in (before, after):
                 position = far
-            elif intruder is not None and i - 1 == middle:
-                position = intruder
+            elif teleport is not None and i - 1 == middle:
+                position = teleport
+            elif intruder is not None and i - 1 >= middle:
+                on_reference = reference_position(scene, int(t))
+                drift_m = 2.5 * (i - 1 - middle) * POSE_PERIOD_NS * 1e-9
+                reach = min(1.0, drift_m / np.linalg.norm(intruder - on_reference))
+                position = on_reference + reach * (intruder - on_reference)
             else:
                 j = (i - 1) % len(ERRORS_M)
                 position = reference_position(scene, int(t)) + ERRORS_M[j] * DIRECTIONS[j]
@@ -169,10 +177,17 @@ def test_a_pose_inside_an_obstacle_is_a_collision(scene, tmp_path):
     depth = float(np.min(0.5 * (scene.obstacles_hi[box] - scene.obstacles_lo[box])))
     assert s["collision"] is True and s["success"] is False
     assert s["min_measured_clearance_m"] == pytest.approx(-depth - scene.vehicle.body_radius, abs=1e-12)
-    # The intruding pose is also the worst tracking error.
-    assert s["tracking_error_m"]["max"] == pytest.approx(
-        float(np.linalg.norm(centre - reference_position(scene, int(pose_times()[len(pose_times()) // 2])))),
-        abs=1e-12)
+    assert s["tracking_error_m"]["max"] > 1.0 and "pose_teleport" not in s["refused_in_log"]
+
+
+def test_a_single_pose_teleported_into_an_obstacle_is_refused_and_reported(scene, tmp_path):
+    """One pose in a box amid poses on the reference is no crash but a hostile (or broken) measurement: the pose
+    gate refuses it, and the summary says so."""
+    box = 1
+    path = tmp_path / "flight.mcap"
+    write_flight(path, scene, teleport=0.5 * (scene.obstacles_lo[box] + scene.obstacles_hi[box]))
+    s = flight_summary(path, scene)
+    assert s["collision"] is False and s["refused_in_log"].get("pose_teleport") == 1
 
 
 def test_no_accepted_plan_is_no_success(scene, tmp_path):

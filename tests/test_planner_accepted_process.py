@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from common.messages import Trajectory, decode, encode
+from common.messages import Pose, Trajectory, decode, encode
 from common.reference import plan_state_at
 from common.runtime import Counters
 from services.validator.node import ValidatorNode
@@ -43,6 +43,9 @@ class DyingValidator:
         self._stop = threading.Event()
         self._sub = rig.session.declare_subscriber(f"hfmpc/{VEHICLE}/planner/candidate",
                                                    lambda s: self._inbox.put(s.payload.to_bytes()))
+        # the poses, as the validator process takes them: a replan from the measured state is checked against them
+        self._poses = rig.session.declare_subscriber(f"hfmpc/{VEHICLE}/mocap/pose",
+                                                     lambda s: self._node.on_pose(decode(s.payload.to_bytes(), Pose)))
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
@@ -69,6 +72,7 @@ class DyingValidator:
         self._stop.set()
         self._thread.join(2.0)
         self._sub.undeclare()
+        self._poses.undeclare()
 
 
 def test_a_validator_killed_between_accepted_and_verdict_leaves_planner_and_vehicle_agreeing(field_file):

@@ -274,10 +274,14 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     wait_for(lambda: any(v.plan_id == 123 and v.failed == ("well_formed",) for v in rig.verdicts), 5.0,
              "the well_formed rejection", [planner])
     # (the bad pose may never be read: the pose channel keeps only the newest sample, and poses come at 100 Hz)
+    # (two goals in one cycle: the newer is judged, the older superseded; apart, each is judged)
     wait_for(lambda: rig.planner_status().counters.get("malformed", 0) >= 1
-             and rig.planner_status().counters.get("goals_rejected") == 2
+             and rig.planner_status().counters.get("goals_rejected", 0) >= 1
+             and rig.planner_status().counters.get("goals_rejected", 0)
+             + rig.planner_status().counters.get("goals_superseded", 0) == 2
              and rig.planner_status().counters.get("unknown_verdicts") == 1, 5.0, "the planner's counts", [planner])
-    wait_for(lambda: rig.validator_statuses and rig.validator_statuses[-1].counters["malformed"] == 2, 5.0,
+    # two candidates and the pose (the validator reads poses too: measured starts are checked against them)
+    wait_for(lambda: rig.validator_statuses and rig.validator_statuses[-1].counters["malformed"] == 3, 5.0,
              "the validator's counts", [rig.procs["validator"]])
     assert rig.undecodable == {"Trajectory": 2, "Verdict": 1}
 

@@ -220,7 +220,7 @@ def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(processes):
     session = listening_session(endpoint)
     try:
         proc = processes.start("services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
-                               "--log-level", "warning")
+                               "--log-level", "warning", "--replay")
         port = serving_port(proc)
         streams = ("vehicle", "setpoint", "candidate", "planned_path", "executed_path", "status")
         wanted = {f"viz/cf1/{s}" for s in streams}

@@ -28,6 +28,7 @@ from common.scene import Scene, load_scene
 from services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
 from services.crazyflie.buffer import BufferConfig, warm_up
 from services.crazyflie.streamer import FlightConfig, Streamer
+from services.validator.validate import ValidatorGeometry
 
 RATE_HZ = 100.0
 STATUS_PERIOD_S = 1.0
@@ -159,14 +160,17 @@ def main(argv: list[str] | None = None) -> int:
         config = flight_config(args, scene)
         spin_s = spin_seconds(args.spin_ms)
         uri = check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend])
-        warm_up()       # before the liveliness token: alive means ready to stream at full rate
+        geometry = ValidatorGeometry.from_scene(scene)
+        warm_up(geometry)   # before the liveliness token: alive means ready to stream at full rate
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
             backend = make_backend(args.backend, uri, ctx.counters)
             try:
                 backend.connect()
                 ctx.log.info("%s backend on %s; start %s", args.backend, uri, list(config.start_m))
-                serve(ctx, Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log), spin_s)
+                streamer = Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log,
+                                    geometry=geometry)
+                serve(ctx, streamer, spin_s)
                 ctx.publish_status("stopping")
             finally:
                 backend.close()

@@ -40,6 +40,7 @@ from common.messages import Trajectory as TrajectoryMessage
 from common.reference import at_rest
 from common.trajectory import Trajectory
 from services.crazyflie.flatness import GRAVITY_MPS2
+from services.validator.validate import validate
 
 REJECT_REASONS = ("stale", "future", "out_of_order", "out_of_range", "discontinuous")
 MODES = ("track", "brake", "hold")          # ReferenceSample.mode, per buffered segment as an index into this
@@ -219,31 +220,21 @@ class TrajectoryBuffer:
         return Decision(True, "", f"plan {plan.plan_id} replaces the reference from {t0:.3f} s to "
                                   f"{incoming.end_s:.3f} s")
 
-    def brake_from(self, t_s: float) -> None:
-        """Replace the buffered future from `t_s` on with the braking tail of the reference state there (then the
-        hold where it ends): the way out when the reference can no longer be trusted from `t_s` on."""
-        seg = self._segments
-        state = self.state_at(t_s)
-        if seg is None or t_s > seg.end_s - _TIME_TOL_S:
-            return          # holding at rest already
-        tail = braking_tail(state, self.config.braking)
-        kept = seg.truncate(t_s) if t_s > seg.start_s + _TIME_TOL_S else None
-        plan_id = int(self.sample(t_s).plan_id)
-        parts = [] if kept is None else [kept]
-        ids = [] if kept is None else [self._plan_ids[:len(kept)]]
-        modes = [] if kept is None else [self._modes[:len(kept)]]
+    def brake_from(self, t_s: float, state: np.ndarray, plan_id: int) -> None:
+        """Forget the buffer and fly, from `t_s` on, the braking tail of `state` [p, v, a] (the last setpoint sent),
+        then hold where it ends: the way out when the buffered reference can no longer be trusted."""
+        x = np.asarray(state, dtype=np.float64)
+        if x.shape != (9,) or not np.isfinite(x).all():
+            raise InputError("state", state, "must be 9 finite numbers")
+        tail = braking_tail(x, self.config.braking)
         if tail.empty:
-            parts.append(Trajectory(np.array([t_s]), np.array([1e-3]), at_rest(state[0:3])[None, :],
-                                    np.zeros((1, 3))))
-            ids.append(np.array([plan_id]))
-            modes.append(np.array([_HOLD], dtype=np.int8))
+            self._segments = Trajectory(np.array([t_s]), np.array([_TIME_TOL_S]), at_rest(x[0:3])[None, :],
+                                        np.zeros((1, 3)))
+            self._modes = np.array([_HOLD], dtype=np.int8)
         else:
-            parts.append(tail.trajectory(t_s))
-            ids.append(np.full(len(tail.jerks), plan_id, dtype=np.int64))
-            modes.append(np.full(len(tail.jerks), _BRAKE, dtype=np.int8))
-        self._segments = Trajectory.concatenate(parts)
-        self._plan_ids = np.concatenate(ids).astype(np.int64)
-        self._modes = np.concatenate(modes)
+            self._segments = tail.trajectory(t_s)
+            self._modes = np.full(len(tail.jerks), _BRAKE, dtype=np.int8)
+        self._plan_ids = np.full(len(self._segments), plan_id, dtype=np.int64)
         self._horizon_end_s = t_s
         self._hold_state = at_rest(tail.rest_position_m)
         self._hold_plan_id = plan_id
@@ -296,10 +287,14 @@ class TrajectoryBuffer:
         self._hold_plan_id = plan_id
 
 
-def warm_up() -> None:
-    """Run the kernels every incoming plan needs once (the range check's exact extrema, its braking tail), so that
-    their compilation (or cache load) happens before the first plan arrives rather than inside a 10 ms tick."""
+def warm_up(geometry=None) -> None:
+    """Run the kernels every incoming plan needs once (the range check's exact extrema, its braking tail, and with
+    `geometry` the validator's certificates), so that their compilation (or cache load) happens before the first
+    plan arrives rather than inside a 10 ms tick."""
     config = BufferConfig()
+    if geometry is not None:
+        start = np.concatenate([0.5 * (geometry.workspace_min + geometry.workspace_max), np.zeros(6)])
+        validate((start, 0.0, 0.05, np.full((12, 3), 0.1)), geometry, reference_state_at_t0=None, now_s=0.0)
     _range_violation(Trajectory.from_plan(np.zeros(9), 0.0, 0.05, np.ones((2, 3))), config)
     braking_tail(np.array([0.0, 0.0, 1.0, 0.5, 0.2, 0.0, 0.3, 0.0, 0.0]), config.braking)
 

@@ -26,6 +26,7 @@ from common.errors import InputError
 from common.messages import Pose, Setpoint, Trajectory
 from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
 from common.inbound import PACKET_LIMIT_M
+from services.validator.validate import ValidatorGeometry, validate
 from services.crazyflie.backends import Backend
 from services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
 from services.crazyflie.setpoints import make_setpoint
@@ -33,6 +34,7 @@ from services.crazyflie.setpoints import make_setpoint
 PHASES = ("wait_pose", "wait_estimator", "takeoff", "streaming", "landing", "done")
 NOT_STREAMING = "not_streaming"     # the streamer's own reasons to refuse a plan (the buffer has the others)
 MEASURED_START = "measured_start"
+UNCERTIFIED = "uncertified"
 _LOG_FIRST, _LOG_EVERY = 5, 100     # rejected plans: log the first few, then every n-th
 
 
@@ -119,10 +121,14 @@ class SampleClock:
 
 class Streamer:
     def __init__(self, config: FlightConfig, backend: Backend, counters: Any, epoch_ns: int,
-                 log: logging.Logger | None = None):
+                 log: logging.Logger | None = None, geometry: ValidatorGeometry | None = None):
+        """`geometry`: the scene, against which the streamer certifies every plan itself before it flies it."""
         if not isinstance(config, FlightConfig):
             raise InputError("config", config, "must be a FlightConfig")
+        if geometry is not None and not isinstance(geometry, ValidatorGeometry):
+            raise InputError("geometry", type(geometry).__name__, "must be a ValidatorGeometry")
         self.config = config
+        self._geometry = geometry
         self.backend = backend
         self.buffer = TrajectoryBuffer(epoch_ns, np.array(config.start_m), config.buffer)
         self._counters = counters
@@ -135,7 +141,7 @@ class Streamer:
         self._start_fault = ""
         self._pose_gate = PoseGate(config.pose_gate)
         self._clock = SampleClock(config.clock_slew)
-        self._last_sample: tuple[float, np.ndarray] | None = None     # (t_s, position) of the last setpoint sent
+        self._last_sample = None        # (t_s, ReferenceSample) of the last setpoint sent
 
     @property
     def phase(self) -> str:
@@ -178,6 +184,8 @@ class Streamer:
             decision = Decision(False, NOT_STREAMING, f"plan {plan.plan_id} arrived in phase {self._phase}")
         elif plan.x0_source == "measured" and (problem := self._measured_start_problem(plan, now_ns)):
             decision = Decision(False, MEASURED_START, f"plan {plan.plan_id}: {problem}")
+        elif problem := self._uncertified(plan):
+            decision = Decision(False, UNCERTIFIED, f"plan {plan.plan_id}: {problem}")
         else:
             decision = self.buffer.offer(plan, self.buffer.seconds(now_ns))
         if decision.accepted:
@@ -188,6 +196,16 @@ class Streamer:
             if count <= _LOG_FIRST or count % _LOG_EVERY == 0:
                 self._log.warning("rejected (%s #%d): %s", decision.reason, count, decision.detail)
         return decision
+
+    def _uncertified(self, plan: Trajectory) -> str:
+        """'' when the plan passes the validator's own certificates of limits, workspace, obstacles and braking tail
+        (its time and continuity are the buffer's to judge), else the checks it fails: the validator is not the
+        last line."""
+        if self._geometry is None:
+            return ""
+        verdict = validate((plan.x0, plan.t0_s, plan.dt_s, plan.jerk_mps3), self._geometry,
+                           reference_state_at_t0=None, now_s=plan.t0_s)
+        return "" if verdict.accepted else "fails " + ", ".join(verdict.failed)
 
     def _measured_start_problem(self, plan: Trajectory, now_ns: int) -> str:
         problem, _distance = measured_start_problem(plan, self._pose, now_ns,
@@ -228,7 +246,9 @@ class Streamer:
         self.buffer.prune(now_b)
         sample = self.buffer.sample(now_b)
         if self._step_refused(sample):
-            self.buffer.brake_from(self._last_sample[0])
+            t_prev, last = self._last_sample
+            self.buffer.brake_from(t_prev, np.concatenate([last.position_m, last.velocity_mps,
+                                                           last.acceleration_mps2]), last.plan_id)
             sample = self.buffer.sample(now_b)
         try:
             setpoint = make_setpoint(sample, now_wall_ns, self._seq, self.config.yaw_rad)
@@ -239,7 +259,7 @@ class Streamer:
                 self._log.error("setpoint not sent (#%d): %s", count, exc)
             return None
         self._seq += 1
-        self._last_sample = (sample.t_s, sample.position_m)
+        self._last_sample = (sample.t_s, sample)
         self._counters.increment("setpoints")
         return setpoint
 
@@ -249,7 +269,8 @@ class Streamer:
         step beyond that is refused and counted; the reference then brakes from the last setpoint sent."""
         if self._last_sample is None:
             return False
-        t_prev, p_prev = self._last_sample
+        t_prev, previous = self._last_sample
+        p_prev = previous.position_m
         allowed = self.config.buffer.braking.limits.v_max_mps * max(sample.t_s - t_prev, 0.0) \
             + self.config.step_margin_m
         if float(np.linalg.norm(sample.position_m - p_prev)) <= allowed:

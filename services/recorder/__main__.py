@@ -93,7 +93,7 @@ class WriterThread:
 
 
 def publish_status(ctx: ServiceContext, seq: int, state: str, writer: WriterThread, fault: str = "") -> None:
-    counters = {**writer.recorder.counts(), **ctx.counters.snapshot(), "queued": writer.queue.qsize()}
+    counters = {**ctx.counters.snapshot(), **writer.recorder.counts(), "queued": writer.queue.qsize()}
     status = Status(stamp_ns=wall_clock_ns(), seq=seq, service=ctx.service, state=state, counters=counters,
                     fault=fault[:2000])
     ctx.session.put(ctx.key("status"), encode(status))

@@ -29,6 +29,7 @@ from common.errors import InputError
 from common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC, RAW_ENCODING,
                              VIZ_SCENE_TOPIC, schema_name, viz_topic)
 from common.messages import Goal, Message, Pose, Trajectory, decode
+from common.inbound import EnvelopeConfig, check_values
 from common.scene import Scene
 from common.topics import Topic, parse
 from services.recorder import foxglove_schemas as fx
@@ -108,6 +109,7 @@ class McapRecorder:
         self._lock = threading.Lock()
         self._counts: dict[str, int] = {}
         self._keyed_counters: set[str] = set()
+        self._envelope = EnvelopeConfig.for_scene(scene) if scene is not None else EnvelopeConfig()
         if scene is not None:
             self._writer.add_metadata("hfmpc.scene", {"name": scene.name, "content_hash": scene.content_hash,
                                                       "source": str(scene.source or "")})
@@ -151,7 +153,16 @@ class McapRecorder:
         self._count("recorded")
         self._count_key(key)
         if msg is not None:
-            self._visualize(topic, vehicle, msg, log_time_ns)
+            # Recorded raw whatever it holds; drawn only when its values are plausible (a hostile plan whose
+            # rollout overflows is a record of what was sent, not a path to draw).
+            problem = check_values(msg, self._envelope)
+            if problem:
+                self._count("not_drawn")
+            else:
+                try:
+                    self._visualize(topic, vehicle, msg, log_time_ns)
+                except InputError:
+                    self._count("not_drawn")
         return msg
 
     def record_liveliness(self, key: str, alive: bool, log_time_ns: int) -> None:

@@ -15,10 +15,10 @@ import zenoh
 
 from common.errors import InputError
 from common.inbound import EnvelopeConfig
-from common.messages import Pose, Trajectory, encode, wall_clock_ns
+from common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
 from common.runtime import Inbox, ServiceContext, add_realtime_flag, admit, guarded, service_flags, service_session
 from common.scene import load_scene
-from services.validator.node import ValidatorNode
+from services.validator.node import ValidatorNode, readable_plan_id
 from services.validator.validate import ValidatorGeometry
 
 STATUS_PERIOD_S = 1.0
@@ -35,9 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _answer(ctx: ServiceContext, node: ValidatorNode, candidate: Trajectory, verdict_pub: zenoh.Publisher,
+def _answer(ctx: ServiceContext, node: ValidatorNode, candidate: Trajectory | int, verdict_pub: zenoh.Publisher,
             accepted_pub: zenoh.Publisher) -> None:
-    verdict, accepted = node.on_candidate(candidate, wall_clock_ns())
+    """Validate `candidate` and publish the answer; an int is the plan_id of a candidate that did not decode."""
+    if isinstance(candidate, int):
+        verdict, accepted = node.on_unreadable(candidate, wall_clock_ns()), None
+    else:
+        verdict, accepted = node.on_candidate(candidate, wall_clock_ns())
     if accepted is not None:
         # First: the accepted plan is the record the streamer flies and the planner continues; a validator killed
         # before the verdict leaves both agreeing, only the bookkeeping misses the verdict.
@@ -65,7 +69,21 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
         if pose is not None:
             node.on_pose(pose)
 
-    subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"), inbox.callback(Trajectory)),
+    def on_candidate(sample: zenoh.Sample) -> None:     # Zenoh thread: gate, hand over, never block
+        candidate = admit(ctx.gate, sample, Trajectory)
+        if candidate is not None:
+            inbox.put(candidate)
+        elif len(sample.payload) <= MAX_PAYLOAD_BYTES:
+            payload = sample.payload.to_bytes()
+            try:
+                decode(payload, Trajectory)
+            except InputError:      # malformed: answered with a well_formed rejection when it names its plan
+                plan_id = readable_plan_id(payload)
+                if plan_id is not None:
+                    inbox.put(plan_id)
+
+    subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"),
+                                                  guarded(ctx.counters, ctx.log, "taking a candidate", on_candidate)),
                    ctx.session.declare_subscriber(ctx.key("pose"),
                                                   guarded(ctx.counters, ctx.log, "taking a pose", on_pose))]
     answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)

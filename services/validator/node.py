@@ -81,12 +81,15 @@ class ValidatorNode:
         except InputError as exc:
             self._counters.malformed(self._candidate_key, exc)
             plan_id = readable_plan_id(payload)
-            if plan_id is None:
-                return None, None
-            self._counters.increment("rejected")
-            self._counters.increment("failed_well_formed")
-            return self._verdict(now_ns, plan_id, ("well_formed",), {"well_formed": 1.0}, 0.0), None
+            return (None, None) if plan_id is None else (self.on_unreadable(plan_id, now_ns), None)
         return self.on_candidate(candidate, now_ns)
+
+    def on_unreadable(self, plan_id: int, now_ns: int) -> Verdict:
+        """The well_formed rejection of a candidate that does not decode but names its plan: its planner learns
+        that no answer but this one will come."""
+        self._counters.increment("rejected")
+        self._counters.increment("failed_well_formed")
+        return self._verdict(now_ns, plan_id, ("well_formed",), {"well_formed": 1.0}, 0.0)
 
     def on_candidate(self, candidate: Trajectory, now_ns: int) -> tuple[Verdict, Trajectory | None]:
         """Validate a decoded candidate received at wall time `now_ns`: (verdict, the candidate if accepted)."""

@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                         help=f"WebSocket port (default {DEFAULT_PORT}; 0: a free port, printed)")
     parser.add_argument("--scene", metavar="SCENE.toml", help="scene whose obstacles, workspace and goal to draw")
+    parser.add_argument("--replay", action="store_true",
+                        help="show recorded traffic put again on its keys: messages are not refused for their "
+                             "old stamps or as replays (sizes and values are still checked)")
     parser.add_argument("--field-id", default="main", metavar="ID",
                         help="field of the direction slice (default main; a Goal names its own)")
     parser.add_argument("--slice-period", type=_positive, default=1.0, metavar="S",
@@ -167,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         server = VizServer(args.vehicle, args.host, args.port)
         try:
             # No liveliness token: the viz role may only subscribe and query (SPEC §8.5).
-            envelope = EnvelopeConfig.for_scene(scene) if scene is not None else EnvelopeConfig()
+            live = not args.replay
+            envelope = EnvelopeConfig.for_scene(scene, live=live) if scene is not None else EnvelopeConfig(live=live)
             with service_session("viz", args, alive=False, envelope=envelope) as ctx:
                 Viz(ctx, view, server, args).run()
         finally:
