@@ -221,6 +221,14 @@ def admit(gate: InboundGate, sample: Any, expected_type: type[M], now_ns: int | 
     return gate.admit(str(sample.key_expr), len(payload), payload.to_bytes, expected_type, now_ns)
 
 
+def admit_latest(gate: InboundGate, subscriber: Any, expected_type: type[M]) -> M | None:
+    """The newest sample waiting in a keep-latest channel subscriber (`zenoh.handlers.RingChannel(1)`), through
+    `gate`; None when none is waiting or it is refused. For a fast stream of which only the newest matters at a
+    slower pace (poses at a 10 Hz planner): Zenoh keeps it without waking Python for every sample."""
+    sample = subscriber.try_recv()
+    return None if sample is None else admit(gate, sample, expected_type)
+
+
 def guarded(counters: Counters, log: logging.Logger, what: str, handler: Callable[..., None]
             ) -> Callable[..., None]:
     """`handler` such that an exception it raises is counted (`internal_errors`) and logged, never propagated:

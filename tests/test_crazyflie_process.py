@@ -19,7 +19,7 @@ from common.trajectory import Trajectory as Reference
 from loopback import listening_session
 
 REPO = Path(__file__).resolve().parents[1]
-START = (0.5, 0.5, 0.8)
+START = (-1.5, 1.5, 0.8)      # clear of the arena's boxes, along the whole test move
 
 
 def free_tcp_endpoint() -> str:
@@ -63,12 +63,12 @@ class Vehicle:
         self.logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("mocap_sim", "crazyflie")}
         common = ["--log-level", "info"]
         self.mocap_sim = subprocess.Popen(
-            [sys.executable, "-m", "services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial", "0.5,0.5,0",
+            [sys.executable, "-m", "services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial=-1.5,1.5,0",
              "--listen", sim_endpoint, "--connect", self.endpoint, *common],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=self.logs["mocap_sim"])
         self.crazyflie = subprocess.Popen(
             [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
-             "--start", ",".join(map(str, START)), "--takeoff-duration", str(takeoff_s), "--land-duration",
+             f"--start={','.join(map(str, START))}", "--takeoff-duration", str(takeoff_s), "--land-duration",
              str(land_s), "--connect", self.endpoint,
              "--connect", sim_endpoint, *common],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=self.logs["crazyflie"])

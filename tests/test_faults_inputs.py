@@ -30,6 +30,9 @@ FUZZ_ROUNDS = 3
 TYPES = {"pose": Pose, "candidate": Trajectory, "accepted": Trajectory, "verdict": Verdict, "goal": Goal,
          "field_query": DirectionQuery}
 # Who subscribes to what (SPEC §8.2); the recorder records every published key.
+# Subscribers that keep only the newest pose (the planner and the validator take one per cycle / candidate): a
+# fuzzed pose overwritten by a real one before it is taken is never seen, so for those only an upper bound holds.
+LATEST_ONLY = {("planner", "pose"), ("validator", "pose")}
 SUBSCRIBED = {"planner": ("pose", "accepted", "verdict", "goal"), "validator": ("candidate", "pose"),
               "crazyflie": ("accepted", "pose"), "field": ("field_query",)}
 
@@ -163,8 +166,9 @@ def test_every_service_counts_the_malformed_messages(fuzzed, service):
     counters = rec.statuses(service)[-1].counters
     dropped = counters.get("queries_dropped", 0)
     counted = counters.get("malformed", 0) + counters.get("refused_oversize", 0) + dropped
-    exact = sum(sent[key] for key in SUBSCRIBED[service])
-    assert counted == exact, (service, counters, sent)
+    exact = sum(sent[key] for key in SUBSCRIBED[service] if (service, key) not in LATEST_ONLY)
+    bound = sum(sent[key] for key in SUBSCRIBED[service])
+    assert exact <= counted <= bound, (service, counters, sent)
     print(f"{service}: counted {counters.get('malformed', 0)} malformed, {counters.get('refused_oversize', 0)} "
           f"oversize, {dropped} dropped (sent {exact})")
 

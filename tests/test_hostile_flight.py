@@ -30,9 +30,10 @@ from services.stack import ROUTER_PREFIX, SERVICE_ORDER, local_routing
 pytestmark = pytest.mark.process
 
 V = "cf1"
-# The key, the role whose own client config the insider holds, and who consumes the key through a gate.
+# The key, the role whose own client config the insider holds, and who consumes every message of the key through
+# a gate (the planner and the validator take only the newest pose, once per cycle / candidate).
 KEYS = {
-    "pose": ("mocap_sim", ("planner", "validator", "crazyflie")),
+    "pose": ("mocap_sim", ("crazyflie",)),
     "candidate": ("planner", ("validator",)),
     "verdict": ("validator", ("planner",)),
     "accepted": ("validator", ("planner", "crazyflie")),

@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         spin_s = spin_seconds(args.spin_ms)
         uri = check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend])
         geometry = ValidatorGeometry.from_scene(scene)
-        warm_up(geometry)   # before the liveliness token: alive means ready to stream at full rate
+        warm_up()       # before the liveliness token: alive means ready to stream at full rate
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
             backend = make_backend(args.backend, uri, ctx.counters)

@@ -40,7 +40,7 @@ from common.messages import Trajectory as TrajectoryMessage
 from common.reference import at_rest
 from common.trajectory import Trajectory
 from services.crazyflie.flatness import GRAVITY_MPS2
-from services.validator.validate import validate
+from services.validator.validate import ValidatorGeometry, validate
 
 REJECT_REASONS = ("stale", "future", "out_of_order", "out_of_range", "discontinuous")
 MODES = ("track", "brake", "hold")          # ReferenceSample.mode, per buffered segment as an index into this
@@ -287,14 +287,15 @@ class TrajectoryBuffer:
         self._hold_plan_id = plan_id
 
 
-def warm_up(geometry=None) -> None:
-    """Run the kernels every incoming plan needs once (the range check's exact extrema, its braking tail, and with
-    `geometry` the validator's certificates), so that their compilation (or cache load) happens before the first
-    plan arrives rather than inside a 10 ms tick."""
+def warm_up() -> None:
+    """Run the kernels every incoming plan needs once (the range check's exact extrema, its braking tail, the
+    validator's certificates the streamer repeats), so that their compilation (or cache load) happens before the
+    first plan arrives rather than inside a 10 ms tick; a spare streamer runs it before it is needed."""
     config = BufferConfig()
-    if geometry is not None:
-        start = np.concatenate([0.5 * (geometry.workspace_min + geometry.workspace_max), np.zeros(6)])
-        validate((start, 0.0, 0.05, np.full((12, 3), 0.1)), geometry, reference_state_at_t0=None, now_s=0.0)
+    box = ValidatorGeometry(np.zeros(3), np.full(3, 4.0), np.array([[1.0, 1.0, 0.0]]), np.array([[2.0, 2.0, 2.0]]),
+                            0.15)
+    validate((np.array([1.0, 0.5, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0]), 0.0, 0.05, np.full((12, 3), 0.1)), box,
+             reference_state_at_t0=None, now_s=0.0)
     _range_violation(Trajectory.from_plan(np.zeros(9), 0.0, 0.05, np.ones((2, 3))), config)
     braking_tail(np.array([0.0, 0.0, 1.0, 0.5, 0.2, 0.0, 0.3, 0.0, 0.0]), config.braking)
 

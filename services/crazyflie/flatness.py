@@ -18,6 +18,11 @@ MIN_THRUST_MPS2 = 1.0           # below this |a + g e3| the thrust axis (hence t
 _MIN_HEADING_NORM = 1e-6        # |z_B × x_C|: the thrust axis lies (almost) along the heading
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b of two 3-vectors (np.cross costs ~40 µs a call in its axis handling; the streamer makes seven a tick)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _vector(name: str, value: object, size: int) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -44,12 +49,12 @@ def body_frame(thrust_axis: np.ndarray, yaw_rad: float) -> np.ndarray:
     z = z / norm
     yaw = _scalar("yaw_rad", yaw_rad)
     x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    y = np.cross(z, x_c)
+    y = _cross(z, x_c)
     y_norm = np.linalg.norm(y)
     if y_norm < _MIN_HEADING_NORM:
         raise InputError("thrust_axis", thrust_axis, f"lies along the heading yaw = {yaw} rad: frame undefined")
     y /= y_norm
-    return np.column_stack([np.cross(y, z), y, z])
+    return np.column_stack([_cross(y, z), y, z])
 
 
 def quaternion_from_matrix(rotation: np.ndarray) -> np.ndarray:
@@ -98,6 +103,6 @@ def attitude_and_rates(acceleration_mps2: np.ndarray, jerk_mps3: np.ndarray, yaw
     h = (j - np.dot(z_b, j) * z_b) / f_norm
     x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
     x_c_dot = yaw_rate * np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-    heading_norm = np.linalg.norm(np.cross(z_b, x_c))
-    r = -np.dot(x_b, np.cross(h, x_c) + np.cross(z_b, x_c_dot)) / heading_norm
+    heading_norm = np.linalg.norm(_cross(z_b, x_c))
+    r = -np.dot(x_b, _cross(h, x_c) + _cross(z_b, x_c_dot)) / heading_norm
     return rotation, np.array([-np.dot(h, y_b), np.dot(h, x_b), r])

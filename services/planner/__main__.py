@@ -17,11 +17,13 @@ import sys
 import time
 
 import numpy as np
+import zenoh
 
 from common.errors import InputError
 from common.inbound import EnvelopeConfig
 from common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
-from common.runtime import Inbox, RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from common.runtime import (Inbox, RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags,
+                            service_session)
 from common.scene import load_scene
 from services.field.client import FieldClient, FieldQueryError
 from services.planner.node import FIELD_METHOD, PlannerNode
@@ -127,8 +129,10 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
             clients[node.field_id] = FieldClient(ctx.session, node.field_id)
         return clients[node.field_id].directions(points, timeout_s=FIELD_TIMEOUT_S)
 
-    answers, goals, poses = Inbox(ctx, "answers", 64), Inbox(ctx, "goals", 4), Inbox(ctx, "poses", 32)
-    declared = [ctx.session.declare_subscriber(ctx.key("pose"), poses.callback(Pose)),
+    answers, goals = Inbox(ctx, "answers", 64), Inbox(ctx, "goals", 4)
+    # Poses come at 120 Hz and a cycle needs the newest: Zenoh keeps it without waking Python for each.
+    poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
+    declared = [poses,
                 ctx.session.declare_subscriber(ctx.key("accepted"), answers.callback(Trajectory)),
                 ctx.session.declare_subscriber(ctx.key("verdict"), answers.callback(Verdict)),
                 ctx.session.declare_subscriber(ctx.key("goal"), goals.callback(Goal))]
@@ -142,7 +146,8 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
             cycle_start_ns = wall_clock_ns()
             candidate = None
             try:
-                for pose in poses.take_all():
+                pose = admit_latest(ctx.gate, poses, Pose)
+                if pose is not None:
                     node.on_pose(pose)
                 _take_goals(ctx, node, goals)
                 _take_answers(node, answers, 0.0)

@@ -16,7 +16,8 @@ import zenoh
 from common.errors import InputError
 from common.inbound import EnvelopeConfig
 from common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
-from common.runtime import Inbox, ServiceContext, add_realtime_flag, admit, guarded, service_flags, service_session
+from common.runtime import (Inbox, ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags,
+                            service_session)
 from common.scene import load_scene
 from services.validator.node import ValidatorNode, readable_plan_id
 from services.validator.validate import ValidatorGeometry
@@ -64,10 +65,8 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
         ctx.counters.increment(name, 0)
     inbox = Inbox(ctx, "candidates", INBOX_CAPACITY)
 
-    def on_pose(sample: zenoh.Sample) -> None:         # Zenoh thread: gate, then one assignment in the node
-        pose = admit(ctx.gate, sample, Pose)
-        if pose is not None:
-            node.on_pose(pose)
+    # Poses come at 120 Hz and a candidate needs the newest: Zenoh keeps it without waking Python for each.
+    poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
 
     def on_candidate(sample: zenoh.Sample) -> None:     # Zenoh thread: gate, hand over, never block
         candidate = admit(ctx.gate, sample, Trajectory)
@@ -84,8 +83,7 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
 
     subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"),
                                                   guarded(ctx.counters, ctx.log, "taking a candidate", on_candidate)),
-                   ctx.session.declare_subscriber(ctx.key("pose"),
-                                                  guarded(ctx.counters, ctx.log, "taking a pose", on_pose))]
+                   poses]
     answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)
     verdict_pub = ctx.session.declare_publisher(ctx.key("verdict"))
     accepted_pub = ctx.session.declare_publisher(ctx.key("accepted"))
@@ -96,6 +94,9 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
         while not ctx.stop.is_set():
             candidate = inbox.get(timeout_s=max(0.0, min(POLL_S, next_status_s - time.monotonic())))
             if candidate is not None:
+                pose = admit_latest(ctx.gate, poses, Pose)
+                if pose is not None:
+                    node.on_pose(pose)
                 answer(ctx, node, candidate, verdict_pub, accepted_pub)
             if time.monotonic() >= next_status_s:
                 ctx.publish_status("ok")
