@@ -6,7 +6,8 @@ insider sends most cheaply and what every gate must refuse: replays of the last 
 
     .venv/bin/python bench/faults.py [--keys pose,candidate,...] [--rate 10000] [--seconds 3] [--out FILE]
 
-JSON on stdout (and in --out), per key: messages sent and the achieved rate, the streamer's setpoint gaps during
+Key `none` is the baseline: the same flight and the same window, with nothing sent. JSON on stdout (and in
+--out), per key: messages sent and the achieved rate, the streamer's setpoint gaps during
 the flood (differences of consecutive Setpoint.stamp_ns, the streamer's tick times, from the MCAP) p50/p99/max in
 ms, whether the mission completed, and the refusals the services counted (last Status of each).
 """
@@ -33,7 +34,7 @@ from services.stack import SERVICE_ORDER, StackConfig
 ROOT = Path(__file__).resolve().parents[1]
 ARENA = ROOT / "scenes" / "arena.toml"
 VEHICLE = "cf1"
-KEYS = ("pose", "candidate", "verdict", "accepted", "goal", "setpoint")
+KEYS = ("none", "pose", "candidate", "verdict", "accepted", "goal", "setpoint")     # none: the baseline flight
 
 
 def _flood(session: zenoh.Session, key: str, rate_hz: float, seconds: float, flight_over: threading.Event,
@@ -72,7 +73,8 @@ def measure_key(key: str, rate_hz: float, seconds: float, log_dir: Path) -> dict
     notes: dict = {}
 
     def script(_stack, monitor, flight_over) -> None:
-        _flood(monitor.session, render(key, vehicle=VEHICLE), rate_hz, seconds, flight_over, notes)
+        key_expr = "hfmpc/cf1/bench/none" if key == "none" else render(key, vehicle=VEHICLE)
+        _flood(monitor.session, key_expr, 0.0 if key == "none" else rate_hz, seconds, flight_over, notes)
 
     ok, summary = run_flight(config, timeout_s=90.0, stop=threading.Event(), fault_script=script)
     mcap = log_dir / "flight.mcap"

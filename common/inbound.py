@@ -3,22 +3,27 @@ proves a message well formed, the envelope proves it plausible, and the replay w
 `common.runtime` feeds it Zenoh samples, the log readers feed it recorded payloads with their receive times.
 
 Every payload is counted as `received_<topic>` (the topic-table name of its key), then passes these steps, each
-refusal counted by reason (`refused_oversize`, `malformed`, `refused_time`, `refused_replay`,
+refusal counted by reason (`refused_flood`, `refused_oversize`, `malformed`, `refused_time`, `refused_replay`,
 `refused_values`) and logged rate-limited:
 1. size: the payload's length, read before any copy, at most `MAX_PAYLOAD_BYTES` (Zenoh's own
    `max_message_size` stops bigger ones earlier, see `common.runtime`);
-2. decode (`common.messages.decode`: types, shapes, finiteness);
-3. time: `stamp_ns` within ±`clock_skew_s` of the receiver's wall clock; a Pose's `capture_ns` not after
+2. repeat and rate: a payload whose exact bytes came on the key within the time window is a replay, refused
+   before anything else costs, so that a flood of replays cannot spend the rate budget of the real messages
+   (every payload's digest is kept, refused ones too: a digest can be claimed only by its own bytes); then a
+   token bucket per key, refilled at `flood_factor` times the topic's nominal rate (the topic table's;
+   `default_rate_hz` for topics sent on demand), holding half a second of it: a flood costs a counter increment
+   per message beyond that, not a decode, so it cannot starve the service's own work of the CPU and the GIL;
+3. decode (`common.messages.decode`: types, shapes, finiteness);
+4. time: `stamp_ns` within ±`clock_skew_s` of the receiver's wall clock; a Pose's `capture_ns` not after
    now + `clock_skew_s` nor older than `max_age_s`; a Trajectory's `t0_ns` not after now + two planner periods
    (a plan for the far future would make every real plan look out of order) nor older than `max_age_s`;
-4. replay: a (`stamp_ns`, `seq`) pair already admitted on this key within the time window is a duplicate or a
+5. replay: a (`stamp_ns`, `seq`) pair already admitted on this key within the time window is a duplicate or a
    replay. A pair is only recorded once the message is admitted, so a hostile message can never claim the pair
    of a real one; a restarted publisher, whose seq starts again at 0, has new stamps and passes;
-5. values (`check_values`): positions inside the workspace grown by `workspace_margin_m` and inside the ±32.767 m
+6. values (`check_values`): positions inside the workspace grown by `workspace_margin_m` and inside the ±32.767 m
    a setpoint packet carries, |v| ≤ 2·v_max, |a| ≤ 2·a_max, |j| ≤ 2·j_max, `dt_s` in [1 ms, 1 s], at most
    `max_stages` stages, and for a Trajectory its whole rollout (exact per-stage extrema) and its braking tail.
-Time and replay come before values because they cost microseconds and the rollout of a plan costs ~0.1 ms: a
-flood of replays is refused at the price of decoding it.
+Time and replay come before values because they cost microseconds and the rollout of a plan costs ~0.1 ms.
 
 The replay window is per key, not per publisher (Zenoh does not tell a subscriber who published a sample). A
 publisher with the right to the key can therefore still send new hostile values; what it cannot do is make a
@@ -32,6 +37,7 @@ import logging
 import math
 import numbers
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
@@ -40,6 +46,7 @@ import numpy as np
 
 from common.braking import braking_tail
 from common.errors import InputError
+from common.geometry import checked_workspace
 from common.limits import VehicleLimits
 from common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Trajectory, decode,
                              wall_clock_ns)
@@ -47,7 +54,7 @@ from common.topics import parse
 from common.trajectory import Trajectory as Segments
 
 PACKET_LIMIT_M = 32.767         # int16 mm: the position range of a full-state setpoint packet
-REASONS = ("oversize", "malformed", "time", "replay", "values")
+REASONS = ("flood", "oversize", "malformed", "time", "replay", "values")
 COUNTER_OF = {reason: ("malformed" if reason == "malformed" else f"refused_{reason}") for reason in REASONS}
 M = TypeVar("M", bound=Message)
 
@@ -72,17 +79,16 @@ class EnvelopeConfig:
     max_dt_s: float = 1.0
     max_stages: int = 64
     max_window_entries: int = 65536     # per key
+    flood_factor: float = 10.0          # messages a key may bring per second, in multiples of its nominal rate
+    default_rate_hz: float = 20.0       # the nominal rate of topics sent on demand (goals, map updates)
+    min_budget_hz: float = 50.0         # no key's budget is below this (status: 1 Hz and on every change)
     live: bool = True                   # False: recorded traffic replayed to a display; no time or replay checks
 
     def __post_init__(self) -> None:
         if (self.workspace_min_m is None) != (self.workspace_max_m is None):
             raise InputError("workspace_min_m", self.workspace_min_m, "give both workspace corners or neither")
         if self.workspace_min_m is not None:
-            lo = np.asarray(self.workspace_min_m, dtype=float)
-            hi = np.asarray(self.workspace_max_m, dtype=float)
-            if lo.shape != (3,) or hi.shape != (3,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()) \
-                    or (hi <= lo).any():
-                raise InputError("workspace_min_m", self.workspace_min_m, "need two finite corners with min < max")
+            lo, hi = checked_workspace(self.workspace_min_m, self.workspace_max_m)
             object.__setattr__(self, "workspace_min_m", tuple(float(v) for v in lo))
             object.__setattr__(self, "workspace_max_m", tuple(float(v) for v in hi))
         if not isinstance(self.live, bool):
@@ -90,7 +96,7 @@ class EnvelopeConfig:
         if not isinstance(self.limits, VehicleLimits):
             raise InputError("limits", self.limits, "must be a VehicleLimits")
         for name in ("workspace_margin_m", "limit_factor", "clock_skew_s", "max_age_s", "planner_period_s",
-                     "min_dt_s", "max_dt_s"):
+                     "min_dt_s", "max_dt_s", "flood_factor", "default_rate_hz", "min_budget_hz"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
                     or value < 0.0:
@@ -231,6 +237,47 @@ def check_time(msg: Message, now_ns: int, config: EnvelopeConfig) -> str:
     return ""
 
 
+class TokenBucket:
+    """`rate_hz` tokens a second, at most `capacity` kept; `take` spends one if there is one."""
+
+    def __init__(self, rate_hz: float, capacity: float, now_s: float):
+        self._rate, self._capacity = rate_hz, capacity
+        self._tokens, self._last_s = capacity, now_s
+
+    def take(self, now_s: float) -> bool:
+        self._tokens = min(self._capacity, self._tokens + max(now_s - self._last_s, 0.0) * self._rate)
+        self._last_s = now_s
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+
+class RecentDigests:
+    """Digests of the payloads that came on one key within the last `window_ns`."""
+
+    def __init__(self, window_ns: int, max_entries: int):
+        self._window_ns = window_ns
+        self._max = max_entries
+        self._counts: dict[int, int] = {}
+        self._order: collections.deque[tuple[int, int]] = collections.deque()
+
+    def seen_else_add(self, digest: int, now_ns: int) -> bool:
+        horizon = now_ns - self._window_ns
+        while self._order and (self._order[0][0] < horizon or len(self._order) >= self._max):
+            _t, old = self._order.popleft()
+            left = self._counts[old] - 1
+            if left:
+                self._counts[old] = left
+            else:
+                del self._counts[old]
+        if digest in self._counts:
+            return True
+        self._counts[digest] = 1
+        self._order.append((now_ns, digest))
+        return False
+
+
 class ReplayWindow:
     """The (stamp_ns, seq) pairs admitted on one key whose stamps are still inside the time window."""
 
@@ -262,7 +309,7 @@ class InboundGate:
     LOG_EVERY = 1000
 
     def __init__(self, config: EnvelopeConfig, counters: EventCounter, log: logging.Logger | None = None,
-                 clock: Callable[[], int] = wall_clock_ns):
+                 clock: Callable[[], int] = wall_clock_ns, monotonic: Callable[[], float] = time.monotonic):
         if not isinstance(config, EnvelopeConfig):
             raise InputError("config", config, "must be an EnvelopeConfig")
         self.config = config
@@ -272,6 +319,9 @@ class InboundGate:
         self._lock = threading.Lock()
         self._windows: dict[str, ReplayWindow] = {}
         self._received: dict[str, str] = {}     # key → its counter
+        self._buckets: dict[str, TokenBucket] = {}
+        self._digests: dict[str, RecentDigests] = {}
+        self._monotonic = monotonic
         # stamps up to clock_skew_s in the future stay in the window that long: keep pairs for twice the skew
         self._window_ns = round(2 * config.clock_skew_s * 1e9)
         for reason in REASONS:
@@ -283,14 +333,19 @@ class InboundGate:
         self._counters.increment(self._received_counter(key))
         if size > MAX_PAYLOAD_BYTES:
             return self._refuse("oversize", key, f"{size} bytes, more than {MAX_PAYLOAD_BYTES}")
+        payload = read()
+        now = self._clock() if now_ns is None else int(now_ns)
+        if self.config.live and self._repeated(key, hash(payload), now):
+            return self._refuse("replay", key, "the same bytes came already")
+        if not self._within_rate(key, self._monotonic() if now_ns is None else int(now_ns) * 1e-9):
+            return self._refuse("flood", key, f"more than {self.config.flood_factor:g}× the key's nominal rate")
         try:
-            msg = decode(read(), expected_type)
+            msg = decode(payload, expected_type)
         except InputError as exc:
             return self._refuse("malformed", key, str(exc))
         if not self.config.live:
             problem = check_values(msg, self.config)
             return self._refuse("values", key, problem) if problem else msg
-        now = self._clock() if now_ns is None else int(now_ns)
         problem = check_time(msg, now, self.config)
         if problem:
             return self._refuse("time", key, problem)
@@ -309,6 +364,33 @@ class InboundGate:
                 return self._refuse("replay", key, f"stamp_ns={msg.stamp_ns} seq={msg.seq} was admitted already")
             window.record(msg.stamp_ns, msg.seq, now)
         return msg
+
+    def _repeated(self, key: str, digest: int, now_ns: int) -> bool:
+        with self._lock:
+            recent = self._digests.get(key)
+            if recent is None:
+                if len(self._digests) >= 1024:      # keys outside the table cannot grow it without bound
+                    return False
+                recent = self._digests[key] = RecentDigests(self._window_ns, self.config.max_window_entries)
+            return recent.seen_else_add(digest, now_ns)
+
+    def _within_rate(self, key: str, now_s: float) -> bool:
+        """Whether the key's bucket has a token at `now_s` (monotonic; a log's receive times when reading one)."""
+        with self._lock:
+            bucket = self._buckets.get(key)
+            if bucket is None:
+                if len(self._buckets) >= 1024:      # keys outside the table cannot grow it without bound
+                    return False
+                rate = max(self._nominal_rate(key) * self.config.flood_factor, self.config.min_budget_hz)
+                bucket = self._buckets[key] = TokenBucket(rate, 0.5 * rate, now_s)
+            return bucket.take(now_s)
+
+    def _nominal_rate(self, key: str) -> float:
+        try:
+            rate = parse(key)[0].rate_hz
+        except InputError:
+            rate = None
+        return float(rate) if rate else self.config.default_rate_hz
 
     def _received_counter(self, key: str) -> str:
         name = self._received.get(key)

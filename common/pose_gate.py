@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import InputError
+from common.geometry import checked_workspace
 from common.messages import Pose, Trajectory
 
 POSE_REFUSALS = ("non_monotone", "outside_workspace", "teleport")
@@ -33,11 +34,7 @@ class PoseGateConfig:
     reacquire_s: float = 1.0
 
     def __post_init__(self) -> None:
-        lo = np.asarray(self.workspace_min_m, dtype=float)
-        hi = np.asarray(self.workspace_max_m, dtype=float)
-        if lo.shape != (3,) or hi.shape != (3,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()) \
-                or (hi <= lo).any():
-            raise InputError("workspace_min_m", self.workspace_min_m, "need two finite corners with min < max")
+        lo, hi = checked_workspace(self.workspace_min_m, self.workspace_max_m)
         object.__setattr__(self, "workspace_min_m", tuple(float(v) for v in lo))
         object.__setattr__(self, "workspace_max_m", tuple(float(v) for v in hi))
         for name in ("workspace_tolerance_m", "max_jump_m", "reacquire_s"):

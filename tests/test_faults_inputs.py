@@ -159,13 +159,13 @@ def test_fuzzed_flight_succeeds_and_nothing_crashed(fuzzed):
 @pytest.mark.parametrize("service", sorted(SUBSCRIBED))
 def test_every_service_counts_the_malformed_messages(fuzzed, service):
     """Each bad payload a service received is counted by its inbound gate: as `malformed` when it does not decode,
-    `refused_oversize` when it is too big to be read, or as dropped (`queries_dropped`) when the field service's
+    `refused_oversize` when it is too big to be read, `refused_flood` beyond its key's rate budget, or as dropped (`queries_dropped`) when the field service's
     bounded queue was full."""
     flight, rec = fuzzed
     sent = flight.notes["sent"]
     counters = rec.statuses(service)[-1].counters
     dropped = counters.get("queries_dropped", 0)
-    counted = counters.get("malformed", 0) + counters.get("refused_oversize", 0) + dropped
+    counted = sum(counters.get(name, 0) for name in ("malformed", "refused_oversize", "refused_flood")) + dropped
     exact = sum(sent[key] for key in SUBSCRIBED[service] if (service, key) not in LATEST_ONLY)
     bound = sum(sent[key] for key in SUBSCRIBED[service])
     assert exact <= counted <= bound, (service, counters, sent)

@@ -244,7 +244,7 @@ def _refusals(counters: dict) -> int:
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    return hostile_flight(tmp_path_factory.mktemp("hostile"), examples_per_key=120)
+    return hostile_flight(tmp_path_factory.mktemp("hostile"), examples_per_key=200)
 
 
 def test_no_process_exits_and_the_mission_completes(flight):

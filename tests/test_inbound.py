@@ -2,6 +2,7 @@
 envelope is refused with its reason counted, and nothing refused latches the stream behind it."""
 from __future__ import annotations
 
+import itertools
 import logging
 
 import msgpack
@@ -42,7 +43,12 @@ def counters() -> Counters:
 
 @pytest.fixture
 def gate(counters) -> InboundGate:
-    return InboundGate(ENVELOPE, counters, clock=lambda: NOW_NS)
+    return InboundGate(ENVELOPE, counters, clock=lambda: NOW_NS, monotonic=unhurried())
+
+
+def unhurried():
+    """A monotonic clock a second further at every reading: no message here comes in a flood."""
+    return map(float, itertools.count()).__next__
 
 
 # ----------------------------------------------------------------------------------------------------- values
@@ -124,7 +130,7 @@ def test_a_refused_message_never_claims_its_pair(gate):
 
 def test_the_replay_window_is_bounded():
     counters = Counters(logging.getLogger("hfmpc.test-inbound"))
-    gate = InboundGate(EnvelopeConfig(max_window_entries=10), counters, clock=lambda: NOW_NS)
+    gate = InboundGate(EnvelopeConfig(max_window_entries=10), counters, clock=lambda: NOW_NS, monotonic=unhurried())
     for seq in range(100):
         assert gate.admit_bytes("k", encode(pose(seq=seq)), Pose) is not None
     assert len(gate._windows["k"]._seen) <= 10
@@ -136,7 +142,8 @@ def test_the_replay_window_is_bounded():
                        st.one_of(st.integers(-2 ** 63, 2 ** 64 - 1), st.floats(allow_nan=True), st.text(max_size=5),
                                  st.binary(max_size=40), st.none()), max_size=12))
 def test_the_gate_never_raises_on_hostile_fields(fields):
-    gate = InboundGate(ENVELOPE, Counters(logging.getLogger("hfmpc.test-inbound")), clock=lambda: NOW_NS)
+    gate = InboundGate(ENVELOPE, Counters(logging.getLogger("hfmpc.test-inbound")), clock=lambda: NOW_NS,
+                       monotonic=unhurried())
     wire = msgpack.unpackb(encode(plan()), raw=False)
     wire.update(fields)
     result = gate.admit_bytes("k", msgpack.packb(wire, use_bin_type=True), Trajectory)   # never raises
@@ -174,4 +181,16 @@ def test_bad_gate_configs_name_the_field():
     assert info.value.field == "clock_skew_s"
     with pytest.raises(InputError) as info:
         PoseGateConfig(WS_MAX, WS_MIN)
-    assert info.value.field == "workspace_min_m"
+    assert info.value.field.startswith("workspace")
+
+
+def test_a_flood_beyond_ten_times_the_nominal_rate_is_refused_before_decoding(counters):
+    t = [0.0]
+    gate = InboundGate(ENVELOPE, counters, clock=lambda: NOW_NS, monotonic=lambda: t[0])
+    key = "hfmpc/cf1/mocap/pose"            # 120 Hz nominal: 1200 a second, half a second in hand
+    admitted = sum(gate.admit(key, 10, lambda: encode(pose(seq=k)), Pose) is not None for k in range(1000))
+    assert admitted == 600 and counters.get("refused_flood") == 400
+    t[0] = 0.1                               # 0.1 s later: 120 more
+    assert sum(gate.admit(key, 10, lambda: encode(pose(seq=k)), Pose) is not None
+               for k in range(1000, 1200)) == 120
+    assert gate.admit_bytes("hfmpc/cf1/validator/accepted", encode(plan()), Trajectory) is not None

@@ -30,6 +30,9 @@ T_START_NS = 1_700_000_000_000_000_000
 PERIOD_NS = 100_000_000
 STAGE_NS = 50_000_000
 DT_S = 0.05
+# The live planner's OSQP wall-clock cap (a real-time guard) would make these tests depend on the machine's load;
+# the iteration cap, the same, bounds the solves.
+UNHURRIED = PlannerNodeConfig(planner=PlannerConfig(osqp_time_limit_s=1.0))
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,7 @@ def counters() -> Counters:
 
 @pytest.fixture
 def node(scene, counters) -> PlannerNode:
-    return PlannerNode(scene, counters, field_id="arena-hf")
+    return PlannerNode(scene, counters, field_id="arena-hf", config=UNHURRIED)
 
 
 def pose(capture_ns: int, position, velocity=(0.0, 0.0, 0.0)) -> Pose:
@@ -410,7 +413,7 @@ def test_the_distributed_loop_reproduces_the_in_process_episode(node, scene, fie
 
 def test_same_inputs_give_the_same_candidates(scene, directions):
     def run() -> list[Trajectory]:
-        node = PlannerNode(scene, Counters(logging.getLogger("replay")), field_id="arena-hf")
+        node = PlannerNode(scene, Counters(logging.getLogger("replay")), field_id="arena-hf", config=UNHURRIED)
         return closed_loop(node, scene, directions, 30, lose_candidate_at=8, kick_at=15)
     first_run, second_run = run(), run()
     assert [c.x0_source for c in first_run].count("measured") == 2         # the first plan and the kick
@@ -478,10 +481,10 @@ def test_a_prepared_cycle_publishes_the_plan_the_cycle_would_make(scene, directi
         asked.append("query")
         return directions(points)
 
-    plain = fly_cycles(PlannerNode(scene, Counters(logging.getLogger("plain")), field_id="arena-hf"), directions,
+    plain = fly_cycles(PlannerNode(scene, Counters(logging.getLogger("plain")), field_id="arena-hf", config=UNHURRIED), directions,
                        prepare=False)
     counters = Counters(logging.getLogger("prepared"))
-    node = PlannerNode(scene, counters, field_id="arena-hf")
+    node = PlannerNode(scene, counters, field_id="arena-hf", config=UNHURRIED)
     original_cycle = node.cycle
     node.cycle = lambda now, fn: original_cycle(now, counting)     # what the cycles themselves ask the field
     prepared = fly_cycles(node, directions, prepare=True)
@@ -493,10 +496,10 @@ def test_a_prepared_cycle_publishes_the_plan_the_cycle_would_make(scene, directi
 def test_a_cycle_whose_inputs_changed_plans_itself(scene, directions):
     """A pose beyond the replan threshold after the preparation: the cycle plans from the measurement, exactly as
     without preparation, and the preparation after it is used again."""
-    plain = fly_cycles(PlannerNode(scene, Counters(logging.getLogger("plain")), field_id="arena-hf"), directions,
+    plain = fly_cycles(PlannerNode(scene, Counters(logging.getLogger("plain")), field_id="arena-hf", config=UNHURRIED), directions,
                        prepare=False, deviate_at=4)
     counters = Counters(logging.getLogger("prepared"))
-    prepared = fly_cycles(PlannerNode(scene, counters, field_id="arena-hf"), directions, prepare=True,
+    prepared = fly_cycles(PlannerNode(scene, counters, field_id="arena-hf", config=UNHURRIED), directions, prepare=True,
                           deviate_at=4)
     assert prepared[4].x0_source == "measured"
     assert_same_candidates(prepared, plain)
