@@ -301,6 +301,56 @@ class ReplayWindow:
 
 # -------------------------------------------------------------------------------------------------------- gate
 
+class FloodScreen:
+    """Step 2 of the gate on its own (the recorder screens with it too): per key, exact repeats within the time
+    window and a token bucket of `flood_factor` times the topic's nominal rate."""
+
+    MAX_KEYS = 1024     # keys outside the table cannot grow the tables without bound
+
+    def __init__(self, config: EnvelopeConfig):
+        self.config = config
+        self._window_ns = round(2 * config.clock_skew_s * 1e9)
+        self._lock = threading.Lock()
+        self._buckets: dict[str, TokenBucket] = {}
+        self._digests: dict[str, RecentDigests] = {}
+
+    def screen(self, key: str, payload: bytes, now_ns: int, now_s: float) -> str:
+        """'' to let `payload` through, else "replay" (its exact bytes came already) or "flood" (over budget).
+        `now_ns`: wall clock; `now_s`: monotonic (a log's receive times when reading one)."""
+        if self.config.live and self._repeated(key, hash(payload), now_ns):
+            return "replay"
+        return "" if self._within_rate(key, now_s) else "flood"
+
+    def _repeated(self, key: str, digest: int, now_ns: int) -> bool:
+        with self._lock:
+            recent = self._digests.get(key)
+            if recent is None:
+                if len(self._digests) >= self.MAX_KEYS:
+                    return False
+                recent = self._digests[key] = RecentDigests(self._window_ns, self.config.max_window_entries)
+            return recent.seen_else_add(digest, now_ns)
+
+    def _within_rate(self, key: str, now_s: float) -> bool:
+        """Whether the key's bucket has a token at `now_s` (monotonic; a log's receive times when reading one)."""
+        with self._lock:
+            bucket = self._buckets.get(key)
+            if bucket is None:
+                if len(self._buckets) >= self.MAX_KEYS:
+                    return False
+                rate = max(self._nominal_rate(key) * self.config.flood_factor, self.config.min_budget_hz)
+                bucket = self._buckets[key] = TokenBucket(rate, 0.5 * rate, now_s)
+            return bucket.take(now_s)
+
+    def _nominal_rate(self, key: str) -> float:
+        try:
+            rate = parse(key)[0].rate_hz
+        except InputError:
+            rate = None
+        return float(rate) if rate else self.config.default_rate_hz
+
+
+
+
 class InboundGate:
     """Size → decode → time → replay → values for every inbound payload; thread-safe (Zenoh callbacks of several
     subscribers may run at once). `admit` returns the message or None after counting why not."""
@@ -319,8 +369,7 @@ class InboundGate:
         self._lock = threading.Lock()
         self._windows: dict[str, ReplayWindow] = {}
         self._received: dict[str, str] = {}     # key → its counter
-        self._buckets: dict[str, TokenBucket] = {}
-        self._digests: dict[str, RecentDigests] = {}
+        self._screen = FloodScreen(config)
         self._monotonic = monotonic
         # stamps up to clock_skew_s in the future stay in the window that long: keep pairs for twice the skew
         self._window_ns = round(2 * config.clock_skew_s * 1e9)
@@ -335,10 +384,10 @@ class InboundGate:
             return self._refuse("oversize", key, f"{size} bytes, more than {MAX_PAYLOAD_BYTES}")
         payload = read()
         now = self._clock() if now_ns is None else int(now_ns)
-        if self.config.live and self._repeated(key, hash(payload), now):
-            return self._refuse("replay", key, "the same bytes came already")
-        if not self._within_rate(key, self._monotonic() if now_ns is None else int(now_ns) * 1e-9):
-            return self._refuse("flood", key, f"more than {self.config.flood_factor:g}× the key's nominal rate")
+        flooding = self._screen.screen(key, payload, now, self._monotonic() if now_ns is None else now * 1e-9)
+        if flooding:
+            return self._refuse(flooding, key, "the same bytes came already" if flooding == "replay" else
+                                f"more than {self.config.flood_factor:g}× the key's nominal rate")
         try:
             msg = decode(payload, expected_type)
         except InputError as exc:
@@ -364,33 +413,6 @@ class InboundGate:
                 return self._refuse("replay", key, f"stamp_ns={msg.stamp_ns} seq={msg.seq} was admitted already")
             window.record(msg.stamp_ns, msg.seq, now)
         return msg
-
-    def _repeated(self, key: str, digest: int, now_ns: int) -> bool:
-        with self._lock:
-            recent = self._digests.get(key)
-            if recent is None:
-                if len(self._digests) >= 1024:      # keys outside the table cannot grow it without bound
-                    return False
-                recent = self._digests[key] = RecentDigests(self._window_ns, self.config.max_window_entries)
-            return recent.seen_else_add(digest, now_ns)
-
-    def _within_rate(self, key: str, now_s: float) -> bool:
-        """Whether the key's bucket has a token at `now_s` (monotonic; a log's receive times when reading one)."""
-        with self._lock:
-            bucket = self._buckets.get(key)
-            if bucket is None:
-                if len(self._buckets) >= 1024:      # keys outside the table cannot grow it without bound
-                    return False
-                rate = max(self._nominal_rate(key) * self.config.flood_factor, self.config.min_budget_hz)
-                bucket = self._buckets[key] = TokenBucket(rate, 0.5 * rate, now_s)
-            return bucket.take(now_s)
-
-    def _nominal_rate(self, key: str) -> float:
-        try:
-            rate = parse(key)[0].rate_hz
-        except InputError:
-            rate = None
-        return float(rate) if rate else self.config.default_rate_hz
 
     def _received_counter(self, key: str) -> str:
         name = self._received.get(key)

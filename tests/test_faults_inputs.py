@@ -180,7 +180,9 @@ def test_the_recorder_records_and_counts_every_fuzz_payload(fuzzed):
     published = sum(n for key, n in sent.items() if key != "field_query")
     after = [s for t, s in rec.status["recorder"] if t > flight.notes["fuzz_end_ns"] + 1_500_000_000]
     assert after, "no recorder Status after the fuzzing"
-    assert after[-1].counters.get("malformed") == published, (after[-1].counters, sent)
+    counts = after[-1].counters     # a flood is recorded as counts, not bytes: exact repeats, beyond the budget
+    recorded = counts.get("malformed", 0) + counts.get("repeats_not_recorded", 0) + counts.get("flood_not_recorded", 0)
+    assert recorded == published, (counts, sent)
     assert after[-1].counters.get("queue_dropped", 0) == 0
 
 

@@ -263,7 +263,10 @@ def test_every_consumer_counted_every_hostile_message(flight):
             counters = rec.statuses(service)[-1].counters
             assert counters.get(f"received_{name}", 0) >= sent[name], (service, name, counters)
             assert counters.get("internal_errors", 0) == 0, (service, counters)
-        assert rec.raw_counts.get(_key(name), 0) >= sent[name], (name, "the recorder lost hostile messages")
+    recorder = rec.statuses("recorder")[-1].counters        # a flood is recorded as counts, not bytes
+    not_recorded = recorder.get("repeats_not_recorded", 0) + recorder.get("flood_not_recorded", 0)
+    for name in KEYS:
+        assert rec.raw_counts.get(_key(name), 0) + not_recorded >= sent[name], (name, "the recorder lost messages")
     for service in ("planner", "validator", "crazyflie"):
         counters = rec.statuses(service)[-1].counters
         must = sum(refused[name] for name, (_r, consumers) in KEYS.items() if service in consumers)

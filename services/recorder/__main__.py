@@ -19,6 +19,7 @@ import zenoh
 
 from common.errors import InputError
 from common.messages import Status, encode, wall_clock_ns
+from common.inbound import EnvelopeConfig, FloodScreen
 from common.runtime import RateLoop, ServiceContext, service_flags, service_session
 from common.scene import load_scene
 from common.topics import RECORD_ALL
@@ -47,6 +48,10 @@ class WriterThread:
 
     def __init__(self, recorder: McapRecorder, ctx: ServiceContext):
         self.recorder = recorder
+        # A flood is recorded as counts, not bytes: exact repeats of a payload within the time window
+        # (`repeats_not_recorded`) and what comes beyond ten times a key's nominal rate (`flood_not_recorded`).
+        # Real traffic stays far inside both, so nothing a service took is missing from the log.
+        self._screen = FloodScreen(EnvelopeConfig())
         self.queue: queue.Queue = queue.Queue(QUEUE_CAPACITY)
         self.error: BaseException | None = None
         self._ctx = ctx
@@ -54,7 +59,12 @@ class WriterThread:
         self._thread.start()
 
     def on_sample(self, sample: Any) -> None:
-        self._offer(("sample", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        key, payload, now_ns = str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()
+        flooding = self._screen.screen(key, payload, now_ns, time.monotonic())
+        if flooding:
+            self._ctx.counters.increment("repeats_not_recorded" if flooding == "replay" else "flood_not_recorded")
+            return
+        self._offer(("sample", key, payload, now_ns))
 
     def on_liveliness(self, sample: Any) -> None:
         self._offer(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
