@@ -163,8 +163,12 @@ def _start_routers(stack: Stack, stop: threading.Event) -> str:
 
 
 def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
-               fault_script: Callable[[Stack, Monitor, threading.Event], None] | None = None) -> tuple[bool, dict]:
+               fault_script: Callable[[Stack, Monitor, threading.Event], None] | None = None,
+               before_planner: Callable[[Stack, Monitor], None] | None = None) -> tuple[bool, dict]:
     """Start the stack, wait for the mission to end (or timeout/failure/stop), stop the stack, summarise.
+
+    `before_planner(stack, monitor)` runs once the streamer holds its start, before the planner is started: what a
+    fault script needs ready mid-flight (a spare process, a witness) is prepared there, not during the flight.
 
     With `fault_script`, it runs from the moment every service is up (see FaultScript); the stack is stopped only
     after it has finished. Processes it killed on purpose (`Stack.killed`) are neither a failure while the flight
@@ -194,6 +198,8 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                         # planner started earlier would build on plans the streamer refuses.
                         failure = f"the streamer did not finish its take-off within {TAKEOFF_TIMEOUT_S:.0f} s"
                         break
+                    if name == "planner" and before_planner is not None:
+                        before_planner(stack, monitor)
                     stack.start(name)
                     print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
                     if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),

@@ -193,10 +193,13 @@ def arena_config(log_dir: Path, **changes) -> StackConfig:
                        log_dir=log_dir, **changes)
 
 
-def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S, **config_changes) -> Flight:
-    """One flight of the arena with `script(stack, watch, log)` running from the moment every service is up."""
+def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
+        before_planner: Callable[[Stack, ScriptLog], None] | None = None, **config_changes) -> Flight:
+    """One flight of the arena with `script(stack, watch, log)` running from the moment every service is up;
+    `before_planner(stack, log)` runs once the streamer holds its start, before the planner starts."""
     config = arena_config(log_dir, **config_changes)
     log = ScriptLog()
+    prepare = None if before_planner is None else (lambda stack, _monitor: before_planner(stack, log))
 
     def fault_script(stack: Stack, monitor: launch.Monitor, flight_over: threading.Event) -> None:
         watch = Watch(monitor.session, flight_over, config.vehicle)
@@ -205,7 +208,7 @@ def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S, *
         finally:
             watch.close()
 
-    ok, summary = launch.run_flight(config, timeout_s, threading.Event(), fault_script)
+    ok, summary = launch.run_flight(config, timeout_s, threading.Event(), fault_script, prepare)
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return Flight(config, ok, summary, log.faults, log.notes)
 

@@ -24,11 +24,17 @@ WATCHDOG_LATE_S = 0.4           # a loaded core may delay the simulator's tick a
 RECORDER_LOSS_S = 1.0           # SPEC §8.4: a killed recorder loses at most this much
 
 
+def prepare(stack, log) -> None:
+    """Before the mission starts (a standby process takes seconds to get ready on a loaded machine, longer than a
+    part of the arena flight): the spare streamer and the witness recorder."""
+    log.notes["witness_process"] = WitnessRecorder(stack.config, stack.config.log_dir / "witness.mcap")
+    log.notes["witness"] = log.notes["witness_process"].out
+    stack.prepare_spare("crazyflie")
+
+
 def vehicle_faults(stack, watch, log) -> None:
-    witness = WitnessRecorder(stack.config, stack.config.log_dir / "witness.mcap")
-    log.notes["witness"] = witness.out
+    witness = log.notes.pop("witness_process")
     try:
-        stack.prepare_spare("crazyflie")
         witness.wait_recording(watch)
         log.notes["witness_ready_ns"] = wall_clock_ns()
 
@@ -59,7 +65,7 @@ def vehicle_faults(stack, watch, log) -> None:
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    return fly(tmp_path_factory.mktemp("vehicle_faults"), vehicle_faults)
+    return fly(tmp_path_factory.mktemp("vehicle_faults"), vehicle_faults, before_planner=prepare)
 
 
 @pytest.fixture(scope="module")
