@@ -153,9 +153,10 @@ class McapRecorder:
         self._count("recorded")
         self._count_key(key)
         if msg is not None:
-            # Recorded raw whatever it holds; drawn only when its values are plausible (a hostile plan whose
-            # rollout overflows is a record of what was sent, not a path to draw).
-            problem = check_values(msg, self._envelope)
+            # Recorded raw whatever it holds; a plan or goal drawn only when its values are plausible (a hostile
+            # plan whose rollout overflows is a record of what was sent, not a path to draw). Poses and
+            # setpoints, 220 a second, are drawn as they are: decoding proved them finite.
+            problem = check_values(msg, self._envelope) if isinstance(msg, (Trajectory, Goal)) else ""
             if problem:
                 self._count("not_drawn")
             else:
