@@ -5,6 +5,14 @@ insider sends most cheaply and what every gate must refuse: replays of the last 
 (keys with no traffic of their own, like the goal, get malformed payloads).
 
     .venv/bin/python bench/faults.py [--keys pose,candidate,...] [--rate 10000] [--seconds 3] [--out FILE]
+    .venv/bin/python bench/faults.py --resume 5 [--out FILE]
+
+--resume RUNS: the supervision benchmark instead. RUNS flights of the main job's supervisor (services.supervisor),
+each killing (SIGKILL, from outside the stack) the recorder, field, validator, crazyflie and planner in turn, 4
+accepted plans apart. Per service, p50 and max over the runs of: the restart latency (death seen → new process;
+summary.json restart_log), the first accepted plan after the kill (its Verdict stamp − the kill; for the recorder
+kill this is the first plan logged again, i.e. how much the log lost), and the largest setpoint gap from the kill to
+0.5 s after that plan.
 
 Key `none` is the baseline: the same flight and the same window, with nothing sent. JSON on stdout (and in
 --out), per key: messages sent and the achieved rate, the streamer's setpoint gaps during
@@ -15,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import tempfile
 import threading
@@ -25,15 +35,17 @@ import numpy as np
 import zenoh
 
 from common.mcap_log import messages_on
-from common.messages import Setpoint, Status, wall_clock_ns
+from common.messages import Setpoint, Status, Trajectory, wall_clock_ns
 from common.scene import load_scene
 from common.topics import render, status_key
 from services.launch import _ensure_field, run_flight
 from services.stack import SERVICE_ORDER, StackConfig
+from services.supervisor import RestartPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 ARENA = ROOT / "scenes" / "arena.toml"
 VEHICLE = "cf1"
+RESTARTABLE = ("recorder", "field", "validator", "crazyflie", "planner")    # killed in this order (--resume)
 KEYS = ("none", "pose", "candidate", "verdict", "accepted", "goal", "setpoint")     # none: the baseline flight
 
 
@@ -98,13 +110,101 @@ def measure_key(key: str, rate_hz: float, seconds: float, log_dir: Path) -> dict
             "mission_completed": bool(ok), "exit_codes": summary.get("exit_codes"), "counted": refusals}
 
 
+def _kill_in_turn(stack, monitor, flight_over: threading.Event, kills: list) -> None:
+    """SIGKILL each restartable service in turn from outside the stack, 4 accepted plans apart."""
+    accepted: list[int] = []
+    sub = monitor.session.declare_subscriber(render("accepted", vehicle=VEHICLE),
+                                             lambda _sample: accepted.append(wall_clock_ns()))
+    try:
+        after_ns = 0
+        for service in RESTARTABLE:
+            deadline = time.monotonic() + 60.0
+            while sum(t > after_ns for t in accepted) < 4:
+                if flight_over.is_set() or time.monotonic() > deadline:
+                    return
+                time.sleep(0.01)
+            pid = stack.procs[service].pid
+            kill_ns = wall_clock_ns()
+            os.kill(pid, signal.SIGKILL)
+            while not (stack.procs[service].pid != pid and stack.alive(service)):
+                if flight_over.is_set() or time.monotonic() > deadline:
+                    return
+                time.sleep(0.005)
+            kills.append((service, kill_ns))
+            after_ns = kill_ns
+    finally:
+        sub.undeclare()
+
+
+def measure_resume(log_dir: Path) -> dict:
+    """One supervised flight (the main job's RestartPolicy) with every restartable service killed in turn."""
+    scene = load_scene(ARENA)
+    config = StackConfig(scene_path=ARENA, scene=scene, field_path=_ensure_field(ARENA, "hf", None), log_dir=log_dir)
+    kills: list[tuple[str, int]] = []
+    ok, summary = run_flight(config, timeout_s=90.0, stop=threading.Event(),
+                             fault_script=lambda stack, monitor, over: _kill_in_turn(stack, monitor, over, kills),
+                             supervise=RestartPolicy())
+    mcap = log_dir / "flight.mcap"
+    plans = np.array(sorted(m.stamp_ns for _t, m in messages_on(mcap, render("accepted", vehicle=VEHICLE),
+                                                                  Trajectory)), dtype=np.int64)
+    stamps = np.array(sorted(m.stamp_ns for _t, m in messages_on(mcap, render("setpoint", vehicle=VEHICLE),
+                                                                   Setpoint)), dtype=np.int64)
+    restart_after = {r["service"]: r["restart_after_s"] for r in summary.get("restart_log", [])}
+    per_service = {}
+    for service, kill_ns in kills:
+        later = plans[plans > kill_ns]
+        first_s = float((later[0] - kill_ns) * 1e-9) if len(later) else None
+        end_ns = (later[0] if len(later) else kill_ns) + 500_000_000
+        window = stamps[(stamps >= kill_ns - 20_000_000) & (stamps <= end_ns)]
+        per_service[service] = {"restart_after_s": restart_after.get(service),
+                                "first_accepted_plan_s": first_s,
+                                "setpoint_gap_max_ms": float(np.diff(window).max() * 1e-6) if len(window) > 1
+                                else None}
+    return {"mission_completed": bool(ok), "restarts": summary.get("restarts"), "per_service": per_service,
+            "exit_codes": summary.get("exit_codes")}
+
+
+def _p50_max(values: list) -> dict:
+    values = [v for v in values if v is not None]
+    return {"p50": float(np.median(values)) if values else None, "max": float(max(values)) if values else None,
+            "n": len(values)}
+
+
+def resume_report(runs: list[dict]) -> dict:
+    services = {}
+    for service in RESTARTABLE:
+        rows = [r["per_service"].get(service, {}) for r in runs]
+        services[service] = {name: _p50_max([row.get(name) for row in rows])
+                             for name in ("restart_after_s", "first_accepted_plan_s", "setpoint_gap_max_ms")}
+    return {"bench": "faults/resume", "runs": len(runs),
+            "missions_completed": sum(r["mission_completed"] for r in runs), "services": services,
+            "raw": runs}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--keys", default=",".join(KEYS))
     parser.add_argument("--rate", type=float, default=10_000.0)
     parser.add_argument("--seconds", type=float, default=3.0)
+    parser.add_argument("--resume", type=int, metavar="RUNS",
+                        help="instead of the floods: RUNS supervised flights, each killing every restartable "
+                             "service in turn (resume times)")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
+    if args.resume is not None:
+        if args.resume < 1:
+            print(f"faults: error: --resume={args.resume}: must be >= 1", file=sys.stderr)
+            return 2
+        with tempfile.TemporaryDirectory() as tmp:
+            runs = []
+            for k in range(args.resume):
+                runs.append(measure_resume(Path(tmp) / f"resume{k}"))
+                print(json.dumps(runs[-1]), file=sys.stderr)
+        text = json.dumps(resume_report(runs), indent=2)
+        print(text)
+        if args.out:
+            Path(args.out).write_text(text + "\n")
+        return 0
     keys = [k for k in args.keys.split(",") if k]
     unknown = sorted(set(keys) - set(KEYS))
     if unknown:

@@ -115,6 +115,12 @@ class EnvelopeConfig:
                    **changes)
 
     @property
+    def window_s(self) -> float:
+        """How long a payload's digest and a (stamp, seq) pair are remembered: stamps up to clock_skew_s in the
+        future stay in the window that long, so twice the skew."""
+        return 2.0 * self.clock_skew_s
+
+    @property
     def position_bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of a plausible position: the grown workspace, clipped to the packet range."""
         packet = np.full(3, PACKET_LIMIT_M)
@@ -237,6 +243,16 @@ def check_time(msg: Message, now_ns: int, config: EnvelopeConfig) -> str:
     return ""
 
 
+def warm_up_value_checks(config: EnvelopeConfig) -> None:
+    """Load the kernels the value checks use (compiled or from numba's cache) on a throwaway plan, so that the
+    first real plan is not delayed by them inside a Zenoh callback or a writer thread."""
+    lo, hi = config.position_bounds_m
+    x0 = np.concatenate([0.5 * (lo + hi), [0.3, 0.0, 0.0, 0.1, 0.0, 0.0]])
+    check_values(Trajectory(stamp_ns=0, seq=0, plan_id=0, epoch_ns=0, t0_ns=0, dt_s=0.05, x0=x0,
+                            jerk_mps3=np.full((12, 3), 0.1), committed_stages=2, method="hf", solve_ms=0.0,
+                            x0_source="reference"), config)
+
+
 class TokenBucket:
     """`rate_hz` tokens a second, at most `capacity` kept; `take` spends one if there is one."""
 
@@ -309,7 +325,7 @@ class FloodScreen:
 
     def __init__(self, config: EnvelopeConfig):
         self.config = config
-        self._window_ns = round(2 * config.clock_skew_s * 1e9)
+        self._window_ns = round(config.window_s * 1e9)
         self._lock = threading.Lock()
         self._buckets: dict[str, TokenBucket] = {}
         self._digests: dict[str, RecentDigests] = {}
@@ -371,8 +387,7 @@ class InboundGate:
         self._received: dict[str, str] = {}     # key → its counter
         self._screen = FloodScreen(config)
         self._monotonic = monotonic
-        # stamps up to clock_skew_s in the future stay in the window that long: keep pairs for twice the skew
-        self._window_ns = round(2 * config.clock_skew_s * 1e9)
+        self._window_ns = round(config.window_s * 1e9)
         for reason in REASONS:
             counters.increment(COUNTER_OF[reason], 0)
 
@@ -426,13 +441,7 @@ class InboundGate:
         return name
 
     def warm_up(self) -> None:
-        """Load the kernels the value checks use (compiled or from numba's cache) on a throwaway plan, so that the
-        first real plan is not delayed by them inside a Zenoh callback."""
-        lo, hi = self.config.position_bounds_m
-        x0 = np.concatenate([0.5 * (lo + hi), [0.3, 0.0, 0.0, 0.1, 0.0, 0.0]])
-        check_values(Trajectory(stamp_ns=0, seq=0, plan_id=0, epoch_ns=0, t0_ns=0, dt_s=0.05, x0=x0,
-                                jerk_mps3=np.full((12, 3), 0.1), committed_stages=2, method="hf", solve_ms=0.0,
-                                x0_source="reference"), self.config)
+        warm_up_value_checks(self.config)
 
     def admit_bytes(self, key: str, payload: bytes, expected_type: type[M], now_ns: int | None = None) -> M | None:
         return self.admit(key, len(payload), lambda: payload, expected_type, now_ns)

@@ -34,6 +34,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Schema
 from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
 
 from common.errors import InputError
 from common.messages import MESSAGE_TYPES, Message, Pose, Trajectory, decode
@@ -232,6 +233,59 @@ def _iter_messages(path: str | os.PathLike, decoded: bool) -> Iterator[LoggedMes
             return      # the end of the complete records of a file cut short
         except _CORRUPTION as exc:
             raise InputError("path", str(source), f"not a readable MCAP log: {exc}") from None
+
+
+def merge_logs(sources: list[str | os.PathLike], out: str | os.PathLike) -> int:
+    """Write the messages of several logs (the segments of restarted recorders, each complete or cut short) into
+    one MCAP file `out`, in log-time order, with their channels, schemas and metadata; returns the message count.
+    `out` appears only once it is complete (written beside it, then renamed)."""
+    paths = [_checked_path(p) for p in sources]
+    rows: list[tuple[int, int, int, Any]] = []      # (log_time, segment, order, (schema, channel, message))
+    metadata: dict[str, dict[str, str]] = {}
+    for segment, source in enumerate(paths):
+        with open(source, "rb") as f:
+            opened = _open_records(f, source)
+            if opened is None:
+                continue
+            stream, complete = opened
+            reader = make_reader(stream) if complete else NonSeekingReader(stream)
+            try:
+                for order, (schema, channel, message) in enumerate(reader.iter_messages(log_time_order=False)):
+                    rows.append((message.log_time, segment, order, (schema, channel, message)))
+            except EndOfFile:
+                pass
+            except _CORRUPTION as exc:
+                raise InputError("sources", str(source), f"not a readable MCAP log: {exc}") from None
+            if complete:
+                f.seek(0)
+                for record in make_reader(f).iter_metadata():
+                    metadata.setdefault(record.name, dict(record.metadata))
+    rows.sort(key=lambda row: row[:3])
+    target = Path(out)
+    partial = target.with_name(target.name + ".partial")
+    with open(partial, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="", library="hfmpc merge_logs")
+        schema_ids: dict[tuple, int] = {}
+        channel_ids: dict[tuple, int] = {}
+        for _t, _segment, _order, (schema, channel, message) in rows:
+            schema_id = 0
+            if schema is not None:
+                skey = (schema.name, schema.encoding, bytes(schema.data))
+                if skey not in schema_ids:
+                    schema_ids[skey] = writer.register_schema(schema.name, schema.encoding, bytes(schema.data))
+                schema_id = schema_ids[skey]
+            ckey = (channel.topic, channel.message_encoding, schema_id)
+            if ckey not in channel_ids:
+                channel_ids[ckey] = writer.register_channel(channel.topic, channel.message_encoding, schema_id,
+                                                            dict(channel.metadata))
+            writer.add_message(channel_ids[ckey], message.log_time, bytes(message.data), message.publish_time,
+                               message.sequence)
+        for name, data in metadata.items():
+            writer.add_metadata(name, data)
+        writer.finish()
+    os.replace(partial, target)
+    return len(rows)
 
 
 def channels(path: str | os.PathLike) -> dict[str, ChannelInfo]:

@@ -43,9 +43,11 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 REALTIME_MODES = ("fifo", "nice", "off")
 # SCHED_FIFO priority of each service whose latency matters (the others run as ordinary processes): the streamer's
 # 100 Hz tick is what the vehicle feels; mocap_sim stands for the vehicle and its motion capture; field, planner and
-# validator make up the planning cycle (a few ms of CPU per 100 ms: its latency is what counts). The recorder and
-# viz are not among them: writing and drawing must never delay those.
-FIFO_PRIORITIES = {"crazyflie": 50, "mocap_sim": 30, "field": 20, "planner": 20, "validator": 20}
+# validator make up the planning cycle (a few ms of CPU per 100 ms: its latency is what counts). The recorder comes
+# last: below every other real-time service, so writing never delays them, and above the ordinary processes, so
+# that on a loaded host it is not starved by the real-time ones and falls behind by seconds (a killed recorder then
+# loses those seconds). The viz is an ordinary process: drawing is best effort.
+FIFO_PRIORITIES = {"crazyflie": 50, "mocap_sim": 30, "field": 20, "planner": 20, "validator": 20, "recorder": 10}
 # Applied where the --config file leaves Zenoh's built-in default in place (json5 values).
 _RUNTIME_DEFAULTS = {
     "mode": '"peer"',

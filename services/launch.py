@@ -31,8 +31,10 @@ from common.runtime import Counters, admit, guarded, zenoh_config
 from common.scene import load_scene
 from services.field.build import build_field
 from services.field.fieldfile import load_field, save_field
+from common.mcap_log import merge_logs
 from services.flight_summary import flight_summary
 from services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
+from services.supervisor import RestartPolicy, Supervisor
 
 ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
@@ -164,8 +166,13 @@ def _start_routers(stack: Stack, stop: threading.Event) -> str:
 
 def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                fault_script: Callable[[Stack, Monitor, threading.Event], None] | None = None,
-               before_planner: Callable[[Stack, Monitor], None] | None = None) -> tuple[bool, dict]:
+               before_planner: Callable[[Stack, Monitor], None] | None = None,
+               supervise: RestartPolicy | None = None) -> tuple[bool, dict]:
     """Start the stack, wait for the mission to end (or timeout/failure/stop), stop the stack, summarise.
+
+    With `supervise`, dead services are restarted during the flight (services.supervisor; warm spares are
+    prepared before the planner starts) and the summary counts the restarts; a mission that completes despite
+    them is a success. Without it any unexpected exit ends the flight as a failure.
 
     `before_planner(stack, monitor)` runs once the streamer holds its start, before the planner is started: what a
     fault script needs ready mid-flight (a spare process, a witness) is prepared there, not during the flight.
@@ -175,6 +182,9 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     runs nor an unclean exit at its end.
     """
     stack = Stack(config)
+    t_start_s = time.monotonic()
+    supervisor = Supervisor(stack, supervise, say=lambda text: print(f"launch: {text}", file=sys.stderr)) \
+        if supervise is not None else None
     failure, session = _start_routers(stack, stop), None
     if not failure:
         try:
@@ -200,6 +210,8 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                         break
                     if name == "planner" and before_planner is not None:
                         before_planner(stack, monitor)
+                    if name == "planner" and supervisor is not None:
+                        supervisor.prepare_spares()
                     stack.start(name)
                     print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
                     if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
@@ -213,11 +225,13 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                     t_start = time.monotonic()
                     if fault_script is not None:
                         script = FaultScript(fault_script, stack, monitor)
+                    lost = _supervision(stack, supervisor)
                     done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
-                                      or bool(stack.unexpected_exits()) or stop.is_set()
-                                      or (script is not None and script.failed), timeout_s, poll_s=0.1)
-                    if stack.unexpected_exits():
-                        failure = f"processes exited during the flight: {stack.unexpected_exits()}"
+                                      or bool(lost()) or stop.is_set()
+                                      or (script is not None and script.failed), timeout_s,
+                                      poll_s=0.1 if supervisor is None else 0.02)
+                    if lost():
+                        failure = lost()
                     elif script is not None and script.failed:
                         failure = script.error
                     elif not done:
@@ -227,7 +241,11 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                               file=sys.stderr)
                         mission_done = True
                         time.sleep(SETTLE_S)
+            except RuntimeError as exc:     # a spare that would not start: the stack is stopped, and said why
+                failure = str(exc)
             finally:
+                if supervisor is not None:
+                    supervisor.close()
                 if script is not None:
                     if not mission_done:        # a script may still act after the mission, not after a failure
                         script.flight_over.set()
@@ -240,11 +258,16 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     if stop.is_set() and not failure:
         failure = "interrupted"
     bad_exit = {n: c for n, c in codes.items() if c not in (0, None) and n not in stack.killed}
+    segments = _merge_segments(stack)
     try:
         summary = flight_summary(config.log_dir / "flight.mcap", config.scene, config.vehicle)
     except Exception as exc:    # a log the summary cannot read is reported, never a traceback instead of a summary
         summary = {"success": False, "reason": f"the flight log could not be summarised: {exc!r}"}
     summary["exit_codes"] = codes
+    if supervisor is not None:
+        summary.update(supervisor.summary(t_start_s))
+    if len(segments) > 1:
+        summary["log_segments"] = [p.name for p in segments]
     if stack.killed:
         summary["killed_on_purpose"] = sorted(stack.killed)
     if failure:
@@ -253,6 +276,35 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
         summary.setdefault("failure", f"unclean exits: {bad_exit}")
     ok = bool(summary.get("success")) and not failure and not bad_exit
     return ok, summary
+
+
+def _supervision(stack: Stack, supervisor: Supervisor | None) -> Callable[[], str]:
+    """What ends the flight early because a process is gone: with a supervisor, only what it cannot restart."""
+    if supervisor is None:
+        return lambda: f"processes exited during the flight: {stack.unexpected_exits()}" \
+            if stack.unexpected_exits() else ""
+    failed: list[str] = []
+
+    def lost() -> str:
+        if not failed:
+            reason = supervisor.poll()
+            if reason:
+                failed.append(reason)
+        return failed[0] if failed else ""
+    return lost
+
+
+def _merge_segments(stack: Stack) -> list[Path]:
+    """With restarted recorders the log is in segments (Stack.log_segments): flight.mcap becomes flight.0.mcap
+    and flight.mcap the merge of them all, so that the summary and every reader see one flight."""
+    segments = [p for p in stack.log_segments() if p.exists()]
+    if len(segments) < 2:
+        return segments
+    first = segments[0].with_name("flight.0.mcap")
+    segments[0].replace(first)
+    segments[0] = first
+    merge_logs(segments, stack.config.log_dir / "flight.mcap")
+    return segments
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -292,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
                          method=args.method, backend=args.backend, vehicle=args.vehicle,
                          routing=local_routing(args.router_port, reachable=args.router_port is not None)
                          if args.profile == "router" else None)
-    ok, summary = run_flight(config, timeout_s, stop)
+    ok, summary = run_flight(config, timeout_s, stop, supervise=RestartPolicy())
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     print(f"run_all: {'success' if ok else 'FAILED'}; log in {log_dir}", file=sys.stderr)

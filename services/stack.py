@@ -136,12 +136,19 @@ def _xyz(p: np.ndarray) -> str:
     return ",".join(f"{float(v):.6f}" for v in p)
 
 
-def service_args(config: StackConfig, name: str) -> list[str]:
-    """The flags of one service of the stack (its command line after `python -m services.<name>`)."""
+def log_segment_path(log_dir: Path, segment: int) -> Path:
+    """Where the recorder of `segment` writes: flight.mcap, then flight.1.mcap, ... for each restarted recorder
+    (a new recorder never replaces what the one before it wrote)."""
+    return log_dir / ("flight.mcap" if segment == 0 else f"flight.{segment}.mcap")
+
+
+def service_args(config: StackConfig, name: str, segment: int = 0) -> list[str]:
+    """The flags of one service of the stack (its command line after `python -m services.<name>`); `segment`:
+    the recorder's log segment."""
     start = np.asarray(config.scene.starts[0], dtype=np.float64)
     scene = str(config.scene_path)
     specific = {
-        "recorder": ["--out", str(config.log_dir / "flight.mcap"), "--scene", scene],
+        "recorder": ["--out", str(log_segment_path(config.log_dir, segment)), "--scene", scene],
         "field": ["--field", f"{FIELD_ID}={config.field_path}"],
         "validator": ["--scene", scene],
         "mocap_sim": ["--udp", f"127.0.0.1:{config.udp_port}", f"--initial={_xyz([start[0], start[1], 0.0])}",
@@ -170,17 +177,17 @@ def _prefix(config: StackConfig, name: str) -> list[str]:
     return list(config.routing.host_of(name).command_prefix) if config.routing is not None else []
 
 
-def service_command(config: StackConfig, name: str) -> list[str]:
+def service_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
     """The full command line of one service of the stack."""
-    return [*_prefix(config, name), sys.executable, "-m", f"services.{name}", *service_args(config, name)]
+    return [*_prefix(config, name), sys.executable, "-m", f"services.{name}", *service_args(config, name, segment)]
 
 
-def spare_command(config: StackConfig, name: str) -> list[str]:
+def spare_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
     """The command line of a standby process for `name` (see the module docstring). Through a router, the spare
     uses its role's client config as it is (a client opens without the peers' scouting delay)."""
     fast_open = [] if config.routing is not None else ["--config", str(config.log_dir / "spare-zenoh.json5")]
     return [*_prefix(config, name), sys.executable, "-m", "services.stack", "spare", name,
-            str(_spare_ready_path(config.log_dir, name)), *service_args(config, name), *fast_open]
+            str(_spare_ready_path(config.log_dir, name)), *service_args(config, name, segment), *fast_open]
 
 
 def router_command(config: StackConfig, host: RouterHost) -> list[str]:
@@ -208,6 +215,7 @@ class Stack:
         self.procs: dict[str, subprocess.Popen] = {}
         self.killed: set[str] = set()
         self.spares: dict[str, subprocess.Popen] = {}
+        self.segments = 0           # recorder log segments begun (log_segment_path)
         config.log_dir.mkdir(parents=True, exist_ok=True)
 
     def _spawn(self, name: str, command: list[str], stdin: int) -> subprocess.Popen:
@@ -227,7 +235,7 @@ class Stack:
             router_ready_path(self.config.log_dir, routers[name]).unlink(missing_ok=True)
             command = router_command(self.config, routers[name])
         else:
-            command = service_command(self.config, name)
+            command = service_command(self.config, name, self._next_segment() if name == "recorder" else 0)
         proc = self._spawn(name, command, subprocess.DEVNULL)
         self.procs[name] = proc
         self.killed.discard(name)
@@ -260,19 +268,39 @@ class Stack:
             raise RuntimeError(f"{name} is still running")
         return self.start(name)
 
+    def log_segments(self) -> list[Path]:
+        """The recorder log segments begun so far, in order (each exists once its recorder has started)."""
+        return [log_segment_path(self.config.log_dir, k) for k in range(self.segments)]
+
+    def _next_segment(self) -> int:
+        self.segments += 1
+        return self.segments - 1
+
     def prepare_spare(self, name: str, timeout_s: float = SPARE_START_TIMEOUT_S) -> None:
         """Start a standby process for `name` and wait until it has imported and warmed up everything."""
-        if name in self.spares:
-            raise RuntimeError(f"a spare {name} is already prepared")
+        self.prepare_spares([name], timeout_s)
+
+    def prepare_spares(self, names: list[str], timeout_s: float = SPARE_START_TIMEOUT_S) -> None:
+        """Start standby processes for `names` at once and wait until every one is ready (they warm up in
+        parallel). A spare recorder is given the next log segment."""
+        for name in names:
+            if name in self.spares:
+                raise RuntimeError(f"a spare {name} is already prepared")
         (self.config.log_dir / "spare-zenoh.json5").write_text(SPARE_ZENOH_JSON5)
-        ready = _spare_ready_path(self.config.log_dir, name)
-        ready.unlink(missing_ok=True)
-        proc = self._spawn(name, spare_command(self.config, name), subprocess.PIPE)
-        self.spares[name] = proc
-        if not wait_until(lambda: ready.exists() or proc.poll() is not None, timeout_s):
-            raise RuntimeError(f"the spare {name} did not get ready within {timeout_s:.0f} s")
-        if proc.poll() is not None:
-            raise RuntimeError(f"the spare {name} exited with code {proc.returncode} while getting ready")
+        started = []
+        for name in names:
+            ready = _spare_ready_path(self.config.log_dir, name)
+            ready.unlink(missing_ok=True)
+            segment = self._next_segment() if name == "recorder" else 0
+            proc = self._spawn(name, spare_command(self.config, name, segment), subprocess.PIPE)
+            self.spares[name] = proc
+            started.append((name, ready, proc))
+        for name, ready, proc in started:
+            if not wait_until(lambda: ready.exists() or proc.poll() is not None, timeout_s):
+                raise RuntimeError(f"the spare {name} did not get ready within {timeout_s:.0f} s")
+            if proc.poll() is not None:
+                self.spares.pop(name, None)
+                raise RuntimeError(f"the spare {name} exited with code {proc.returncode} while getting ready")
 
     def swap_in_spare(self, name: str) -> subprocess.Popen:
         """The prepared spare becomes `name` and starts serving (`name` itself must have ended)."""
@@ -339,7 +367,8 @@ def _spare_ready_path(log_dir: Path, name: str) -> Path:
 
 
 # What a spare runs ahead of time beyond importing the service (module, function without arguments).
-SPARE_WARM_UPS = {"crazyflie": ("services.crazyflie.buffer", "warm_up")}
+SPARE_WARM_UPS = {"crazyflie": ("services.crazyflie.buffer", "warm_up"),
+                  "recorder": ("services.recorder.recorder", "warm_up")}
 
 
 def _run_spare(name: str, ready_path: Path, service_argv: list[str]) -> int:

@@ -194,9 +194,11 @@ def arena_config(log_dir: Path, **changes) -> StackConfig:
 
 
 def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
-        before_planner: Callable[[Stack, ScriptLog], None] | None = None, **config_changes) -> Flight:
+        before_planner: Callable[[Stack, ScriptLog], None] | None = None,
+        supervise: launch.RestartPolicy | None = None, **config_changes) -> Flight:
     """One flight of the arena with `script(stack, watch, log)` running from the moment every service is up;
-    `before_planner(stack, log)` runs once the streamer holds its start, before the planner starts."""
+    `before_planner(stack, log)` runs once the streamer holds its start, before the planner starts; `supervise`:
+    the main job's supervisor restarts dead services (launch.run_flight)."""
     config = arena_config(log_dir, **config_changes)
     log = ScriptLog()
     prepare = None if before_planner is None else (lambda stack, _monitor: before_planner(stack, log))
@@ -208,7 +210,7 @@ def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
         finally:
             watch.close()
 
-    ok, summary = launch.run_flight(config, timeout_s, threading.Event(), fault_script, prepare)
+    ok, summary = launch.run_flight(config, timeout_s, threading.Event(), fault_script, prepare, supervise)
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return Flight(config, ok, summary, log.faults, log.notes)
 
@@ -297,11 +299,12 @@ class Recording:
         assert matches, f"plan {plan_id} was never accepted"
         return matches[-1]
 
+    # "Published between" by the publisher's stamp, not the log time: a loaded recorder logs a message late.
     def accepted_between(self, a_ns: int, b_ns: int) -> list[Trajectory]:
-        return [p for t, p in self.accepted if a_ns < t < b_ns]
+        return [p for _t, p in self.accepted if a_ns < p.stamp_ns < b_ns]
 
     def candidates_between(self, a_ns: int, b_ns: int) -> list[Trajectory]:
-        return [c for t, c in self.candidates if a_ns < t < b_ns]
+        return [c for _t, c in self.candidates if a_ns < c.stamp_ns < b_ns]
 
     def statuses(self, service: str, a_ns: int = 0, b_ns: int = 2 ** 63) -> list[Status]:
         return [s for t, s in self.status.get(service, []) if a_ns <= t <= b_ns]

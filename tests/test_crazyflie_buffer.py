@@ -4,6 +4,11 @@ limits) and then the hold at rest (and the hold before the first plan); samples 
 `common.trajectory.Trajectory.sample` and `common.braking.braking_tail`."""
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -324,3 +329,28 @@ def test_bad_arguments_are_refused():
         TrajectoryBuffer(EPOCH_NS, START).offer("plan", 0.0)
     with pytest.raises(InputError):
         TrajectoryBuffer(EPOCH_NS, START).sample(float("nan"))
+
+
+# Kernels a plan needs that are entered from Python (the others are inlined into them).
+ENTRY_KERNELS = (("services.validator.validate", "_stage_box_margins"), ("common.dynamics", "_rollout"),
+                 ("common._braking_kernels", "_search_stage"), ("common.trajectory", "_batch_max"))
+
+
+@pytest.mark.parametrize("warm_up", ["services.crazyflie.buffer:warm_up()",
+                                     "common.inbound:warm_up_value_checks(EnvelopeConfig())"])
+def test_warm_up_loads_every_kernel_a_plan_needs(warm_up):
+    """In a fresh interpreter (this one has run them all): a kernel loaded lazily at the first real plan stalls the
+    100 Hz tick, or the recorder's writer, for tens of ms."""
+    module, call = warm_up.split(":")
+    wanted = ENTRY_KERNELS[1:3] if "inbound" in module else ENTRY_KERNELS
+    code = "\n".join([
+        "import importlib, json",
+        "from common.inbound import EnvelopeConfig",
+        f"from {module} import {call.split('(')[0]}",
+        call,
+        f"print(json.dumps([len(getattr(importlib.import_module(m), k).signatures) for m, k in {list(wanted)!r}]))"])
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    counts = json.loads(done.stdout)
+    assert all(counts), dict(zip((f"{m}.{k}" for m, k in wanted), counts))

@@ -15,6 +15,7 @@ import pytest
 import zenoh
 
 from common.errors import InputError
+from common.inbound import EnvelopeConfig
 from common.messages import DirectionQuery, DirectionReply, Goal, Pose, Trajectory, Verdict, decode, wall_clock_ns
 from common.topics import field_query_key, render
 from fault_rig import (VEHICLE, Recording, assert_flight_succeeded, fly, fuzz_corpus, fuzz_templates)
@@ -27,6 +28,7 @@ BLACKOUT_START_S, BLACKOUT_S = 4.5, 1.0
 MOCAP_STALE_S = 0.25            # SPEC §8.4
 PERIOD_S = PlannerConfig().period_s
 FUZZ_ROUNDS = 3
+REPEAT_WINDOW_S = EnvelopeConfig().window_s      # InboundGate: exact repeats within this are replays
 TYPES = {"pose": Pose, "candidate": Trajectory, "accepted": Trajectory, "verdict": Verdict, "goal": Goal,
          "field_query": DirectionQuery}
 # Who subscribes to what (SPEC §8.2); the recorder records every published key.
@@ -103,7 +105,9 @@ def test_no_candidate_while_mocap_is_stale(blackout):
 
 def _fuzz(session: zenoh.Session, log_notes: dict) -> None:
     """FUZZ_ROUNDS passes over every key's corpus (the oversized payload only in the first), paced so that no
-    service's inbox overflows; puts block rather than drop, so that every payload is delivered."""
+    service's inbox overflows; puts block rather than drop, so that every payload is delivered. Rounds are further
+    apart than the gates' repeat window, so a payload that is the same in every round is judged anew each time
+    (within the window it would be counted as a replay)."""
     rng = np.random.default_rng(7)
     sent = {key: 0 for key in TYPES}
     error_replies = 0
@@ -112,6 +116,8 @@ def _fuzz(session: zenoh.Session, log_notes: dict) -> None:
                   for key in TYPES if key != "field_query"}
     try:
         for round_index in range(FUZZ_ROUNDS):
+            if round_index:
+                time.sleep(REPEAT_WINDOW_S + 0.2)
             for key, template in fuzz_templates(wall_clock_ns()).items():
                 corpus = fuzz_corpus(template, rng)
                 for payload in corpus[:-1] if round_index else corpus:

@@ -93,10 +93,15 @@ def _mean_rate_hz(t_ns: np.ndarray) -> float:
 
 @pytest.mark.parametrize("name", ["pose", "setpoint", "candidate", "verdict", "accepted"])
 def test_stream_topics_at_their_nominal_rate(log_times, name):
+    """The typical interval (median) is the topic's period and no publisher runs faster than its rate. How close the
+    mean comes to the nominal rate depends on the machine's load (missed slots are skipped, not caught up): that is
+    measured by bench/runtime.py, not asserted here."""
     key = render(name, vehicle=VEHICLE)
     nominal = TOPICS[name].rate_hz
     assert key in log_times and len(log_times[key]) > 20
-    assert _mean_rate_hz(log_times[key]) == pytest.approx(nominal, rel=RATE_TOLERANCE)
+    period_s = float(np.median(np.diff(log_times[key]))) * 1e-9
+    assert 1.0 / period_s == pytest.approx(nominal, rel=RATE_TOLERANCE)
+    assert _mean_rate_hz(log_times[key]) <= nominal * (1.0 + RATE_TOLERANCE)
 
 
 @pytest.mark.parametrize("service", STATUS_SERVICES)

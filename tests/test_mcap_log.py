@@ -12,8 +12,8 @@ from mcap.writer import CompressionType, Writer
 
 from common import messages as m
 from common.errors import InputError
-from common.mcap_log import (LoggedMessage, accepted_plans, channels, is_complete, messages_on, poses,
-                             read_messages, schema_name, topic_rates, viz_topic)
+from common.mcap_log import (LoggedMessage, accepted_plans, channels, is_complete, merge_logs, messages_on, poses,
+                             read_messages, read_raw_messages, schema_name, topic_rates, viz_topic)
 from test_recorder import T0_NS, plan, pose
 
 
@@ -185,3 +185,23 @@ def test_layout_names():
         viz_topic("c*", "vehicle")
     with pytest.raises(InputError):
         schema_name(json.JSONDecoder)
+
+
+def test_merge_keeps_every_message_of_complete_and_cut_segments_in_log_time_order(tmp_path):
+    """The segments of a restarted recorder: the first cut short by its kill, the second complete; both carry the
+    same channels. The merge holds each segment's readable messages, sorted by log time, with channels intact."""
+    entries = mixed_entries()
+    first = write_log(tmp_path / "a.mcap", entries, chunk_size=64, finish=False)
+    cut = len(first) - 5                                         # the last record half-written
+    (tmp_path / "a.mcap").write_bytes(first[:cut])
+    later = [(topic, enc, schema, data, log_ns + 1000) for topic, enc, schema, data, log_ns in entries]
+    write_log(tmp_path / "b.mcap", later)
+    expected = sorted([*read_raw_messages(tmp_path / "a.mcap"), *read_raw_messages(tmp_path / "b.mcap")],
+                      key=lambda msg: msg.log_time_ns)
+    assert len(expected) > len(entries), "the cut segment should still hold some messages"
+    count = merge_logs([tmp_path / "a.mcap", tmp_path / "b.mcap"], tmp_path / "merged.mcap")
+    assert count == len(expected) and is_complete(tmp_path / "merged.mcap")
+    assert list(read_raw_messages(tmp_path / "merged.mcap")) == expected
+    assert {t: (c.message_encoding, c.schema_name) for t, c in channels(tmp_path / "merged.mcap").items()} == \
+        {t: (c.message_encoding, c.schema_name) for t, c in channels(tmp_path / "b.mcap").items()}
+    assert not (tmp_path / "merged.mcap.partial").exists()

@@ -543,9 +543,10 @@ def test_realtime_refuses_bad_input(mode, priority, field):
 
 
 def test_realtime_flag_defaults_per_service():
-    for service, default in (("crazyflie", "fifo"), ("planner", "fifo"), ("recorder", "off")):
+    for service, default in (("crazyflie", "fifo"), ("planner", "fifo"), ("recorder", "fifo"), ("viz", "off")):
         parser = argparse.ArgumentParser()
         rt.add_realtime_flag(parser, service)
         assert parser.parse_args([]).realtime == default
         assert parser.parse_args(["--realtime", "nice"]).realtime == "nice"
-    assert rt.FIFO_PRIORITIES["crazyflie"] > rt.FIFO_PRIORITIES["mocap_sim"] > rt.FIFO_PRIORITIES["planner"]
+    assert rt.FIFO_PRIORITIES["crazyflie"] > rt.FIFO_PRIORITIES["mocap_sim"] > rt.FIFO_PRIORITIES["planner"] \
+        > rt.FIFO_PRIORITIES["recorder"]

@@ -292,7 +292,8 @@ def warm_up() -> None:
     validator's certificates the streamer repeats), so that their compilation (or cache load) happens before the
     first plan arrives rather than inside a 10 ms tick; a spare streamer runs it before it is needed."""
     config = BufferConfig()
-    box = ValidatorGeometry(np.zeros(3), np.full(3, 4.0), np.array([[1.0, 1.0, 0.0]]), np.array([[2.0, 2.0, 2.0]]),
+    # the box lies across the plan's path, so that the per-stage box certificate runs too (a far box only bounds)
+    box = ValidatorGeometry(np.zeros(3), np.full(3, 4.0), np.array([[1.0, 0.6, 0.0]]), np.array([[2.0, 2.0, 2.0]]),
                             0.15)
     validate((np.array([1.0, 0.5, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0]), 0.0, 0.05, np.full((12, 3), 0.1)), box,
              reference_state_at_t0=None, now_s=0.0)

@@ -20,7 +20,7 @@ import zenoh
 from common.errors import InputError
 from common.messages import Status, encode, wall_clock_ns
 from common.inbound import EnvelopeConfig, FloodScreen
-from common.runtime import RateLoop, ServiceContext, service_flags, service_session
+from common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
 from common.scene import load_scene
 from common.topics import RECORD_ALL
 from services.recorder.recorder import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_PERIOD_S, McapRecorder
@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"chunk size in KiB (default {DEFAULT_CHUNK_BYTES // 1024})")
     parser.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S, metavar="S",
                         help=f"longest a message waits unflushed, s (default {DEFAULT_FLUSH_PERIOD_S})")
+    add_realtime_flag(parser, "recorder")
     return parser
 
 

@@ -29,7 +29,7 @@ from common.errors import InputError
 from common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC, RAW_ENCODING,
                              VIZ_SCENE_TOPIC, schema_name, viz_topic)
 from common.messages import Goal, Message, Pose, Trajectory, decode
-from common.inbound import EnvelopeConfig, check_values
+from common.inbound import EnvelopeConfig, check_values, warm_up_value_checks
 from common.scene import Scene
 from common.topics import Topic, parse
 from services.recorder import foxglove_schemas as fx
@@ -60,6 +60,11 @@ def _json_bytes(obj: Any) -> bytes:
 
 
 _LIVELINESS_SCHEMA_TEXT = _json_bytes(LIVELINESS_SCHEMA_JSON)
+
+
+def warm_up() -> None:
+    """Load the kernels the recorder's value checks use (a spare recorder runs this before it is needed)."""
+    warm_up_value_checks(EnvelopeConfig())
 
 
 class McapRecorder:
@@ -110,6 +115,7 @@ class McapRecorder:
         self._counts: dict[str, int] = {}
         self._keyed_counters: set[str] = set()
         self._envelope = EnvelopeConfig.for_scene(scene) if scene is not None else EnvelopeConfig()
+        warm_up_value_checks(self._envelope)     # not in the writer thread at the first plan: it would fall behind
         if scene is not None:
             self._writer.add_metadata("hfmpc.scene", {"name": scene.name, "content_hash": scene.content_hash,
                                                       "source": str(scene.source or "")})
