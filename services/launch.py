@@ -26,12 +26,12 @@ import zenoh
 
 from common.errors import InputError
 from common.inbound import EnvelopeConfig, InboundGate
+from common.mcap_log import merge_logs
 from common.messages import Status
 from common.runtime import Counters, admit, guarded, zenoh_config
 from common.scene import load_scene
 from services.field.build import build_field
 from services.field.fieldfile import load_field, save_field
-from common.mcap_log import merge_logs
 from services.flight_summary import flight_summary
 from services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
 from services.supervisor import RestartPolicy, Supervisor
@@ -182,7 +182,7 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     runs nor an unclean exit at its end.
     """
     stack = Stack(config)
-    t_start_s = time.monotonic()
+    launched_s = time.monotonic()
     supervisor = Supervisor(stack, supervise, say=lambda text: print(f"launch: {text}", file=sys.stderr)) \
         if supervise is not None else None
     failure, session = _start_routers(stack, stop), None
@@ -258,14 +258,15 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     if stop.is_set() and not failure:
         failure = "interrupted"
     bad_exit = {n: c for n, c in codes.items() if c not in (0, None) and n not in stack.killed}
-    segments = _merge_segments(stack)
+    segments: list[Path] = []
     try:
+        segments = _merge_segments(stack)
         summary = flight_summary(config.log_dir / "flight.mcap", config.scene, config.vehicle)
-    except Exception as exc:    # a log the summary cannot read is reported, never a traceback instead of a summary
+    except Exception as exc:    # a log that cannot be merged or read is reported, never a traceback instead of a summary
         summary = {"success": False, "reason": f"the flight log could not be summarised: {exc!r}"}
     summary["exit_codes"] = codes
     if supervisor is not None:
-        summary.update(supervisor.summary(t_start_s))
+        summary.update(supervisor.summary(launched_s))
     if len(segments) > 1:
         summary["log_segments"] = [p.name for p in segments]
     if stack.killed:
@@ -280,18 +281,10 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
 
 def _supervision(stack: Stack, supervisor: Supervisor | None) -> Callable[[], str]:
     """What ends the flight early because a process is gone: with a supervisor, only what it cannot restart."""
-    if supervisor is None:
-        return lambda: f"processes exited during the flight: {stack.unexpected_exits()}" \
-            if stack.unexpected_exits() else ""
-    failed: list[str] = []
-
-    def lost() -> str:
-        if not failed:
-            reason = supervisor.poll()
-            if reason:
-                failed.append(reason)
-        return failed[0] if failed else ""
-    return lost
+    if supervisor is not None:
+        return supervisor.poll
+    return lambda: f"processes exited during the flight: {stack.unexpected_exits()}" \
+        if stack.unexpected_exits() else ""
 
 
 def _merge_segments(stack: Stack) -> list[Path]:

@@ -307,8 +307,12 @@ class Stack:
         if self.alive(name):
             raise RuntimeError(f"{name} is still running")
         proc = self.spares.pop(name)
-        proc.stdin.write(b"go\n")
-        proc.stdin.close()
+        try:
+            proc.stdin.write(b"go\n")
+            proc.stdin.close()
+        except OSError:     # the spare itself has died meanwhile: nothing took over
+            proc.wait()
+            raise RuntimeError(f"the spare {name} had exited with code {proc.returncode}") from None
         self.procs[name] = proc
         self.killed.discard(name)
         return proc

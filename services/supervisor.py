@@ -75,6 +75,7 @@ class Supervisor:
         self._refills: list[threading.Thread] = []
         self._closed = threading.Event()
         self.spare_failures: list[str] = []
+        self.failure = ""       # why the flight cannot go on; once said, poll keeps saying it
 
     def prepare_spares(self) -> None:
         """Start a spare of every supervised service in `policy.spares` that has none, and wait until all are
@@ -86,6 +87,11 @@ class Supervisor:
         return sum(r.service == service for r in self.restarts)
 
     def poll(self) -> str:
+        if not self.failure:
+            self.failure = self._poll()
+        return self.failure
+
+    def _poll(self) -> str:
         now = self._clock()
         for name, code in self.stack.unexpected_exits().items():
             if name in self._dead:
@@ -105,14 +111,18 @@ class Supervisor:
     def _restart(self, name: str, died_s: float, code: int) -> None:
         spare = name in self.stack.spares
         if spare:
-            self.stack.swap_in_spare(name)
-        else:
+            try:
+                self.stack.swap_in_spare(name)
+            except RuntimeError as exc:     # the spare died waiting: a cold start instead
+                self._say(str(exc))
+                spare = False
+        if not spare:
             self.stack.restart(name)
         restart = Restart(name, code, died_s, self._clock(), spare)
         self.restarts.append(restart)
         self._say(f"restarted {name} (pid {self.stack.procs[name].pid}, "
                   f"{'spare' if spare else 'cold start'}, {restart.restarted_s - died_s:.2f} s after its death)")
-        if spare and not self._closed.is_set():
+        if name in self.policy.spares and name not in self.stack.spares and not self._closed.is_set():
             refill = threading.Thread(target=self._refill, args=(name,), name=f"spare-{name}", daemon=True)
             refill.start()
             self._refills.append(refill)

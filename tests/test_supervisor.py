@@ -39,7 +39,8 @@ class FakeStack:
         self._new(name, "cold")
 
     def swap_in_spare(self, name: str) -> None:
-        self.spares.pop(name)
+        if self.spares.pop(name).pid < 0:
+            raise RuntimeError(f"the spare {name} had exited with code 1")
         self._new(name, "spare")
 
     def prepare_spares(self, names) -> None:
@@ -106,6 +107,26 @@ def test_a_spare_takes_over_and_is_prepared_again():
     assert "crazyflie" in stack.spares, "the spare used was not prepared again"
     assert sup.summary(0.0)["restarts"] == {"crazyflie": 1}
     assert sup.summary(0.0)["restart_log"][0]["spare"] is True
+
+
+def test_a_spare_that_died_waiting_gives_way_to_a_cold_start_and_a_new_spare():
+    stack, clock, sup = make(RestartPolicy())
+    sup.prepare_spares()
+    stack.spares["validator"] = FakeProc(-1)       # exited while it waited
+    stack.die("validator")
+    assert sup.poll() == ""
+    sup.close()
+    assert stack.started == [("validator", "cold")]
+    assert sup.summary(0.0)["restart_log"][0]["spare"] is False
+    assert stack.spares["validator"].pid == 0, "no new spare was prepared"
+
+
+def test_a_failure_is_said_again_at_every_poll():
+    stack, clock, sup = make(RestartPolicy())
+    stack.die("mocap_sim", 1)
+    first = sup.poll()
+    stack.dead.clear()
+    assert first and sup.poll() == first
 
 
 def test_the_simulated_vehicle_is_not_restarted():
