@@ -57,6 +57,16 @@ def clearance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, ws_min: np.nda
     return np.minimum(nearest_box_distance(points, lo, hi), workspace_face_distance(points, ws_min, ws_max))
 
 
+def column_distances(points: np.ndarray, floor_z: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance from the vertical segment between each point and the floor z = floor_z to each box: shape (..., B).
+    Exact: sqrt(d_xy² + d_z²), d_xy the distance of the point's (x, y) to the box's footprint, d_z the gap between
+    the segment's z range [floor_z, p_z] and the box's."""
+    p = _as_points(points)[..., None, :]
+    gap_xy = np.maximum(np.maximum(lo[:, :2] - p[..., :2], p[..., :2] - hi[:, :2]), 0.0)
+    gap_z = np.maximum(np.maximum(lo[:, 2] - p[..., 2], floor_z - hi[:, 2]), 0.0)
+    return np.sqrt(np.einsum("...i,...i->...", gap_xy, gap_xy) + gap_z * gap_z)
+
+
 def supporting_halfspace(point: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, float] | None:
     """Half-space {x : n·x >= b} that contains `point` and excludes the rounded box of `radius` around [lo, hi].

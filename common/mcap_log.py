@@ -19,6 +19,7 @@ framing is walked first, so the half-written record at the cut is never parsed).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import struct
@@ -235,10 +236,29 @@ def _iter_messages(path: str | os.PathLike, decoded: bool) -> Iterator[LoggedMes
             raise InputError("path", str(source), f"not a readable MCAP log: {exc}") from None
 
 
+# Segments overlap: a standby recorder starts its segment with the last seconds before the death of the one it
+# replaces. A message of a later segment is the same message as one of an earlier segment when its topic and bytes
+# are (every payload carries its publisher's seq and stamp), or, for liveliness (whose JSON carries each recorder's
+# own receive stamp), its token and state are, within these windows of log time.
+MERGE_REPEAT_WINDOW_NS = 30 * 10 ** 9
+MERGE_LIVELINESS_WINDOW_NS = 2 * 10 ** 9
+
+
+def _merge_identity(channel: Channel, data: bytes) -> tuple[tuple, int]:
+    if channel.topic == LIVELINESS_TOPIC:
+        try:
+            change = json.loads(data)
+            return (LIVELINESS_TOPIC, str(change["key"]), bool(change["alive"])), MERGE_LIVELINESS_WINDOW_NS
+        except (ValueError, KeyError, TypeError):
+            pass
+    return (channel.topic, hashlib.blake2b(data, digest_size=16).digest()), MERGE_REPEAT_WINDOW_NS
+
+
 def merge_logs(sources: list[str | os.PathLike], out: str | os.PathLike) -> int:
     """Write the messages of several logs (the segments of restarted recorders, each complete or cut short) into
     one MCAP file `out`, in log-time order, with their channels, schemas and metadata; returns the message count.
-    `out` appears only once it is complete (written beside it, then renamed)."""
+    A message that two segments hold (MERGE_REPEAT_WINDOW_NS) is written once. `out` appears only
+    once it is complete (written beside it, then renamed)."""
     paths = [_checked_path(p) for p in sources]
     rows: list[tuple[int, int, int, Any]] = []      # (log_time, segment, order, (schema, channel, message))
     metadata: dict[str, dict[str, str]] = {}
@@ -261,6 +281,7 @@ def merge_logs(sources: list[str | os.PathLike], out: str | os.PathLike) -> int:
                 for record in make_reader(f).iter_metadata():
                     metadata.setdefault(record.name, dict(record.metadata))
     rows.sort(key=lambda row: row[:3])
+    rows = _without_overlap(rows)
     target = Path(out)
     partial = target.with_name(target.name + ".partial")
     with open(partial, "wb") as f:
@@ -286,6 +307,26 @@ def merge_logs(sources: list[str | os.PathLike], out: str | os.PathLike) -> int:
         writer.finish()
     os.replace(partial, target)
     return len(rows)
+
+
+def _without_overlap(rows: list[tuple[int, int, int, Any]]) -> list[tuple[int, int, int, Any]]:
+    """`rows` (in log-time order) without the second copy of a message that two segments hold: each occurrence in
+    one segment stands for at most one in another (so repeats within one segment stay, as that recorder logged
+    them), and the first copy in time is the one kept."""
+    unmatched: dict[tuple, list[list[int]]] = {}    # identity → kept occurrences [segment, log time] not paired yet
+    kept = []
+    for row in rows:
+        log_time, segment, _order, (_schema, channel, message) = row
+        identity, window_ns = _merge_identity(channel, bytes(message.data))
+        occurrences = unmatched.setdefault(identity, [])
+        occurrences[:] = [o for o in occurrences if log_time - o[1] <= window_ns]
+        twin = next((o for o in occurrences if o[0] != segment), None)
+        if twin is not None:
+            occurrences.remove(twin)        # the same message, recorded by two recorders
+            continue
+        occurrences.append([segment, log_time])
+        kept.append(row)
+    return kept
 
 
 def channels(path: str | os.PathLike) -> dict[str, ChannelInfo]:

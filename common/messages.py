@@ -32,7 +32,8 @@ _UNIT_TOLERANCE = 1e-6           # |‖q‖ − 1| allowed for unit quaternions 
 
 PLANNER_METHODS = ("hf", "dijkstra", "ipc")
 X0_SOURCES = ("reference", "measured")      # where a candidate's initial state came from (SPEC §5 step 1)
-SETPOINT_MODES = ("track", "brake", "hold")  # a validated trajectory / its braking tail / at rest after it
+SETPOINT_MODES = ("track", "brake", "hold", "land")    # a validated trajectory / its braking tail / at rest after it
+#                                                         / the certified landing leg (docs/architecture.md, Landing)
 SERVICE_STATES = ("starting", "ok", "degraded", "fault", "stopping")
 FIELD_METHODS = ("harmonic", "dijkstra")
 

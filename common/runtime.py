@@ -62,6 +62,12 @@ _RUNTIME_DEFAULTS = {
 M = TypeVar("M", bound=Message)
 
 
+# A service's exit codes: 0 done, 1 a link or session that cannot be opened, 2 bad flags; and the streamer's
+# EXIT_LANDED: it landed the vehicle without being asked (motion capture lost), so the mission is over and a
+# supervisor must not restart it.
+EXIT_LANDED = 3
+
+
 # ------------------------------------------------------------------------------------------------------------------
 # Flags and configuration
 

@@ -7,6 +7,9 @@ Everything comes from what the recorder wrote, so the summary can be recomputed 
 - minimum planned clearance: exact body clearance of that reference (common.metrics.min_clearance_m);
 - success: the reference completes the goal dwell (common.metrics) and the last measured pose lies in the goal ball,
   with no measured pose of the planned span inside an obstacle or outside the workspace (body clearance ≥ 0);
+- landing: after the planned span, the final pose, whether it is on the floor, the landing counters of the
+  streamer, and the closest any pose of the way down came to a box (body radius subtracted; below 0 is a
+  collision and no success): a vehicle that comes down onto a box shows here;
 - QP solve times from the candidates' solve_ms; rejected updates from the verdicts; missed deadlines from the
   last Status counters of the planner and the streamer.
 
@@ -24,7 +27,7 @@ import logging
 
 import numpy as np
 
-from common.geometry import clearance
+from common.geometry import box_distances, clearance
 from common.inbound import EnvelopeConfig, InboundGate
 from common.mcap_log import PoseLog, accepted_plans, messages_on, poses
 from common.messages import Setpoint, Status, Trajectory, Verdict
@@ -121,8 +124,9 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
     min_measured = float(measured_clearance.min()) if len(measured) else float("nan")
     collision = bool(len(measured) and min_measured < 0.0)
     flown = ref_traj if dwell_end is None else ref_traj.truncate(dwell_end)
+    landing = _landing(pose_log, t_last, scene, streamer_counters)
     summary.update({
-        "success": bool(dwell_end is not None and last_in_goal and not collision),
+        "success": bool(dwell_end is not None and last_in_goal and not collision and not landing["collision"]),
         "collision": collision,
         "duration_s": float(flown.duration_s),
         "planned_path_length_m": float(path_length_m(flown)),
@@ -132,5 +136,27 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
         "min_measured_clearance_m": min_measured,
         "tracking_error_m": {"rms": float(np.sqrt(np.mean(error ** 2))) if len(error) else None,
                              "max": float(error.max()) if len(error) else None, "poses": int(len(error))},
+        "landing": landing,
     })
     return summary
+
+
+LANDING_COUNTERS = ("landings_column", "landings_leg", "landing_holds", "mocap_losses")
+_ON_FLOOR_M = 0.02
+
+
+def _landing(pose_log: PoseLog, t_last_ns: int, scene: Scene, streamer: dict[str, int]) -> dict:
+    """After the planned span: where the vehicle ended, whether it is on the floor, and whether any pose of the
+    way down came closer to a box than the body radius (the floor and walls do not count: the vehicle lands)."""
+    after = pose_log.capture_ns > t_last_ns
+    out: dict = {name: int(streamer.get(name, 0)) for name in LANDING_COUNTERS}
+    final = pose_log.position_m[-1]
+    floor_z = float(scene.workspace_min[2])
+    out.update(final_position_m=[round(float(v), 4) for v in final],
+               on_floor=bool(final[2] - floor_z < _ON_FLOOR_M), collision=False, min_box_clearance_m=None)
+    way_down = pose_log.position_m[after]
+    if len(way_down) and len(scene.obstacles_lo):
+        distance = box_distances(way_down, scene.obstacles_lo, scene.obstacles_hi).min(axis=-1)
+        low = float((distance - scene.vehicle.body_radius).min())
+        out.update(min_box_clearance_m=low, collision=bool(low < 0.0))
+    return out

@@ -25,6 +25,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -116,6 +117,9 @@ class StackConfig:
     monitor_port: int = field(default_factory=free_tcp_port)
     udp_port: int = field(default_factory=free_udp_port)
     ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in SERVICE_ORDER})
+    # Where standby recorders listen, in turn (the one replaced last is dead by then): every other service dials
+    # both, so that a standby has every link before it is needed and a restarted service has one at once.
+    standby_ports: tuple[int, int] = field(default_factory=lambda: (free_tcp_port(), free_tcp_port()))
     # Start order; tests change it (e.g. mocap_sim last, so that its clock starts with the flight).
     order: tuple[str, ...] = SERVICE_ORDER
     routing: Routing | None = None      # None: the loopback mesh of peers
@@ -142,9 +146,9 @@ def log_segment_path(log_dir: Path, segment: int) -> Path:
     return log_dir / ("flight.mcap" if segment == 0 else f"flight.{segment}.mcap")
 
 
-def service_args(config: StackConfig, name: str, segment: int = 0) -> list[str]:
+def service_args(config: StackConfig, name: str, segment: int = 0, zenoh_args: list[str] | None = None) -> list[str]:
     """The flags of one service of the stack (its command line after `python -m services.<name>`); `segment`:
-    the recorder's log segment."""
+    the recorder's log segment; `zenoh_args`: instead of the service's own endpoints."""
     start = np.asarray(config.scene.starts[0], dtype=np.float64)
     scene = str(config.scene_path)
     specific = {
@@ -157,7 +161,8 @@ def service_args(config: StackConfig, name: str, segment: int = 0) -> list[str]:
                      + (["--uri", f"udp://127.0.0.1:{config.udp_port}"] if config.backend == "sim" else []),
         "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method, *config.planner_args],
     }[name]
-    return ["--vehicle", config.vehicle, "--log-level", config.log_level, *_zenoh_args(config, name), *specific]
+    zenoh_args = _zenoh_args(config, name) if zenoh_args is None else zenoh_args
+    return ["--vehicle", config.vehicle, "--log-level", config.log_level, *zenoh_args, *specific]
 
 
 def _zenoh_args(config: StackConfig, name: str) -> list[str]:
@@ -170,7 +175,17 @@ def _zenoh_args(config: StackConfig, name: str) -> list[str]:
     # 30 of 30 trials dialled one way, 2.2–2.4 s in 2 of 35 dialled both ways; in the stack, once, never.
     earlier = config.order[:config.order.index(name)]
     dialled = [endpoint(config.ports[other]) for other in earlier] + [endpoint(config.monitor_port)]
+    if name != "recorder":
+        dialled += [endpoint(port) for port in config.standby_ports]
     return ["--listen", endpoint(config.ports[name])] + [arg for e in dialled for arg in ("--connect", e)]
+
+
+def _standby_zenoh_args(config: StackConfig, segment: int) -> list[str]:
+    """The endpoints of a standby recorder, which records on the session it opened before the word, while the
+    recorder it stands by for still listened on the recorder's port: a standby port (every other service dials
+    both), and the monitor."""
+    own = config.standby_ports[segment % len(config.standby_ports)]
+    return ["--listen", endpoint(own), "--connect", endpoint(config.monitor_port)]
 
 
 def _prefix(config: StackConfig, name: str) -> list[str]:
@@ -184,10 +199,15 @@ def service_command(config: StackConfig, name: str, segment: int = 0) -> list[st
 
 def spare_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
     """The command line of a standby process for `name` (see the module docstring). Through a router, the spare
-    uses its role's client config as it is (a client opens without the peers' scouting delay)."""
+    uses its role's client config as it is (a client opens without the peers' scouting delay). A standby recorder
+    opens its session before the word, while the recorder it stands by for still listens on the recorder's port:
+    in the mesh it gets other endpoints (`_standby_zenoh_args`) and keeps them. (A standby streamer watches on a
+    session of its own that only dials, and opens the streamer's own at the word.)"""
     fast_open = [] if config.routing is not None else ["--config", str(config.log_dir / "spare-zenoh.json5")]
+    standby = _standby_zenoh_args(config, segment) if name == "recorder" and config.routing is None else None
+    argv = service_args(config, name, segment, standby)
     return [*_prefix(config, name), sys.executable, "-m", "services.stack", "spare", name,
-            str(_spare_ready_path(config.log_dir, name)), *service_args(config, name, segment), *fast_open]
+            str(_spare_ready_path(config.log_dir, name)), *argv, *fast_open]
 
 
 def router_command(config: StackConfig, host: RouterHost) -> list[str]:
@@ -286,7 +306,7 @@ class Stack:
         for name in names:
             if name in self.spares:
                 raise RuntimeError(f"a spare {name} is already prepared")
-        (self.config.log_dir / "spare-zenoh.json5").write_text(SPARE_ZENOH_JSON5)
+        self._write_spare_zenoh_config()
         started = []
         for name in names:
             ready = _spare_ready_path(self.config.log_dir, name)
@@ -301,6 +321,16 @@ class Stack:
             if proc.poll() is not None:
                 self.spares.pop(name, None)
                 raise RuntimeError(f"the spare {name} exited with code {proc.returncode} while getting ready")
+
+    def _write_spare_zenoh_config(self) -> None:
+        """Once, and whole (written beside, then renamed): a spare reads it when it opens its session, which may
+        be while another spare is being prepared; rewriting it in place showed that one an empty file."""
+        path = self.config.log_dir / "spare-zenoh.json5"
+        if path.exists():
+            return
+        partial = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.partial")
+        partial.write_text(SPARE_ZENOH_JSON5)
+        os.replace(partial, path)
 
     def swap_in_spare(self, name: str) -> subprocess.Popen:
         """The prepared spare becomes `name` and starts serving (`name` itself must have ended)."""
@@ -371,6 +401,8 @@ def _spare_ready_path(log_dir: Path, name: str) -> Path:
 
 
 # What a spare runs ahead of time beyond importing the service (module, function without arguments).
+# Services whose __main__ has `standby(argv, ready, go)`: their spare subscribes before the word (see there).
+STANDBY_SERVICES = ("recorder", "crazyflie")
 SPARE_WARM_UPS = {"crazyflie": ("services.crazyflie.buffer", "warm_up"),
                   "recorder": ("services.recorder.recorder", "warm_up")}
 
@@ -386,6 +418,8 @@ def _run_spare(name: str, ready_path: Path, service_argv: list[str]) -> int:
     if name in SPARE_WARM_UPS:
         warm_module, function = SPARE_WARM_UPS[name]
         getattr(importlib.import_module(warm_module), function)()
+    if name in STANDBY_SERVICES:        # a service that does part of its work before the word
+        return module.standby(service_argv, ready_path.touch, lambda: sys.stdin.readline().strip() == "go")
     ready_path.touch()
     if sys.stdin.readline().strip() != "go":
         return 0

@@ -10,7 +10,8 @@ Which services: the planner, validator and field hold no state the flight needs 
 from where the vehicle is; the streamer holds on its certified braking tail meanwhile), the recorder opens a new
 log segment, and the streamer finds the vehicle airborne and holds where it is. The simulated vehicle (mocap_sim)
 and the routers are not restarted: a new simulator would put a new vehicle on the floor, a router's death is a
-network outage (the services reconnect when it is back). Their exit fails the flight.
+network outage (the services reconnect when it is back). Their exit fails the flight. So does a streamer that
+exits with EXIT_LANDED: it landed the vehicle after losing motion capture, and the mission is over.
 
 No Zenoh here: the Stack is processes and files.
 """
@@ -22,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from common.errors import InputError
+from common.runtime import EXIT_LANDED
 from services.stack import Stack
 
 SUPERVISED = ("planner", "validator", "field", "recorder", "crazyflie")
@@ -96,6 +98,8 @@ class Supervisor:
         for name, code in self.stack.unexpected_exits().items():
             if name in self._dead:
                 continue
+            if name == "crazyflie" and code == EXIT_LANDED:
+                return "the streamer landed the vehicle after losing motion capture: the mission is over"
             if name not in self.policy.services:
                 return f"{name} exited with code {code} (not restartable)"
             if self.count(name) >= self.policy.budget:

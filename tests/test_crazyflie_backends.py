@@ -233,12 +233,15 @@ def test_radio_flight_sequence_through_the_streamer():
     radio.variances({"kalman.varPX": 1e-4, "kalman.varPY": 1e-4, "kalman.varPZ": 1e-4}, n=10)
     streamer.tick(0.05, wall_ns)
     assert streamer.phase == "takeoff"
+    streamer.on_pose(on_floor(5), 2.05)                  # (its height aside: the streamer only forwards it now)
     assert streamer.tick(2.06, wall_ns) is not None      # takeoff over: streams in the same tick
     assert streamer.phase == "streaming"
     sent = streamer.tick(2.07, wall_ns + 10_000_000)
     assert sent.mode == "hold" and np.array_equal(sent.position_m, [0.0, 0.0, 1.0])
     streamer.request_stop(2.08)
-    streamer.tick(4.09, wall_ns)
+    streamer.tick(2.09, wall_ns + 20_000_000)            # at rest at the hold already: lands at once
+    assert streamer.phase == "landing"
+    streamer.tick(4.10, wall_ns)
     assert streamer.done
     assert [c[0] for c in manager.mock_calls] == ["hl.takeoff", "commander.send_full_state_setpoint",
                                                  "commander.send_full_state_setpoint",

@@ -170,6 +170,8 @@ def test_a_discontinuous_plan_is_counted_and_the_hold_goes_on(hovering_at_start)
 def test_request_stop_hands_back_lands_and_stops_the_motors(hovering_at_start):
     loop = hovering_at_start
     loop.streamer.request_stop(loop.now_s)
+    assert loop.streamer.phase == "settling"        # at rest already: the landing starts at the next tick
+    loop.run(0.01)
     assert loop.streamer.phase == "landing"
     loop.run(1.6)
     assert loop.streamer.done

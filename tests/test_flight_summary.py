@@ -71,11 +71,12 @@ def pose_times() -> np.ndarray:
 
 
 def write_flight(path: Path, scene: Scene, intruder: np.ndarray | None = None,
-                 teleport: np.ndarray | None = None) -> None:
+                 teleport: np.ndarray | None = None, landed_at: np.ndarray | None = None) -> None:
     """The synthetic flight: 13 candidates (the 3rd, 7th and 11th rejected), their verdicts, the 10 accepted plans,
     poses on the reference plus ERRORS_M (and far-off poses outside the planned span, which must not count),
     Status of planner and streamer. `intruder`: from the middle of the span the poses drift at 2.5 m/s from the
-    reference to this position and stay there (a crash into what is there: continuous, so the pose gate takes it)."""
+    reference to this position and stay there (a crash into what is there: continuous, so the pose gate takes it).
+    `landed_at`: the last pose (after the planned span) is there instead of the far-off landing pose."""
     v = "cf1"
     rejected_seqs = {2, 6, 10}
     with McapRecorder(path, scene) as rec:
@@ -98,7 +99,9 @@ def write_flight(path: Path, scene: Scene, intruder: np.ndarray | None = None,
         times = pose_times()
         middle = len(times) // 2
         for i, t in enumerate([before, *times, after]):
-            if t in (before, after):
+            if t == after and landed_at is not None:
+                position = landed_at
+            elif t in (before, after):
                 position = far
             elif teleport is not None and i - 1 == middle:
                 position = teleport
@@ -188,6 +191,23 @@ def test_a_single_pose_teleported_into_an_obstacle_is_refused_and_reported(scene
     write_flight(path, scene, teleport=0.5 * (scene.obstacles_lo[box] + scene.obstacles_hi[box]))
     s = flight_summary(path, scene)
     assert s["collision"] is False and s["refused_in_log"].get("pose_teleport") == 1
+
+
+def test_the_landing_is_summarised_and_one_onto_a_box_is_no_success(clean_summary, scene, tmp_path):
+    landing = clean_summary["landing"]
+    assert landing["final_position_m"] == [-1.8, -1.8, 0.3] and landing["on_floor"] is False
+    assert landing["collision"] is False and landing["min_box_clearance_m"] > 0.0
+    box = 1      # straw-box-2: down on its top
+    top = np.array([*(0.5 * (scene.obstacles_lo[box] + scene.obstacles_hi[box]))[:2], scene.obstacles_hi[box][2]])
+    path = tmp_path / "flight.mcap"
+    write_flight(path, scene, landed_at=top)
+    s = flight_summary(path, scene)
+    assert s["landing"]["collision"] is True and s["success"] is False and s["collision"] is False
+    assert s["landing"]["min_box_clearance_m"] == pytest.approx(-scene.vehicle.body_radius)
+    floor = np.array([1.5, -1.5, 0.0])
+    write_flight(path, scene, landed_at=floor)
+    s = flight_summary(path, scene)
+    assert s["landing"]["on_floor"] is True and s["landing"]["collision"] is False and s["success"] is True
 
 
 def test_no_accepted_plan_is_no_success(scene, tmp_path):

@@ -187,6 +187,40 @@ def test_layout_names():
         schema_name(json.JSONDecoder)
 
 
+def test_merge_writes_once_what_two_overlapping_segments_hold(tmp_path):
+    """A standby recorder's segment begins with the seconds before the first recorder's death: the same payloads,
+    received a little earlier or later. The merge keeps one copy of each (the first in log time), keeps repeats
+    within one segment, and the liveliness changes both recorders saw (their JSON differs by its receive stamp)
+    once."""
+    def live(key: str, alive: bool, t_ns: int) -> tuple:
+        data = json.dumps({"key": key, "alive": alive, "stamp_ns": t_ns}).encode()
+        return ("liveliness", "json", "hfmpc.Liveliness", data, t_ns)
+
+    def pose_at(k: int, t_ns: int) -> tuple:
+        return ("hfmpc/cf1/mocap/pose", "msgpack", "hfmpc.Pose", m.encode(pose(k, T0_NS + k)), t_ns)
+
+    first = [pose_at(k, T0_NS + k * 10_000_000) for k in range(10)] + [live("hfmpc/cf1/planner/alive", False,
+                                                                           T0_NS + 95_000_000)]
+    first.append(pose_at(9, T0_NS + 96_000_000))        # a repeat inside one segment is the log's to keep
+    # the standby saw poses 5..9 too (1 ms earlier or later), the planner's death, then what came after
+    second = [pose_at(k, T0_NS + k * 10_000_000 + (-1) ** k * 1_000_000) for k in range(5, 10)]
+    second += [live("hfmpc/cf1/planner/alive", False, T0_NS + 95_300_000)]
+    second += [pose_at(k, T0_NS + k * 10_000_000) for k in range(10, 15)]
+    write_log(tmp_path / "a.mcap", first)
+    write_log(tmp_path / "b.mcap", second)
+    count = merge_logs([tmp_path / "a.mcap", tmp_path / "b.mcap"], tmp_path / "merged.mcap")
+    merged = list(read_raw_messages(tmp_path / "merged.mcap"))
+    assert count == len(merged) == 15 + 1 + 1
+    poses_seen = [m.decode(r.value, m.Pose).seq for r in merged if r.topic == "hfmpc/cf1/mocap/pose"]
+    assert sorted(poses_seen) == sorted([*range(15), 9])
+    assert sum(r.topic == "liveliness" for r in merged) == 1
+    times = [r.log_time_ns for r in merged]
+    assert times == sorted(times)
+    # the first copy in time: pose 5 (odd k are 1 ms early in b, even ones 1 ms late) comes from a, pose 7 from b
+    t = {m.decode(r.value, m.Pose).seq: r.log_time_ns for r in merged if r.topic == "hfmpc/cf1/mocap/pose"}
+    assert t[6] == T0_NS + 60_000_000 and t[7] == T0_NS + 69_000_000
+
+
 def test_merge_keeps_every_message_of_complete_and_cut_segments_in_log_time_order(tmp_path):
     """The segments of a restarted recorder: the first cut short by its kill, the second complete; both carry the
     same channels. The merge holds each segment's readable messages, sorted by log time, with channels intact."""
@@ -194,7 +228,9 @@ def test_merge_keeps_every_message_of_complete_and_cut_segments_in_log_time_orde
     first = write_log(tmp_path / "a.mcap", entries, chunk_size=64, finish=False)
     cut = len(first) - 5                                         # the last record half-written
     (tmp_path / "a.mcap").write_bytes(first[:cut])
-    later = [(topic, enc, schema, data, log_ns + 1000) for topic, enc, schema, data, log_ns in entries]
+    # the second recorder's messages are others (published later): a segment byte for byte like the first would
+    # be the same messages recorded twice, which the merge writes once (next test)
+    later = [(topic, enc, schema, data + b"\x00", log_ns + 1000) for topic, enc, schema, data, log_ns in entries]
     write_log(tmp_path / "b.mcap", later)
     expected = sorted([*read_raw_messages(tmp_path / "a.mcap"), *read_raw_messages(tmp_path / "b.mcap")],
                       key=lambda msg: msg.log_time_ns)

@@ -10,7 +10,7 @@ import signal
 import numpy as np
 import pytest
 
-from common.mcap_log import is_complete
+from common.mcap_log import is_complete, read_messages
 from common.messages import wall_clock_ns
 from fault_rig import SETPOINT_GAP_MAX_S, Fault, Recording, assert_flight_succeeded, fly
 from services.supervisor import RestartPolicy
@@ -66,6 +66,26 @@ def test_the_log_is_one_file_merged_from_the_recorders_segments(flight, rec):
 
 
 @pytest.mark.process
+def test_nothing_is_lost_from_the_log_across_the_recorders_death(flight, rec):
+    """The standby recorder was subscribed all along and begins its segment with the seconds before the death:
+    every plan the streamer flew is in the merged log, the planner's candidates and the poses keep their seq
+    without a hole around the kill, and nothing is in it twice."""
+    recorder = next(f for f in flight.faults if f.service == "recorder")
+    second = [r.log_time_ns for r in read_messages(flight.config.log_dir / "flight.1.mcap")]
+    assert min(second) < recorder.start_ns - 10 ** 9, "the standby's segment does not begin before the death"
+    window = (recorder.start_ns - 2 * 10 ** 9, recorder.end_ns + 2 * 10 ** 9)
+    flown = {s.plan_id for _t, s in rec.setpoints if window[0] < s.stamp_ns < window[1] and s.plan_id >= 0}
+    assert flown and flown <= {p.plan_id for _t, p in rec.accepted}, flown - {p.plan_id for _t, p in rec.accepted}
+    for name, items in (("candidates", rec.candidates), ("poses", rec.poses)):
+        seqs = sorted(m.seq for _t, m in items if window[0] < m.stamp_ns < window[1])
+        assert seqs and len(seqs) == len(set(seqs)), f"{name} twice in the merged log"
+        holes = np.flatnonzero(np.diff(seqs) != 1)
+        if name == "poses":     # mocap_sim drops frames on purpose (its dropout model): only a run of them is a hole
+            holes = np.flatnonzero(np.diff(seqs) > 5)
+        assert not len(holes), f"{name} missing around the recorder's death: after seq {[seqs[k] for k in holes]}"
+
+
+@pytest.mark.process
 @pytest.mark.parametrize("service", KILLS)
 def test_plans_are_accepted_again_soon_after_each_crash(flight, rec, service):
     fault = next(f for f in flight.faults if f.service == service)
@@ -79,17 +99,16 @@ def test_plans_are_accepted_again_soon_after_each_crash(flight, rec, service):
 
 @pytest.mark.process
 def test_the_setpoint_stream_goes_on_through_every_crash(flight, rec):
-    """Setpoint stamps (the streamer's ticks) in the log: outside the recorder's own restart (nothing records
-    then), no gap beyond a loaded host's stall; across the streamer's restart, less than the firmware's watchdog."""
-    recorder = next(f for f in flight.faults if f.service == "recorder")
+    """Setpoint stamps (the streamer's ticks) in the log, the recorder's own restart included (its standby kept
+    the seconds before): no gap beyond a loaded host's stall; across the streamer's restart, less than the
+    firmware's watchdog."""
     streamer = next(f for f in flight.faults if f.service == "crazyflie")
     stamps = np.array(sorted(s.stamp_ns for _t, s in rec.setpoints))
     gaps = np.diff(stamps) * 1e-9
     begins = stamps[:-1]
-    unrecorded = (begins >= recorder.start_ns - 200_000_000) & (begins <= recorder.end_ns + 1_000_000_000)
     across_streamer = (begins >= streamer.start_ns - 20_000_000) & (begins <= streamer.end_ns + 500_000_000)
     assert gaps[across_streamer].max() < STREAMER_GAP_MAX_S, gaps[across_streamer].max()
-    others = ~unrecorded & ~across_streamer
+    others = ~across_streamer
     assert gaps[others].max() < SETPOINT_GAP_MAX_S, gaps[others].max()
     print(f"setpoint gaps: {gaps[others].max() * 1e3:.1f} ms max outside the restarts, "
           f"{gaps[across_streamer].max() * 1e3:.1f} ms across the streamer's")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from common.errors import InputError
+from common.runtime import EXIT_LANDED
 from services.supervisor import RestartPolicy, Supervisor
 
 
@@ -134,6 +135,19 @@ def test_the_simulated_vehicle_is_not_restarted():
     stack.die("mocap_sim", 1)
     assert "mocap_sim exited with code 1 (not restartable)" == sup.poll()
     assert stack.started == []
+
+
+def test_a_streamer_that_landed_after_losing_mocap_is_not_restarted():
+    stack, clock, sup = make(RestartPolicy())
+    stack.die("crazyflie", EXIT_LANDED)
+    assert "landed the vehicle after losing motion capture" in sup.poll()
+    clock.t += 10.0
+    sup.poll()
+    assert stack.started == []
+    stack2, _clock2, sup2 = make(RestartPolicy())
+    stack2.die("crazyflie", -9)                 # a streamer killed is restarted
+    sup2.poll()
+    assert stack2.started == [("crazyflie", "cold")]
 
 
 @pytest.mark.parametrize("changes, field", [({"services": ("planner", "mocap_sim")}, "services"),

@@ -13,7 +13,7 @@ from common.geometry import box_distances
 from common.limits import VehicleLimits
 from common.scene import Goal, Scene, Vehicle
 from common.trajectory import Trajectory
-from services.validator.validate import CHECKS, ValidatorConfig, ValidatorGeometry, Verdict, validate
+from services.validator.validate import CHECKS, LANDING_COLUMN, ValidatorConfig, ValidatorGeometry, Verdict, validate
 
 R = 0.15
 PILLAR_LO, PILLAR_HI = np.array([5.0, 0.5, 0.0]), np.array([6.0, 1.5, 3.0])
@@ -40,7 +40,7 @@ BASE_JERKS = np.tile([0.5, -0.3, 0.2], (12, 1))
 def test_a_plain_candidate_passes_every_check():
     verdict = check(BASE_X0, BASE_JERKS)
     assert verdict.accepted and verdict.failed == ()
-    assert set(verdict.worst) == set(CHECKS)
+    assert set(verdict.worst) == set(CHECKS) | {LANDING_COLUMN}
     assert verdict.worst["jerk"] == pytest.approx(math.sqrt(0.38))
     assert verdict.worst["stale"] == pytest.approx(-0.1)
     assert verdict.worst["obstacles"] > 2.0 and verdict.worst["workspace"] > 1.0

@@ -1,7 +1,8 @@
 """`python -m services.crazyflie --backend {sim,radio} --start X,Y,Z [--uri URI] [...] [shared flags]`: the 100 Hz
 setpoint streamer. Subscribes `hfmpc/<v>/validator/accepted` (plans) and `hfmpc/<v>/mocap/pose`, streams
 full-state setpoints to the vehicle and publishes them on `hfmpc/<v>/crazyflie/setpoint`; Status on
-`hfmpc/<v>/crazyflie/status` at 1 Hz and on change. SIGINT/SIGTERM: land, then exit 0. Bad flags: one line on
+`hfmpc/<v>/crazyflie/status` at 1 Hz and on change. SIGINT/SIGTERM: land along a certified landing (or hold and say why), then exit 0. A landing of its own (mocap lost):
+exit 3 (`EXIT_LANDED`), so that a supervisor knows the vehicle is down and does not restart it. Bad flags: one line on
 stderr, exit 2; a link that cannot be opened: one line, exit 1.
 
 Threads: the main thread ticks at absolute 100 Hz deadlines, by default under SCHED_FIFO (`--realtime`), sleeping
@@ -17,14 +18,19 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
+
+import zenoh
+from typing import Any
 
 from common.errors import InputError
-from common.inbound import EnvelopeConfig
+from common.inbound import EnvelopeConfig, InboundGate
 from common.messages import Pose, Trajectory, encode, wall_clock_ns
 from common.pose_gate import PoseGateConfig
-from common.runtime import (Inbox, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
+from common.runtime import (EXIT_LANDED, Counters, Inbox, admit, configure_logging, zenoh_config, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
                             service_session)
 from common.scene import Scene, load_scene
+from common.topics import render
 from services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
 from services.crazyflie.buffer import BufferConfig, warm_up
 from services.crazyflie.streamer import FlightConfig, Streamer
@@ -111,7 +117,9 @@ class PoseForwarder:
                 return
 
 
-def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3) -> None:
+def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3, tick_at_once: bool = False) -> None:
+    """Stream until the streamer is done. `tick_at_once`: the first tick runs now, not a period from now (a standby
+    taking over from a dead streamer: every millisecond without setpoints counts)."""
     plans = Inbox(ctx, "plans", PLAN_INBOX)
     forwarder = PoseForwarder(ctx, streamer)
     declared = [ctx.session.declare_subscriber(ctx.key("accepted"), plans.callback(Trajectory)),
@@ -121,31 +129,37 @@ def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3
     sent: list = []
     tick = guarded(ctx.counters, ctx.log, "the 100 Hz tick",
                    lambda now_s, now_wall_ns: sent.append(streamer.tick(now_s, now_wall_ns)))
+    # Its own stop event: SIGINT/SIGTERM (ctx.stop) starts the landing, the loop ends when the streamer is done.
+    loop = RateLoop(1.0 / RATE_HZ, stop=threading.Event(), spin_s=spin_s if ctx.scheduling == "fifo" else 0.0)
+    state = {"status_s": -math.inf, "health": None, "missed": 0}
+
+    def cycle() -> bool:
+        """One tick: plans in, a setpoint out, Status on change; True once the streamer is done."""
+        now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
+        if ctx.stop.is_set():
+            streamer.request_stop(now_s)        # once it took effect, repeating it changes nothing
+        for plan in plans.take_all():
+            offer(plan, now_wall_ns, now_s)
+        sent.clear()
+        tick(now_s, now_wall_ns)
+        if sent and sent[0] is not None:
+            setpoints.put(encode(sent[0]))
+        if loop.missed > state["missed"]:
+            ctx.counters.increment("missed_deadlines", loop.missed - state["missed"])
+            state["missed"] = loop.missed
+        health = streamer.health(now_s, now_wall_ns)
+        if health != state["health"] or now_s - state["status_s"] >= STATUS_PERIOD_S:
+            if health != state["health"] and health[1]:
+                ctx.log.warning("%s", health[1])
+            ctx.publish_status(*health)
+            state["status_s"], state["health"] = now_s, health
+        return streamer.done
+
     try:
-        # Its own stop event: SIGINT/SIGTERM (ctx.stop) starts the landing, the loop ends when the streamer is done.
-        loop = RateLoop(1.0 / RATE_HZ, stop=threading.Event(), spin_s=spin_s if ctx.scheduling == "fifo" else 0.0)
-        last_status_s, last_health, reported_missed = -math.inf, None, 0
-        while loop.wait():
-            now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
-            if ctx.stop.is_set() and streamer.phase not in ("landing", "done"):
-                streamer.request_stop(now_s)
-            for plan in plans.take_all():
-                offer(plan, now_wall_ns, now_s)
-            sent.clear()
-            tick(now_s, now_wall_ns)
-            if sent and sent[0] is not None:
-                setpoints.put(encode(sent[0]))
-            if loop.missed > reported_missed:
-                ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
-                reported_missed = loop.missed
-            health = streamer.health(now_s, now_wall_ns)
-            if health != last_health or now_s - last_status_s >= STATUS_PERIOD_S:
-                if health != last_health and health[1]:
-                    ctx.log.warning("%s", health[1])
-                ctx.publish_status(*health)
-                last_status_s, last_health = now_s, health
-            if streamer.done:
-                break
+        if not (tick_at_once and cycle()):
+            while loop.wait():
+                if cycle():
+                    break
     finally:
         setpoints.undeclare()
         for subscriber in declared:
@@ -153,34 +167,96 @@ def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3
         forwarder.close()
 
 
+def _prepared(args: argparse.Namespace) -> tuple[Scene, FlightConfig, float, str, ValidatorGeometry]:
+    scene = load_scene(args.scene)
+    config = flight_config(args, scene)
+    spin_s = spin_seconds(args.spin_ms)
+    uri = check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend])
+    return scene, config, spin_s, uri, ValidatorGeometry.from_scene(scene)
+
+
+def _fly(ctx: ServiceContext, args: argparse.Namespace, config: FlightConfig, spin_s: float, uri: str,
+         geometry: ValidatorGeometry, known_pose: Pose | None = None) -> bool:
+    """Connect the vehicle and stream until done; True when the streamer landed on its own (mocap lost).
+    `known_pose`: the latest pose a standby received before it took over (it holds there at its first tick)."""
+    backend = make_backend(args.backend, uri, ctx.counters)
+    try:
+        backend.connect()
+        ctx.log.info("%s backend on %s; start %s", args.backend, uri, list(config.start_m))
+        streamer = Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log, geometry=geometry)
+        if known_pose is not None:
+            streamer.on_pose(known_pose, time.monotonic())
+        serve(ctx, streamer, spin_s, tick_at_once=known_pose is not None)
+        ctx.publish_status("stopping", "landed after losing motion capture" if streamer.landed_on_its_own else "")
+        return streamer.landed_on_its_own
+    finally:
+        backend.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        scene = load_scene(args.scene)
-        config = flight_config(args, scene)
-        spin_s = spin_seconds(args.spin_ms)
-        uri = check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend])
-        geometry = ValidatorGeometry.from_scene(scene)
+        scene, config, spin_s, uri, geometry = _prepared(args)
         warm_up()       # before the liveliness token: alive means ready to stream at full rate
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
-            backend = make_backend(args.backend, uri, ctx.counters)
-            try:
-                backend.connect()
-                ctx.log.info("%s backend on %s; start %s", args.backend, uri, list(config.start_m))
-                streamer = Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log,
-                                    geometry=geometry)
-                serve(ctx, streamer, spin_s)
-                ctx.publish_status("stopping")
-            finally:
-                backend.close()
+            landed = _fly(ctx, args, config, spin_s, uri, geometry)
     except InputError as exc:
         print(f"crazyflie: error: {exc}", file=sys.stderr)
         return 2
     except LinkError as exc:
         print(f"crazyflie: error: {exc}", file=sys.stderr)
         return 1
-    return 0
+    return EXIT_LANDED if landed else 0
+
+
+def standby(argv: list[str], ready: Callable[[], None], go: Callable[[], bool]) -> int:
+    """A spare streamer that watches the poses already: on a session of its own that only dials (the streamer it
+    stands by for still listens on the streamer's port) it keeps the latest pose, gated as the service would. It
+    calls `ready()`; once `go()` says so (False: exit 0) it opens the service's own session (the same endpoints as
+    any streamer), connects the vehicle and streams at once from that pose: a restarted streamer finds the vehicle
+    airborne and holds where it is, with no wait for the next pose or tick."""
+    args = build_parser().parse_args(argv)
+    try:
+        scene, config, spin_s, uri, geometry = _prepared(args)
+        warm_up()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        log = configure_logging("crazyflie", args.log_level)
+        counters = Counters(log)
+        gate = InboundGate(EnvelopeConfig.for_scene(scene), counters, log)
+        latest: list[Pose] = []
+
+        def keep(sample: Any) -> None:
+            pose = admit(gate, sample, Pose)
+            if pose is not None:
+                latest[:] = [pose]
+
+        watch_args = argparse.Namespace(**{**vars(args), "listen": []})
+        try:
+            watcher = zenoh.open(zenoh_config(watch_args))
+        except zenoh.ZError as exc:
+            raise InputError("zenoh", {"connect": args.connect}, str(exc).splitlines()[0]) from None
+        try:
+            watcher.declare_subscriber(render("pose", vehicle=args.vehicle),
+                                       guarded(counters, log, "keeping a pose", keep))
+            ready()
+            if not go():
+                return 0
+            with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
+                known = latest[0] if latest else None
+                watcher.close()
+                watcher = None
+                landed = _fly(ctx, args, config, spin_s, uri, geometry, known)
+        finally:
+            if watcher is not None:
+                watcher.close()
+    except InputError as exc:
+        print(f"crazyflie: error: {exc}", file=sys.stderr)
+        return 2
+    except LinkError as exc:
+        print(f"crazyflie: error: {exc}", file=sys.stderr)
+        return 1
+    return EXIT_LANDED if landed else 0
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ Semantics (SPEC §8.4):
   position at rest (hover). A plan that starts later than the horizon's end continues from the brake or the hold
   (the gap is filled with them). Before any plan, the reference is the hold of `reset_hold`.
 - Sample modes: "track" on a plan, "brake" on the braking tail, "hold" at rest (before the first plan, in a gap,
-  after the tail).
+  after the tail), "land" on a certified landing leg (`fly_leg`, from the hold).
 
 This is the executing-reference rule of `common.reference` (which the planner and the validator use), kept here
 as the stitched segments actually streamed rather than as the list of plans: samples come at 100 Hz in buffer
@@ -43,8 +43,8 @@ from services.crazyflie.flatness import GRAVITY_MPS2
 from services.validator.validate import ValidatorGeometry, validate
 
 REJECT_REASONS = ("stale", "future", "out_of_order", "out_of_range", "discontinuous")
-MODES = ("track", "brake", "hold")          # ReferenceSample.mode, per buffered segment as an index into this
-_TRACK, _BRAKE, _HOLD = range(3)
+MODES = ("track", "brake", "hold", "land")  # ReferenceSample.mode, per buffered segment as an index into this
+_TRACK, _BRAKE, _HOLD, _LAND = range(4)
 PACKABLE_LIMIT = 32.767         # int16 in mm (mm/s, mm/s²): the range of the full-state setpoint packet
 _TIME_TOL_S = 1e-9
 _MAX_ACCELERATION_MPS2 = 0.5 * GRAVITY_MPS2     # |a + g e3| >= g/2 and a tilt <= 30° (module docstring)
@@ -93,7 +93,8 @@ class ReferenceSample:
     velocity_mps: np.ndarray
     acceleration_mps2: np.ndarray
     jerk_mps3: np.ndarray
-    mode: str                           # one of MODES: "track" (a plan), "brake" (its braking tail), "hold" (at rest)
+    mode: str                           # one of MODES: "track" (a plan), "brake" (its braking tail), "hold" (at rest),
+    #                                     "land" (a landing leg)
     plan_id: int
 
 
@@ -238,6 +239,28 @@ class TrajectoryBuffer:
         self._horizon_end_s = t_s
         self._hold_state = at_rest(tail.rest_position_m)
         self._hold_plan_id = plan_id
+
+    @property
+    def hold_position_m(self) -> np.ndarray:
+        """Where the reference comes to rest: after the last braking tail (or the hold of `reset_hold`)."""
+        return self._hold_state[:3].copy()
+
+    def fly_leg(self, t_s: float, leg: Trajectory) -> None:
+        """Forget the buffer and fly, from `t_s` on, the rest-to-rest `leg` (its own times start at 0) from the
+        hold, then hold where it ends. The leg must start at the hold position: the reference is at rest there."""
+        if not isinstance(leg, Trajectory):
+            raise InputError("leg", type(leg).__name__, "must be a common.trajectory.Trajectory")
+        start, end = leg.x0[0], leg.end_state()
+        if (start[:3] != self._hold_state[:3]).any() or np.abs(start[3:]).max() > 0.0:
+            raise InputError("leg", np.round(start, 6).tolist(), f"must start at rest at the hold "
+                                                                 f"{self._hold_state[:3].tolist()}")
+        if np.abs(end[3:]).max() > 1e-9:
+            raise InputError("leg", np.round(end, 6).tolist(), "must end at rest")
+        self._segments = Trajectory(leg.t0_s - leg.t0_s[0] + t_s, leg.dt_s, leg.x0, leg.jerk)
+        self._modes = np.full(len(leg), _LAND, dtype=np.int8)
+        self._plan_ids = np.full(len(leg), self._hold_plan_id, dtype=np.int64)
+        self._horizon_end_s = self._segments.end_s
+        self._hold_state = at_rest(end[:3])
 
     def prune(self, now_s: float) -> None:
         """Keep between `history_s` and twice that of the past (pruning in batches, not at every call)."""

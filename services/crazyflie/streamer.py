@@ -1,14 +1,27 @@
 """The streamer's flight sequence and 100 Hz work, without Zenoh: plans into the buffer, poses to the backend,
 one full-state setpoint per tick, and the health its Status reports.
 
-Phases: wait_pose → [wait_estimator] → takeoff → streaming → landing → done.
+Phases: wait_pose → [wait_estimator] → takeoff → streaming → settling → [landing_leg] → landing → done, or
+settling → holding.
 - wait_pose: the first motion-capture pose decides. On the floor below the start (within `start_xy_tolerance_m`):
-  take off. Already flying (higher than `airborne_above_m`): a restarted streamer; hold the measured position and
-  stream at once (the firmware's watchdog gives 0.5 s before it levels out).
+  take off, if the column from the floor to the start is certified (services.validator.landing). Already flying
+  (higher than `airborne_above_m`): a restarted streamer; hold the measured position and stream at once (the
+  firmware's watchdog gives 0.5 s before it levels out).
 - wait_estimator: until the backend's estimator has settled (radio: Kalman variances; sim: at once).
 - takeoff: high-level takeoff to the start height; when it is done the reference holds the start.
 - streaming: the reference (buffer) sampled at wall-clock now, sent and returned; plans are accepted only here.
-- landing (on `request_stop`): hand control back (notify-setpoint-stop), high-level land, then stop the motors.
+- settling (on `request_stop`, or once the poses have been stale, older than `pose_timeout_s`, for
+  `mocap_loss_land_s` more): no plan is taken any more; the
+  reference flies what was certified with the last plan, its horizon and braking tail, to rest at the hold. There
+  the landing is certified (services.validator.landing): straight down if the column below the hold is clear,
+  else (only with fresh poses: a blind vehicle does not fly sideways) a certified leg to a clear column first.
+- landing_leg: the leg streamed as setpoints (mode "land").
+- landing: hand control back (notify-setpoint-stop), the high-level land straight down the certified column, then
+  stop the motors. A stop during the takeoff lands down the takeoff column.
+- holding: no certified landing: the hold is streamed and the health says why. After a mocap loss, poses that come
+  back resume streaming (plans are taken again); a stop is then certified anew.
+Without a scene (`geometry` None) nothing is certified and every landing is straight down: for tests of the
+sequence alone.
 Times: `now_s` is time.monotonic (deadlines, pose age), `now_wall_ns` the wall clock of the plans' time base.
 Threads: `on_pose` may run on another thread than the tick (the process forwards poses on arrival); it replaces
 the latest pose in one assignment and the backend serialises its sends.
@@ -26,12 +39,16 @@ from common.errors import InputError
 from common.messages import Pose, Setpoint, Trajectory
 from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
 from common.inbound import PACKET_LIMIT_M
+from services.validator.landing import Landing, LandingConfig, certify_landing, column_clearance
 from services.validator.validate import ValidatorGeometry, validate
 from services.crazyflie.backends import Backend
 from services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
 from services.crazyflie.setpoints import make_setpoint
 
-PHASES = ("wait_pose", "wait_estimator", "takeoff", "streaming", "landing", "done")
+PHASES = ("wait_pose", "wait_estimator", "takeoff", "streaming", "settling", "landing_leg", "landing", "holding",
+          "done")
+STREAMED_PHASES = ("streaming", "settling", "landing_leg", "holding")     # a setpoint every tick
+STOP_CAUSES = ("stop", "mocap")     # why the vehicle settles: asked to stop / no pose for mocap_loss_land_s
 NOT_STREAMING = "not_streaming"     # the streamer's own reasons to refuse a plan (the buffer has the others)
 MEASURED_START = "measured_start"
 UNCERTIFIED = "uncertified"
@@ -54,6 +71,8 @@ class FlightConfig:
     measured_start_tol_m: float = 0.15      # a replan from the measured state must start this close to the pose
     step_margin_m: float = 0.005            # setpoint steps: what v_max allows in the elapsed time, plus this
     clock_slew: float = 0.05                # the sample clock follows the wall clock at most this fast (s/s)
+    mocap_loss_land_s: float = 1.0          # poses stale this long (beyond pose_timeout_s) while streaming: land
+    landing: LandingConfig = field(default_factory=LandingConfig)
 
     def __post_init__(self) -> None:
         start = np.asarray(self.start_m, dtype=float) if _numeric_sequence(self.start_m) else None
@@ -63,7 +82,7 @@ class FlightConfig:
         for name in ("yaw_rad", "floor_z_m"):
             _finite(name, getattr(self, name))
         for name in ("takeoff_duration_s", "land_duration_s", "start_xy_tolerance_m", "airborne_above_m",
-                     "pose_timeout_s", "measured_start_tol_m", "step_margin_m", "clock_slew"):
+                     "pose_timeout_s", "measured_start_tol_m", "step_margin_m", "clock_slew", "mocap_loss_land_s"):
             if _finite(name, getattr(self, name)) <= 0.0:
                 raise InputError(name, getattr(self, name), "must be > 0")
         if self.start_m[2] <= self.floor_z_m + self.airborne_above_m:
@@ -72,6 +91,8 @@ class FlightConfig:
             raise InputError("buffer", self.buffer, "must be a BufferConfig")
         if not isinstance(self.pose_gate, PoseGateConfig):
             raise InputError("pose_gate", self.pose_gate, "must be a PoseGateConfig")
+        if not isinstance(self.landing, LandingConfig):
+            raise InputError("landing", self.landing, "must be a LandingConfig")
 
 
 def _numeric_sequence(value: object) -> bool:
@@ -142,6 +163,12 @@ class Streamer:
         self._pose_gate = PoseGate(config.pose_gate)
         self._clock = SampleClock(config.clock_slew)
         self._last_sample = None        # (t_s, ReferenceSample) of the last setpoint sent
+        self._stop_cause = ""           # one of STOP_CAUSES while settling / landing / holding
+        self._stop_requested = False
+        self._hold_reason = ""          # why the vehicle holds instead of landing
+        self._landing: Landing | None = None    # the landing being flown
+        self._takeoff_problem = self._takeoff_column_problem()
+        self._mocap_lost_after_s = config.pose_timeout_s + config.mocap_loss_land_s
 
     @property
     def phase(self) -> str:
@@ -150,6 +177,11 @@ class Streamer:
     @property
     def done(self) -> bool:
         return self._phase == "done"
+
+    @property
+    def landed_on_its_own(self) -> bool:
+        """Done after a landing nobody asked for (mocap lost): the mission is over, the vehicle is down."""
+        return self._phase == "done" and self._stop_cause == "mocap" and not self._stop_requested
 
     # --- input --------------------------------------------------------------------------------------------------
     @property
@@ -214,18 +246,61 @@ class Streamer:
         return problem
 
     def request_stop(self, now_s: float) -> None:
-        """Land (if flying) and finish."""
+        """Land (if flying, along a certified landing) and finish. Repeated requests change nothing, except that
+        a vehicle holding after a mocap loss is certified again (a stop allows a leg if the poses are fresh)."""
+        first = not self._stop_requested
+        self._stop_requested = True
         if self._phase in ("wait_pose", "wait_estimator"):
-            self._phase = "done"
-        elif self._phase in ("takeoff", "streaming"):
-            if self._phase == "streaming":
-                self.backend.hand_back()
-            self.backend.land(self.config.floor_z_m, self.config.land_duration_s)
-            self._enter("landing", now_s + self.config.land_duration_s)
+            self._enter("done")
+        elif self._phase == "takeoff":
+            self._descend(now_s)        # down the takeoff column, certified before the takeoff
+        elif self._phase == "streaming" or (self._phase == "holding" and self._stop_cause == "mocap" and first):
+            self._settle("stop")
+        elif self._phase == "settling":
+            self._stop_cause = "stop"
+
+    def _settle(self, cause: str) -> None:
+        self._stop_cause = cause
+        self._log.warning("settling to land (%s): no more plans; flying the last plan and its braking tail to rest",
+                          "stop requested" if cause == "stop" else
+                          f"no mocap pose for more than {self._mocap_lost_after_s:g} s")
+        self._enter("settling")
+
+    def _descend(self, now_s: float) -> None:
+        """The high-level land straight down from where the vehicle is (a certified column)."""
+        if self._phase in STREAMED_PHASES:
+            self.backend.hand_back()
+        self.backend.land(self.config.floor_z_m, self.config.land_duration_s)
+        self._enter("landing", now_s + self.config.land_duration_s)
+
+    def _land_from_hold(self, now_s: float, now_b: float) -> None:
+        """At rest at the hold: certify the landing there and start it, or hold and say why."""
+        position = self.buffer.hold_position_m
+        if self._geometry is None:
+            self._descend(now_s)
+            return
+        legs = now_s - self._pose_s <= self.config.pose_timeout_s
+        landing, why = certify_landing(self._geometry, position, self.config.floor_z_m, legs=legs,
+                                       config=self.config.landing)
+        if landing is None:
+            self._hold_reason = f"holding at {np.round(position, 3).tolist()}, no certified landing: {why}" + (
+                "" if legs else " (mocap poses are stale: no sideways leg is flown blind)")
+            self._counters.increment("landing_holds")
+            self._log.error("%s", self._hold_reason)
+            self._enter("holding")
+            return
+        self._landing = landing
+        self._counters.increment(f"landings_{landing.kind}")
+        self._log.warning("certified landing: %s", landing.describe())
+        if landing.leg is None:
+            self._descend(now_s)
+        else:
+            self.buffer.fly_leg(now_b, landing.leg)
+            self._enter("landing_leg")
 
     # --- the tick -----------------------------------------------------------------------------------------------
     def tick(self, now_s: float, now_wall_ns: int) -> Setpoint | None:
-        """Advance the flight sequence; in the streaming phase send and return this tick's setpoint."""
+        """Advance the flight sequence; in the streamed phases send and return this tick's setpoint."""
         if self._phase == "wait_pose":
             self._leave_ground(now_s)
         elif self._phase == "wait_estimator" and self.backend.estimator_ready():
@@ -236,13 +311,29 @@ class Streamer:
         elif self._phase == "landing" and now_s >= self._phase_end_s:
             self.backend.stop_motors()
             self._enter("done")
-        if self._phase != "streaming":
+        elif self._phase == "streaming" and now_s - self._pose_s > self._mocap_lost_after_s:
+            self._counters.increment("mocap_losses")
+            self._settle("mocap")
+        elif self._phase == "holding" and self._stop_cause == "mocap" \
+                and now_s - self._pose_s <= self.config.pose_timeout_s:
+            self._counters.increment("mocap_recovered")
+            self._log.warning("mocap poses are back: streaming plans again")
+            self._stop_cause, self._hold_reason = "", ""
+            self._enter("streaming")
+        if self._phase not in STREAMED_PHASES:
             self._last_sample = None
             return None
         stepped = self._clock.stepped
         now_b = self.buffer.seconds(self._clock.at(now_s, now_wall_ns))
         if self._clock.stepped and not stepped:
             self._counters.increment("wall_clock_steps")
+        if self._phase == "settling" and (not self.buffer.has_plan or now_b >= self.buffer.rest_s):
+            self._land_from_hold(now_s, now_b)
+        elif self._phase == "landing_leg" and now_b >= self.buffer.rest_s:
+            self._descend(now_s)
+        if self._phase not in STREAMED_PHASES:
+            self._last_sample = None
+            return None
         self.buffer.prune(now_b)
         sample = self.buffer.sample(now_b)
         if self._step_refused(sample):
@@ -308,11 +399,25 @@ class Streamer:
             self._start_fault = (f"vehicle at {np.round(position, 2).tolist()} is not below the start "
                                  f"{list(self.config.start_m)} (tolerance {self.config.start_xy_tolerance_m} m)")
             return
+        if self._takeoff_problem:
+            self._start_fault = self._takeoff_problem
+            return
         self._start_fault = ""
         if self.backend.estimator_ready():
             self._take_off(now_s)
         else:
             self._enter("wait_estimator")
+
+    def _takeoff_column_problem(self) -> str:
+        """'' when the column from the floor up to the start is certified (the takeoff flies it, and a stop during
+        the takeoff lands down it), else why not."""
+        if self._geometry is None:
+            return ""
+        clearance = float(column_clearance(np.array(self.config.start_m), self._geometry, self.config.floor_z_m))
+        if clearance >= 0.0:
+            return ""
+        return (f"the takeoff column from the floor to the start {list(self.config.start_m)} is not certified "
+                f"(clearance {clearance:.3f} m): not taking off")
 
     def _take_off(self, now_s: float) -> None:
         self.backend.takeoff(self.config.start_m[2], self.config.takeoff_duration_s)
@@ -324,7 +429,12 @@ class Streamer:
         link = self.backend.link_fault
         if link:
             return "fault", f"link: {link}"
-        if self._phase in ("landing", "done"):
+        if self._phase == "holding":
+            return "degraded", self._hold_reason
+        if self._phase in ("settling", "landing_leg") and self._stop_cause == "mocap":
+            return "degraded", (f"mocap lost: no pose for more than {self._mocap_lost_after_s:g} s; settling to "
+                                f"land straight down")
+        if self._phase in ("settling", "landing_leg", "landing", "done"):
             return "stopping", ""
         if self._phase == "wait_pose":
             return "starting", self._start_fault or ("" if self._pose is not None else "waiting for mocap poses")
@@ -339,7 +449,7 @@ class Streamer:
             # The text names the hold where the braking tail ends, not the moving reference: Status goes out on
             # every change of the text, and a moving position would make that 100 Hz.
             sample = self.buffer.sample(now_b)
-            hold = self.buffer.sample(self.buffer.rest_s).position_m
+            hold = self.buffer.hold_position_m
             return "degraded", (f"no validated plan: the horizon of plan {sample.plan_id} ran out; braking to a hold "
                                 f"at {np.round(hold, 3).tolist()}")
         return "ok", ""

@@ -27,6 +27,9 @@ inflated workspace (m, negative outside); obstacles = min of (distance to a raw 
 bound when the check passes, the most negative witnessed value when it fails (absent when the scene has no boxes);
 braking_tail = the smaller of the tail's workspace and obstacle values, in the same sense (for an end state at rest,
 the empty tail: the end position's).
+Verdict.worst also says, with the braking tail, where a landing could start: `landing_column` is the clearance (m,
+>= 0: certified) of the descent column below the tail's rest position (services.validator.landing). It is no
+check: a plan above a low box is a good plan, and its landing needs a leg first.
 """
 from __future__ import annotations
 
@@ -40,11 +43,12 @@ import numpy as np
 
 from common.braking import BrakingConfig, BrakingTail, braking_tail
 from common.errors import InputError
-from common.geometry import box_distances, checked_boxes, checked_workspace
+from common.geometry import box_distances, checked_boxes, checked_workspace, column_distances
 from common.limits import VehicleLimits
 from common.scene import Scene
 from common.trajectory import Trajectory
 
+LANDING_COLUMN = "landing_column"       # Verdict.worst: no check, the landing certificate (module docstring)
 CHECKS = ("well_formed", "continuity", "stale", "future", "jerk", "acceleration", "speed", "workspace", "obstacles",
           "braking_tail")
 
@@ -65,6 +69,7 @@ class ValidatorConfig:
     braking_tail: bool = True               # certify the fallback braking tail of every candidate's end state
     braking_grid_step_s: float = BrakingConfig().grid_step_s    # the tail's stage-length grid: keep it the
     braking_max_stage_s: float = BrakingConfig().max_stage_s    # streamer's (BufferConfig.braking), or they differ
+    floor_z_m: float = 0.0                  # where a landing's descent column ends
 
     def __post_init__(self) -> None:
         if not isinstance(self.limits, VehicleLimits):
@@ -72,6 +77,9 @@ class ValidatorConfig:
         if not isinstance(self.braking_tail, bool):
             raise InputError("braking_tail", self.braking_tail, "must be True or False")
         self.braking            # the tail's grid values are checked there
+        if isinstance(self.floor_z_m, bool) or not isinstance(self.floor_z_m, numbers.Real) \
+                or not math.isfinite(self.floor_z_m):
+            raise InputError("floor_z_m", self.floor_z_m, "must be a finite number")
         for name in ("limit_rel_tol", "geometry_tol_m", "continuity_tol", "staleness_limit_s", "max_lead_s",
                      "min_dt_s", "max_dt_s"):
             value = getattr(self, name)
@@ -188,6 +196,7 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
         tail = braking_tail(traj.end_state(), config.braking)
         margin, violated = _tail_geometry(tail, traj.end_s, geometry, config)
         record("braking_tail", margin, tail.within_limits and not violated)
+        worst[LANDING_COLUMN] = float(landing_column_clearance(tail.rest_position_m, geometry, config.floor_z_m))
     return Verdict(not failed, tuple(failed), worst, time.perf_counter() - start)
 
 
@@ -218,6 +227,19 @@ def _tail_geometry(tail: BrakingTail, t0_s: float, geometry: ValidatorGeometry, 
                                      config.max_obstacle_pieces)
         margin, violated = min(margin, clear), violated or hit
     return margin, violated
+
+
+def landing_column_clearance(points: np.ndarray, geometry: ValidatorGeometry, floor_z_m: float) -> np.ndarray:
+    """Clearance (m; >= 0 certified) of the descent columns below points (..., 3): the smallest distance of the
+    column to a raw box minus r, and of the points' horizontal margins to the inflated workspace walls
+    (`common.geometry.column_distances`; services.validator.landing)."""
+    r = geometry.inflation_m
+    walls = np.minimum(points[..., :2] - (geometry.workspace_min[:2] + r),
+                       (geometry.workspace_max[:2] - r) - points[..., :2]).min(axis=-1)
+    if not len(geometry.obstacles_lo):
+        return walls
+    distance = column_distances(points, floor_z_m, geometry.obstacles_lo, geometry.obstacles_hi)
+    return np.minimum(walls, distance.min(axis=-1) - r)
 
 
 def _finite_scalar(name: str, value: object) -> float:
