@@ -12,7 +12,7 @@ each killing (SIGKILL, from outside the stack) the recorder, field, validator, c
 accepted plans apart. Per service, p50 and max over the runs of: the restart latency (death seen → new process;
 summary.json restart_log), the first accepted plan after the kill (its Verdict stamp − the kill; for the recorder
 kill this is the first plan logged again, i.e. how much the log lost), and the largest setpoint gap from the kill to
-0.5 s after that plan.
+0.5 s after that plan (or to the next kill, if that comes first).
 
 Key `none` is the baseline: the same flight and the same window, with nothing sent. JSON on stdout (and in
 --out), per key: messages sent and the achieved rate, the streamer's setpoint gaps during
@@ -151,10 +151,12 @@ def measure_resume(log_dir: Path) -> dict:
                                                                    Setpoint)), dtype=np.int64)
     restart_after = {r["service"]: r["restart_after_s"] for r in summary.get("restart_log", [])}
     per_service = {}
-    for service, kill_ns in kills:
+    for k, (service, kill_ns) in enumerate(kills):
         later = plans[plans > kill_ns]
         first_s = float((later[0] - kill_ns) * 1e-9) if len(later) else None
         end_ns = (later[0] if len(later) else kill_ns) + 500_000_000
+        if k + 1 < len(kills):      # up to the next kill: its gap is that service's
+            end_ns = min(end_ns, kills[k + 1][1] - 20_000_000)
         window = stamps[(stamps >= kill_ns - 20_000_000) & (stamps <= end_ns)]
         per_service[service] = {"restart_after_s": restart_after.get(service),
                                 "first_accepted_plan_s": first_s,

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
 TAKEOFF_TIMEOUT_S = 30.0    # streamer: first mocap pose, estimator, high-level take-off to the start
 SETTLE_S = 1.0              # hover in the goal after the planner reports the mission complete
-# How often the supervisor looks for dead services: a dead streamer's standby takes over this much later at worst.
+# How often the supervisor looks at the services (it also wakes at once when one of them exits).
 SUPERVISION_POLL_S = 0.005
 SCRIPT_JOIN_TIMEOUT_S = 60.0    # a fault script still running this long after the mission ended has hung
 
@@ -231,7 +231,8 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                     done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
                                       or bool(lost()) or stop.is_set()
                                       or (script is not None and script.failed), timeout_s,
-                                      poll_s=0.1 if supervisor is None else SUPERVISION_POLL_S)
+                                      poll_s=0.1 if supervisor is None else SUPERVISION_POLL_S,
+                                      sleep=time.sleep if supervisor is None else stack.sleep_until_an_exit)
                     if lost():
                         failure = lost()
                     elif script is not None and script.failed:

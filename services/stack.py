@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import importlib
 import os
+import select
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +40,9 @@ from common.scene import Scene
 # Start order: the recorder first so that it sees everything; the field before its clients; the vehicle side before
 # the planner so that the first plan finds the streamer ready.
 SERVICE_ORDER = ("recorder", "field", "validator", "mocap_sim", "crazyflie", "planner")
+# Services whose __main__ has `standby(argv, ready, go)`: their spare opens its session and subscribes before the
+# word (see there), on a standby port of its own (StackConfig.standby_ports).
+STANDBY_SERVICES = ("recorder", "crazyflie")
 FIELD_ID = "main"
 # Zenoh settings of a spare: no scouting delay at open (the default waits 0.5 s for peers to appear).
 SPARE_ZENOH_JSON5 = "{ scouting: { delay: 0 } }\n"
@@ -117,9 +122,11 @@ class StackConfig:
     monitor_port: int = field(default_factory=free_tcp_port)
     udp_port: int = field(default_factory=free_udp_port)
     ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in SERVICE_ORDER})
-    # Where standby recorders listen, in turn (the one replaced last is dead by then): every other service dials
-    # both, so that a standby has every link before it is needed and a restarted service has one at once.
-    standby_ports: tuple[int, int] = field(default_factory=lambda: (free_tcp_port(), free_tcp_port()))
+    # Where the standbys of the recorder and the streamer listen, in turn (the one replaced last is dead by then):
+    # a service dials the standby ports of those it dials, so that a standby has every link before it is needed
+    # and a restarted service has one at once.
+    standby_ports: dict = field(default_factory=lambda: {name: (free_tcp_port(), free_tcp_port())
+                                                         for name in STANDBY_SERVICES})
     # Start order; tests change it (e.g. mocap_sim last, so that its clock starts with the flight).
     order: tuple[str, ...] = SERVICE_ORDER
     routing: Routing | None = None      # None: the loopback mesh of peers
@@ -173,19 +180,22 @@ def _zenoh_args(config: StackConfig, name: str) -> list[str]:
     # restarted one dials the earlier ones again, the later ones redial it): two peers that dial each other race on
     # every reconnect. Measured after a 2.5 s SIGSTOP of one of two peers: queries answered again within 0.2 s in
     # 30 of 30 trials dialled one way, 2.2–2.4 s in 2 of 35 dialled both ways; in the stack, once, never.
+    return ["--listen", endpoint(config.ports[name])] + [arg for e in _dialled(config, name) for arg in ("--connect", e)]
+
+
+def _dialled(config: StackConfig, name: str) -> list[str]:
     earlier = config.order[:config.order.index(name)]
-    dialled = [endpoint(config.ports[other]) for other in earlier] + [endpoint(config.monitor_port)]
-    if name != "recorder":
-        dialled += [endpoint(port) for port in config.standby_ports]
-    return ["--listen", endpoint(config.ports[name])] + [arg for e in dialled for arg in ("--connect", e)]
+    standbys = [endpoint(port) for other in earlier for port in config.standby_ports.get(other, ())]
+    return [endpoint(config.ports[other]) for other in earlier] + [endpoint(config.monitor_port)] + standbys
 
 
-def _standby_zenoh_args(config: StackConfig, segment: int) -> list[str]:
-    """The endpoints of a standby recorder, which records on the session it opened before the word, while the
-    recorder it stands by for still listened on the recorder's port: a standby port (every other service dials
-    both), and the monitor."""
-    own = config.standby_ports[segment % len(config.standby_ports)]
-    return ["--listen", endpoint(own), "--connect", endpoint(config.monitor_port)]
+def _standby_zenoh_args(config: StackConfig, name: str, generation: int) -> list[str]:
+    """The endpoints of a standby (recorder, streamer), which serves on the session it opened before the word,
+    while the one it stands by for still listened on the service's port: a standby port of its own, in turn (the
+    services that dial this one dial both), and what the service dials."""
+    ports = config.standby_ports[name]
+    own = ports[generation % len(ports)]
+    return ["--listen", endpoint(own)] + [arg for e in _dialled(config, name) for arg in ("--connect", e)]
 
 
 def _prefix(config: StackConfig, name: str) -> list[str]:
@@ -197,15 +207,16 @@ def service_command(config: StackConfig, name: str, segment: int = 0) -> list[st
     return [*_prefix(config, name), sys.executable, "-m", f"services.{name}", *service_args(config, name, segment)]
 
 
-def spare_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
+def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[str]:
     """The command line of a standby process for `name` (see the module docstring). Through a router, the spare
-    uses its role's client config as it is (a client opens without the peers' scouting delay). A standby recorder
-    opens its session before the word, while the recorder it stands by for still listens on the recorder's port:
-    in the mesh it gets other endpoints (`_standby_zenoh_args`) and keeps them. (A standby streamer watches on a
-    session of its own that only dials, and opens the streamer's own at the word.)"""
+    uses its role's client config as it is (a client opens without the peers' scouting delay). A standby
+    (STANDBY_SERVICES) opens its session before the word, while the one it stands by for still listens on the
+    service's port: in the mesh it gets a standby port instead (`_standby_zenoh_args`) and keeps it. `generation`:
+    which standby of that service this is (the recorder's: its log segment)."""
     fast_open = [] if config.routing is not None else ["--config", str(config.log_dir / "spare-zenoh.json5")]
-    standby = _standby_zenoh_args(config, segment) if name == "recorder" and config.routing is None else None
-    argv = service_args(config, name, segment, standby)
+    standby = _standby_zenoh_args(config, name, generation) if name in STANDBY_SERVICES and config.routing is None \
+        else None
+    argv = service_args(config, name, generation if name == "recorder" else 0, standby)
     return [*_prefix(config, name), sys.executable, "-m", "services.stack", "spare", name,
             str(_spare_ready_path(config.log_dir, name)), *argv, *fast_open]
 
@@ -236,6 +247,8 @@ class Stack:
         self.killed: set[str] = set()
         self.spares: dict[str, subprocess.Popen] = {}
         self.segments = 0           # recorder log segments begun (log_segment_path)
+        self._generations: dict[str, int] = {}     # spares prepared per service (the recorder counts segments)
+        self._pidfds: dict[int, int] = {}           # pid → pidfd (sleep_until_an_exit)
         config.log_dir.mkdir(parents=True, exist_ok=True)
 
     def _spawn(self, name: str, command: list[str], stdin: int) -> subprocess.Popen:
@@ -292,6 +305,11 @@ class Stack:
         """The recorder log segments begun so far, in order (each exists once its recorder has started)."""
         return [log_segment_path(self.config.log_dir, k) for k in range(self.segments)]
 
+    def _next_generation(self, name: str) -> int:
+        """1, 2, …: the how-manyth spare of `name` this is (a standby's port alternates with it)."""
+        self._generations[name] = self._generations.get(name, 0) + 1
+        return self._generations[name]
+
     def _next_segment(self) -> int:
         self.segments += 1
         return self.segments - 1
@@ -311,8 +329,8 @@ class Stack:
         for name in names:
             ready = _spare_ready_path(self.config.log_dir, name)
             ready.unlink(missing_ok=True)
-            segment = self._next_segment() if name == "recorder" else 0
-            proc = self._spawn(name, spare_command(self.config, name, segment), subprocess.PIPE)
+            generation = self._next_segment() if name == "recorder" else self._next_generation(name)
+            proc = self._spawn(name, spare_command(self.config, name, generation), subprocess.PIPE)
             self.spares[name] = proc
             started.append((name, ready, proc))
         for name, ready, proc in started:
@@ -347,6 +365,33 @@ class Stack:
         self.killed.discard(name)
         return proc
 
+    def sleep_until_an_exit(self, timeout_s: float) -> None:
+        """Sleep up to `timeout_s`, waking at once when one of the stack's processes exits (pidfds): a supervisor
+        that sleeps in this sees a death when it happens, not at its next poll."""
+        fds = []
+        for proc in self.procs.values():
+            if proc.poll() is not None:     # reaped: its pidfd would read ready forever
+                fd = self._pidfds.pop(proc.pid, None)
+                if fd is not None:
+                    os.close(fd)
+                continue
+            fd = self._pidfds.get(proc.pid)
+            if fd is None:
+                try:
+                    fd = self._pidfds[proc.pid] = os.pidfd_open(proc.pid)
+                except OSError:         # exited and reaped meanwhile, or no pidfds here: the poll still sees it
+                    continue
+            fds.append(fd)
+        if fds:
+            select.select(fds, [], [], timeout_s)
+        else:
+            time.sleep(timeout_s)
+
+    def _close_pidfds(self) -> None:
+        for fd in self._pidfds.values():
+            os.close(fd)
+        self._pidfds.clear()
+
     def stop(self, name: str, timeout_s: float = 10.0) -> int | None:
         """SIGTERM, then SIGKILL after `timeout_s`; returns the exit code."""
         proc = self.procs.get(name)
@@ -364,7 +409,9 @@ class Stack:
 
     def stop_all(self, timeout_s: float = 10.0) -> dict[str, int | None]:
         self._discard_spares()
-        return {name: self.stop(name, timeout_s) for name in reversed(list(self.procs))}
+        codes = {name: self.stop(name, timeout_s) for name in reversed(list(self.procs))}
+        self._close_pidfds()
+        return codes
 
     def kill_all(self) -> None:
         self._discard_spares()
@@ -387,12 +434,13 @@ class Stack:
         self.spares.clear()
 
 
-def wait_until(predicate, timeout_s: float, poll_s: float = 0.05) -> bool:
+def wait_until(predicate, timeout_s: float, poll_s: float = 0.05,
+               sleep: Callable[[float], object] = time.sleep) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():
             return True
-        time.sleep(poll_s)
+        sleep(poll_s)
     return bool(predicate())
 
 
@@ -401,8 +449,6 @@ def _spare_ready_path(log_dir: Path, name: str) -> Path:
 
 
 # What a spare runs ahead of time beyond importing the service (module, function without arguments).
-# Services whose __main__ has `standby(argv, ready, go)`: their spare subscribes before the word (see there).
-STANDBY_SERVICES = ("recorder", "crazyflie")
 SPARE_WARM_UPS = {"crazyflie": ("services.crazyflie.buffer", "warm_up"),
                   "recorder": ("services.recorder.recorder", "warm_up")}
 

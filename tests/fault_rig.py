@@ -226,7 +226,9 @@ class WitnessRecorder:
 
     def __init__(self, config: StackConfig, out: Path):
         self.out = out
-        mesh = [arg for port in [*config.ports.values(), config.monitor_port] for arg in ("--connect", endpoint(port))]
+        standbys = [port for pair in config.standby_ports.values() for port in pair]
+        mesh = [arg for port in [*config.ports.values(), *standbys, config.monitor_port]
+                for arg in ("--connect", endpoint(port))]
         log = open(config.log_dir / "witness.log", "ab")
         try:
             self.proc = subprocess.Popen(

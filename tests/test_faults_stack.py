@@ -51,7 +51,7 @@ def test_an_unused_spare_gets_ready_and_exits_cleanly(tmp_path):
     assert (tmp_path / "crazyflie.spare-ready").exists()
     spare = stack.spares["crazyflie"]
     assert spare.poll() is None, "the spare must wait for the word"
-    assert spare.args == spare_command(stack.config, "crazyflie")
+    assert spare.args == spare_command(stack.config, "crazyflie", generation=1)      # the first standby
     assert stack.stop_all() == {} and spare.returncode == 0 and stack.spares == {}
     print(f"spare crazyflie ready after {ready_s:.2f} s")
 

@@ -19,18 +19,15 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-
-import zenoh
 from typing import Any
 
 from common.errors import InputError
-from common.inbound import EnvelopeConfig, InboundGate
+from common.inbound import EnvelopeConfig
 from common.messages import Pose, Trajectory, encode, wall_clock_ns
 from common.pose_gate import PoseGateConfig
-from common.runtime import (EXIT_LANDED, Counters, Inbox, admit, configure_logging, zenoh_config, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
+from common.runtime import (EXIT_LANDED, Inbox, admit, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
                             service_session)
 from common.scene import Scene, load_scene
-from common.topics import render
 from services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
 from services.crazyflie.buffer import BufferConfig, warm_up
 from services.crazyflie.streamer import FlightConfig, Streamer
@@ -211,45 +208,33 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def standby(argv: list[str], ready: Callable[[], None], go: Callable[[], bool]) -> int:
-    """A spare streamer that watches the poses already: on a session of its own that only dials (the streamer it
-    stands by for still listens on the streamer's port) it keeps the latest pose, gated as the service would. It
-    calls `ready()`; once `go()` says so (False: exit 0) it opens the service's own session (the same endpoints as
-    any streamer), connects the vehicle and streams at once from that pose: a restarted streamer finds the vehicle
-    airborne and holds where it is, with no wait for the next pose or tick."""
+    """A spare streamer that is connected already: its session is open (the stack gives it a standby port to
+    listen on: the streamer it stands by for still listens on the streamer's) and it keeps the latest pose. It
+    calls `ready()`; once `go()` says so (False: exit 0) it declares its token, connects the vehicle and streams at
+    once from that pose: a restarted streamer finds the vehicle airborne and holds where it is, with no wait for
+    a session, the next pose or the next tick."""
     args = build_parser().parse_args(argv)
     try:
         scene, config, spin_s, uri, geometry = _prepared(args)
         warm_up()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        log = configure_logging("crazyflie", args.log_level)
-        counters = Counters(log)
-        gate = InboundGate(EnvelopeConfig.for_scene(scene), counters, log)
-        latest: list[Pose] = []
+        with service_session("crazyflie", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
+            latest: list[Pose] = []
 
-        def keep(sample: Any) -> None:
-            pose = admit(gate, sample, Pose)
-            if pose is not None:
-                latest[:] = [pose]
+            def keep(sample: Any) -> None:
+                pose = admit(ctx.gate, sample, Pose)
+                if pose is not None:
+                    latest[:] = [pose]
 
-        watch_args = argparse.Namespace(**{**vars(args), "listen": []})
-        try:
-            watcher = zenoh.open(zenoh_config(watch_args))
-        except zenoh.ZError as exc:
-            raise InputError("zenoh", {"connect": args.connect}, str(exc).splitlines()[0]) from None
-        try:
-            watcher.declare_subscriber(render("pose", vehicle=args.vehicle),
-                                       guarded(counters, log, "keeping a pose", keep))
+            watching = ctx.session.declare_subscriber(ctx.key("pose"),
+                                                      guarded(ctx.counters, ctx.log, "keeping a pose", keep))
             ready()
             if not go():
+                watching.undeclare()
                 return 0
-            with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
-                known = latest[0] if latest else None
-                watcher.close()
-                watcher = None
-                landed = _fly(ctx, args, config, spin_s, uri, geometry, known)
-        finally:
-            if watcher is not None:
-                watcher.close()
+            ctx.declare_alive()
+            watching.undeclare()
+            landed = _fly(ctx, args, config, spin_s, uri, geometry, latest[0] if latest else None)
     except InputError as exc:
         print(f"crazyflie: error: {exc}", file=sys.stderr)
         return 2
