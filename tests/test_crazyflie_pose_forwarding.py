@@ -175,12 +175,12 @@ def test_the_streamer_forwards_every_pose_it_receives_to_the_simulated_vehicle(t
     logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("mocap_sim", "crazyflie")}
     procs = {
         "mocap_sim": subprocess.Popen(
-            [sys.executable, "-m", "services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial", "0.5,0.5,0",
+            [sys.executable, "-m", "services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial", "1.5,1.5,0",
              "--link-log", str(link_log), "--listen", sim_at, "--connect", own, "--log-level", "info"],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["mocap_sim"]),
         "crazyflie": subprocess.Popen(
             [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
-             "--start", "0.5,0.5,0.8", "--takeoff-duration", "1.0", "--connect", own, "--connect", sim_at,
+             "--start", "1.5,1.5,0.8", "--takeoff-duration", "1.0", "--connect", own, "--connect", sim_at,  # clear of every box
              "--log-level", "info"],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["crazyflie"]),
     }

@@ -191,20 +191,7 @@ def _fly(ctx: ServiceContext, args: argparse.Namespace, config: FlightConfig, sp
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        scene, config, spin_s, uri, geometry = _prepared(args)
-        warm_up()       # before the liveliness token: alive means ready to stream at full rate
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
-        with service_session("crazyflie", args, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
-            landed = _fly(ctx, args, config, spin_s, uri, geometry)
-    except InputError as exc:
-        print(f"crazyflie: error: {exc}", file=sys.stderr)
-        return 2
-    except LinkError as exc:
-        print(f"crazyflie: error: {exc}", file=sys.stderr)
-        return 1
-    return EXIT_LANDED if landed else 0
+    return _run(argv)
 
 
 def standby(argv: list[str], ready: Callable[[], None], go: Callable[[], bool]) -> int:
@@ -213,28 +200,38 @@ def standby(argv: list[str], ready: Callable[[], None], go: Callable[[], bool]) 
     calls `ready()`; once `go()` says so (False: exit 0) it declares its token, connects the vehicle and streams at
     once from that pose: a restarted streamer finds the vehicle airborne and holds where it is, with no wait for
     a session, the next pose or the next tick."""
+    return _run(argv, ready, go)
+
+
+def _run(argv: list[str] | None, ready: Callable[[], None] | None = None,
+         go: Callable[[], bool] | None = None) -> int:
+    """The process: `main`, or with `ready` and `go` the standby."""
     args = build_parser().parse_args(argv)
     try:
         scene, config, spin_s, uri, geometry = _prepared(args)
-        warm_up()
+        warm_up()       # before the liveliness token: alive means ready to stream at full rate
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        with service_session("crazyflie", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
-            latest: list[Pose] = []
+        with service_session("crazyflie", args, alive=go is None,
+                             envelope=EnvelopeConfig.for_scene(scene)) as ctx:
+            known = None
+            if go is not None:
+                latest: list[Pose] = []
 
-            def keep(sample: Any) -> None:
-                pose = admit(ctx.gate, sample, Pose)
-                if pose is not None:
-                    latest[:] = [pose]
+                def keep(sample: Any) -> None:
+                    pose = admit(ctx.gate, sample, Pose)
+                    if pose is not None:
+                        latest[:] = [pose]
 
-            watching = ctx.session.declare_subscriber(ctx.key("pose"),
-                                                      guarded(ctx.counters, ctx.log, "keeping a pose", keep))
-            ready()
-            if not go():
+                watching = ctx.session.declare_subscriber(ctx.key("pose"),
+                                                          guarded(ctx.counters, ctx.log, "keeping a pose", keep))
+                ready()
+                taking_over = go()
                 watching.undeclare()
-                return 0
-            ctx.declare_alive()
-            watching.undeclare()
-            landed = _fly(ctx, args, config, spin_s, uri, geometry, latest[0] if latest else None)
+                if not taking_over:
+                    return 0
+                ctx.declare_alive()
+                known = latest[0] if latest else None
+            landed = _fly(ctx, args, config, spin_s, uri, geometry, known)
     except InputError as exc:
         print(f"crazyflie: error: {exc}", file=sys.stderr)
         return 2
