@@ -215,7 +215,7 @@ def test_stale_mocap_is_reported(hovering_at_start):
     assert loop.streamer.health(loop.now_s, loop.wall_ns()) == ("ok", "")
 
 
-@pytest.mark.parametrize("step_s", [-5.0, 5.0, 3600.0])
+@pytest.mark.parametrize("step_s", [-0.5, 0.5, -5.0, 5.0, 3600.0])
 def test_a_wall_clock_step_never_steps_the_setpoints(hovering_at_start, step_s):
     loop = hovering_at_start
     msg = loop.plan(np.concatenate([START, np.zeros(6)]), loop.now_s, straight_move())
@@ -228,6 +228,21 @@ def test_a_wall_clock_step_never_steps_the_setpoints(hovering_at_start, step_s):
     assert loop.counters.get("wall_clock_steps") == 1
     state, fault = loop.streamer.health(loop.now_s, loop.wall_ns(loop.now_s + step_s))
     assert state == "degraded" and "wall clock" in fault
+    # the next plan stamped by the stepped clock: a small step waits until it is slewed away (at 5 %), a large one
+    # was taken at once, so that the plan is flown now (no hold for the hours a slew would take)
+    loop.now_s += 0.01
+    large = abs(step_s) > 1.0
+    x0 = np.concatenate([START, np.zeros(6)])           # (a small step refuses the plan for its time first)
+    if large:       # the reference in the new time base: braking from the last setpoint
+        sample = loop.streamer.buffer.sample(loop.streamer.buffer.seconds(loop.wall_ns(loop.now_s + step_s)))
+        x0 = np.concatenate([sample.position_m, sample.velocity_mps, sample.acceleration_mps2])
+    stamped = PlanMessage(stamp_ns=loop.wall_ns(loop.now_s + step_s), seq=2, plan_id=2, epoch_ns=WALL0_NS - 10 ** 10,
+                          t0_ns=loop.wall_ns(loop.now_s + step_s), dt_s=0.05, x0=x0, jerk_mps3=straight_move(),
+                          committed_stages=2, method="hf", solve_ms=1.0, x0_source="reference")
+    decision = loop.streamer.on_plan(stamped, loop.wall_ns(loop.now_s + step_s), loop.now_s)
+    assert decision.accepted == large, decision
+    if large:       # taken up: the health no longer speaks of the clock
+        assert "wall clock" not in loop.streamer.health(loop.now_s, loop.wall_ns(loop.now_s + step_s))[1]
 
 
 def test_flight_config_is_validated():

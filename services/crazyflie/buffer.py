@@ -262,6 +262,12 @@ class TrajectoryBuffer:
         self._horizon_end_s = self._segments.end_s
         self._hold_state = at_rest(end[:3])
 
+    def restart_from(self, t_s: float, state: np.ndarray, plan_id: int) -> None:
+        """`brake_from`, and forget the start of the plan accepted last: after a step of the time base (a large
+        wall-clock step) the next plan may start before it and still be the newest."""
+        self.brake_from(t_s, state, plan_id)
+        self._last_start_s = -math.inf
+
     def prune(self, now_s: float) -> None:
         """Keep between `history_s` and twice that of the past (pruning in batches, not at every call)."""
         seg = self._segments

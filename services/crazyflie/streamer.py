@@ -108,11 +108,15 @@ def _finite(name: str, value: object) -> float:
 
 class SampleClock:
     """The wall-clock instant the reference is sampled at: monotonic time plus an offset that follows the wall
-    clock at most `slew` seconds per second. A step of the wall clock (NTP, a wrong clock set by hand) therefore
-    never steps the setpoints: it is absorbed gradually, and while the two disagree by more than `STEP_S` plans
-    stamped by the stepped clock are refused as stale or early by the buffer, so the vehicle brakes and holds."""
+    clock at most `slew` seconds per second. A small step of the wall clock (NTP) therefore never steps the
+    setpoints: it is absorbed gradually, and while the two disagree by more than `STEP_S` plans stamped by the
+    stepped clock are refused as stale or early by the buffer, so the vehicle brakes and holds. A step beyond
+    `REANCHOR_S` (a clock set by hand, a host that booted with a wrong clock) would take hours to absorb, a hold
+    for hours: the offset takes it at once instead, and says so (`take_reanchor`), so that the streamer can brake
+    from its last setpoint in the new time base and take the plans stamped in it."""
 
     STEP_S = 0.05
+    REANCHOR_S = 1.0
 
     def __init__(self, slew: float):
         self._slew = slew
@@ -120,9 +124,15 @@ class SampleClock:
         self._last_s = -math.inf
         self._now_ns = 0
         self.stepped = False        # the wall clock is further than STEP_S from the sample clock
+        self._reanchored_ns = 0     # the last step taken at once, not yet taken by the streamer
 
     def latest(self, now_wall_ns: int) -> int:
         return now_wall_ns if self._offset_ns is None else self._now_ns
+
+    def take_reanchor(self) -> int:
+        """The step (ns) the offset took at once since the last call (0: none)."""
+        step, self._reanchored_ns = self._reanchored_ns, 0
+        return step
 
     def at(self, now_s: float, now_wall_ns: int) -> int:
         """The sample instant (wall clock ns) of monotonic `now_s`; the offset moves only when time advances."""
@@ -131,6 +141,10 @@ class SampleClock:
             self._offset_ns = now_wall_ns - mono_ns
         elif now_s > self._last_s:
             error_ns = now_wall_ns - (mono_ns + self._offset_ns)
+            if abs(error_ns) > self.REANCHOR_S * 1e9:
+                self._offset_ns += error_ns
+                self._reanchored_ns += error_ns
+                error_ns = 0
             limit_ns = round(self._slew * (now_s - self._last_s) * 1e9)
             self._offset_ns += max(-limit_ns, min(limit_ns, error_ns))
             self.stepped = abs(error_ns) > self.STEP_S * 1e9
@@ -166,6 +180,7 @@ class Streamer:
         self._stop_cause = ""           # one of STOP_CAUSES while settling / landing / holding
         self._stop_requested = False
         self._hold_reason = ""          # why the vehicle holds instead of landing
+        self._clock_note = ""           # a wall-clock step taken at once, until the next accepted plan
         self._landing: Landing | None = None    # the landing being flown
         self._takeoff_problem = self._takeoff_column_problem()
         self._mocap_lost_after_s = config.pose_timeout_s + config.mocap_loss_land_s
@@ -208,6 +223,8 @@ class Streamer:
         """Offer `plan` to the buffer at the sample clock's instant of `now_s` (monotonic; without it, the instant
         of the last tick, or the wall clock before the first)."""
         now_ns = self._clock.at(now_s, now_wall_ns) if now_s is not None else self._clock.latest(now_wall_ns)
+        if reanchored_ns := self._clock.take_reanchor():
+            self._take_up_clock_step(self.buffer.seconds(now_ns), reanchored_ns)
         if plan.plan_id == self._last_plan_id:
             # the validator said again which plan it holds (it does after a continuity refusal): nothing new
             self._counters.increment("repeated_plans")
@@ -222,6 +239,7 @@ class Streamer:
             decision = self.buffer.offer(plan, self.buffer.seconds(now_ns))
         if decision.accepted:
             self._last_plan_id = plan.plan_id
+            self._clock_note = ""
             self._counters.increment("plans_accepted")
         else:
             count = self._counters.increment(f"plans_rejected_{decision.reason}")
@@ -327,6 +345,8 @@ class Streamer:
         now_b = self.buffer.seconds(self._clock.at(now_s, now_wall_ns))
         if self._clock.stepped and not stepped:
             self._counters.increment("wall_clock_steps")
+        if reanchored_ns := self._clock.take_reanchor():
+            self._take_up_clock_step(now_b, reanchored_ns)
         if self._phase == "settling" and (not self.buffer.has_plan or now_b >= self.buffer.rest_s):
             self._land_from_hold(now_s, now_b)
         elif self._phase == "landing_leg" and now_b >= self.buffer.rest_s:
@@ -353,6 +373,20 @@ class Streamer:
         self._last_sample = (sample.t_s, sample)
         self._counters.increment("setpoints")
         return setpoint
+
+    def _take_up_clock_step(self, now_b: float, step_ns: int) -> None:
+        """The sample clock took a large wall-clock step at once: the buffered reference is in the old time base.
+        Brake from the last setpoint sent, in the new one, and forget the order of the plans before the step."""
+        self._counters.increment("wall_clock_steps")
+        self._clock_note = (f"the wall clock stepped by {step_ns * 1e-9:+.3f} s: braking from the last setpoint to a "
+                            f"hold until a plan stamped by the new clock")
+        self._log.error("%s", self._clock_note)
+        if self._last_sample is None:
+            return
+        _t_prev, last = self._last_sample
+        self.buffer.restart_from(now_b, np.concatenate([last.position_m, last.velocity_mps, last.acceleration_mps2]),
+                                 last.plan_id)
+        self._last_sample = (now_b, last)
 
     def _step_refused(self, sample) -> bool:
         """The last line: a setpoint may move from the last one only as far as v_max allows in the time between
@@ -445,6 +479,8 @@ class Streamer:
         now_b = self.buffer.seconds(self._clock.at(now_s, now_wall_ns))
         if self._clock.stepped:
             return "degraded", "the wall clock stepped away from the sample clock: plans wait until it is absorbed"
+        if self._clock_note:
+            return "degraded", self._clock_note
         if self.buffer.exhausted(now_b):
             # The text names the hold where the braking tail ends, not the moving reference: Status goes out on
             # every change of the text, and a moving position would make that 100 Hz.
