@@ -230,7 +230,7 @@ def test_image_map_errors(tmp_path, edit, field, reason):
 def test_image_that_is_not_a_png_is_an_input_error(tmp_path):
     (tmp_path / "map.png").write_bytes(b"hello")
     err = error_of(tmp_path, IMAGE_SCENE)
-    assert err.field == "image.path" and "signature" in err.reason
+    assert err.field == "image.path" and "not a readable PNG" in err.reason
 
 
 # ------------------------------------------------------------------------------------------------ shipped scenes
