@@ -21,11 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from common.errors import InputError
 from common.scene import Scene, load_scene
 from common.trajectory import Trajectory
-from services.experiments.progress import ProgressBar
 from services.field.build import build_field
 from services.field.fieldfile import Field, load_field, save_field
 from services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
@@ -175,11 +175,13 @@ def run_jobs(jobs: list[Job], out_dir: Path, *, workers: int, config: Experiment
         if job.field_path:
             ensure_field(out_dir, scenes[job.scene_path], job.method)
     pending.sort(key=lambda job: job.method != "ipc")  # the slowest episodes first: less idle tail on the workers
-    bar = ProgressBar(f"{label} ({len(jobs) - len(pending)} reused)", len(pending))
+    bar = tqdm(total=len(pending), desc=f"{label} ({len(jobs) - len(pending)} reused)", unit="episode",
+               file=sys.stderr, dynamic_ncols=True)
     if workers == 1 or len(pending) <= 1:
         for job in pending:
             records[job.key] = run_job(job, out_dir, config)
-            bar.advance(_note(records[job.key]))
+            bar.set_postfix_str(_note(records[job.key]), refresh=False)
+            bar.update()
     else:
         context = multiprocessing.get_context("spawn")     # workers start clean: no inherited threads or caches
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
@@ -188,7 +190,8 @@ def run_jobs(jobs: list[Job], out_dir: Path, *, workers: int, config: Experiment
             for future in as_completed(futures):
                 record = future.result()
                 records[record.job.key] = record
-                bar.advance(_note(record))
+                bar.set_postfix_str(_note(record), refresh=False)
+                bar.update()
         finally:
             # On Ctrl-C (or a dead worker) drop the queued episodes instead of waiting for them; finished ones are
             # stored already and a rerun resumes from there.
