@@ -264,7 +264,7 @@ def test_every_consumer_counted_every_hostile_message(flight):
             assert counters.get(f"received_{name}", 0) >= sent[name], (service, name, counters)
             assert counters.get("internal_errors", 0) == 0, (service, counters)
     recorder = rec.statuses("recorder")[-1].counters        # a flood is recorded as counts, not bytes
-    not_recorded = recorder.get("repeats_not_recorded", 0) + recorder.get("flood_not_recorded", 0)
+    not_recorded = sum(recorder.get(f"{why}_not_recorded", 0) for why in ("repeats", "flood", "oversize"))
     for name in KEYS:
         assert rec.raw_counts.get(_key(name), 0) + not_recorded >= sent[name], (name, "the recorder lost messages")
     for service in ("planner", "validator", "crazyflie"):

@@ -16,10 +16,21 @@ from common import runtime as rt
 from services.recorder.__main__ import Intake
 
 
+class Payload:
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
 class Sample:
     def __init__(self, key: str, payload: bytes):
         self.key_expr = key
-        self.payload = SimpleNamespace(to_bytes=lambda: payload)
+        self.payload = Payload(payload)
 
 
 class CollectingWriter:
@@ -66,6 +77,16 @@ def test_without_standby_everything_goes_straight_to_the_writer_and_repeats_are_
     intake.on_sample(Sample("hfmpc/cf1/mocap/pose", payload))
     intake.on_sample(Sample("hfmpc/cf1/mocap/pose", payload))      # a replay within the window: counted only
     assert len(writer.items) == 1 and ctx.counters.get("repeats_not_recorded") == 1
+
+
+def test_a_payload_bigger_than_any_message_is_counted_not_recorded():
+    ctx = context()
+    intake = Intake(ctx)
+    writer = CollectingWriter()
+    intake.attach(writer)
+    intake.on_sample(Sample("hfmpc/cf1/mocap/pose", b"\x00" * (m.MAX_PAYLOAD_BYTES + 1)))
+    intake.on_sample(Sample("hfmpc/cf1/mocap/pose", pose_payload(3)))
+    assert len(writer.items) == 1 and ctx.counters.get("oversize_not_recorded") == 1
 
 
 @pytest.mark.parametrize("alive", [True, False])

@@ -22,7 +22,7 @@ from typing import Any
 import zenoh
 
 from common.errors import InputError
-from common.messages import Status, encode, wall_clock_ns
+from common.messages import MAX_PAYLOAD_BYTES, Status, encode, wall_clock_ns
 from common.inbound import EnvelopeConfig, FloodScreen
 from common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
 from common.scene import load_scene
@@ -57,8 +57,10 @@ class Intake:
     writer gets first once there is one (`attach`): what the dead recorder had not flushed is recorded again.
 
     A flood is recorded as counts, not bytes: exact repeats of a payload within the time window
-    (`repeats_not_recorded`) and what comes beyond ten times a key's nominal rate (`flood_not_recorded`). Real
-    traffic stays far inside both, so nothing a service took is missing from the log."""
+    (`repeats_not_recorded`), what comes beyond ten times a key's nominal rate (`flood_not_recorded`) and payloads
+    bigger than any message may be (`oversize_not_recorded`: every service refuses them unread, and an insider
+    could fill the disk with them at a megabyte each). Real traffic stays far inside all three, so nothing a
+    service took is missing from the log."""
 
     def __init__(self, ctx: ServiceContext, keep_s: float = 0.0):
         self._ctx = ctx
@@ -69,6 +71,9 @@ class Intake:
         self._keep_ns = round(keep_s * 1e9)
 
     def on_sample(self, sample: Any) -> None:
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:        # its length, read before any copy
+            self._ctx.counters.increment("oversize_not_recorded")
+            return
         key, payload, now_ns = str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()
         flooding = self._screen.screen(key, payload, now_ns, time.monotonic())
         if flooding:
