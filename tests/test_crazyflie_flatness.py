@@ -70,16 +70,19 @@ def test_body_rates_equal_the_derivative_of_the_attitude(coeffs, yaw0, yaw_rate,
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1))
-def test_quaternion_from_matrix_matches_scipy(quat):
+def test_quaternion_from_matrix_is_the_rotation_with_w_not_negative(quat):
     rotation = Rotation.from_quat(quat).as_matrix()
-    mine = quaternion_from_matrix(rotation)
-    theirs = Rotation.from_matrix(rotation).as_quat()
-    theirs = theirs if theirs[3] >= 0 else -theirs
-    assert mine[3] >= 0.0 and np.allclose(mine, theirs, atol=1e-9)
+    q = quaternion_from_matrix(rotation)
+    assert q[3] >= 0.0 and np.isclose(np.linalg.norm(q), 1.0)
+    # the same rotation, applied to the unit vectors by the quaternion sandwich q v q*
+    w, xyz = q[3], q[:3]
+    for v in np.eye(3):
+        turned = v + 2.0 * np.cross(xyz, np.cross(xyz, v) + w * v)
+        assert np.allclose(turned, rotation @ v, atol=1e-9)
 
 
 @pytest.mark.parametrize("axis", ["x", "y", "z"])
-def test_quaternion_of_half_turns_uses_every_pivot(axis):
+def test_quaternion_of_half_turns(axis):
     rotation = Rotation.from_euler(axis, 180, degrees=True).as_matrix()
     expected = {"x": [1, 0, 0, 0], "y": [0, 1, 0, 0], "z": [0, 0, 1, 0]}[axis]
     assert np.allclose(np.abs(quaternion_from_matrix(rotation)), expected, atol=1e-12)

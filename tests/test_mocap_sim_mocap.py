@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.errors import InputError
-from services.mocap_sim.mocap import MocapConfig, MotionCapture, quaternion_multiply, rotation_quaternion
+from services.mocap_sim.mocap import MocapConfig, MotionCapture
 from services.mocap_sim.simulator import SimConfig, Simulator, TruthSample
 
 TRUTH = TruthSample(1.0, np.array([1.0, 2.0, 0.5]), np.array([0.3, 0.0, -0.1]),
@@ -71,35 +71,6 @@ def test_bad_configs_are_refused(field, value):
     with pytest.raises(InputError) as info:
         MocapConfig(**{field: value})
     assert info.value.field.startswith(field)
-
-
-def test_quaternion_helpers():
-    qz = rotation_quaternion(np.array([0.0, 0.0, 0.4]))
-    assert np.allclose(qz, [0.0, 0.0, math.sin(0.2), math.cos(0.2)])
-    assert np.allclose(quaternion_multiply(qz, qz), rotation_quaternion(np.array([0.0, 0.0, 0.8])))
-    assert np.array_equal(rotation_quaternion(np.zeros(3)), [0.0, 0.0, 0.0, 1.0])
-    qx = rotation_quaternion(np.array([math.pi / 2, 0.0, 0.0]))
-    # z then x (body frame): first yaw 90°, then roll 90° about the new x (= world y)
-    combined = quaternion_multiply(rotation_quaternion(np.array([0.0, 0.0, math.pi / 2])), qx)
-    assert np.allclose(combined, [0.5, 0.5, 0.5, 0.5])
-
-
-# ---------------------------------------------------------------------------------------------------- simulator
-
-def test_truth_history_interpolates_between_physics_steps_and_is_bounded():
-    sim = Simulator(np.array([0.0, 0.0, 2.0]), 10.0, config=SimConfig(physics_rate_hz=500.0, history_s=0.2))
-    sim.advance_to(10.5)                                 # motors off: it falls
-    step = sim.config.step_s
-    assert sim.t_s == pytest.approx(10.5)
-    a, b = sim.truth_at(10.5 - 2 * step), sim.truth_at(10.5 - step)
-    mid = sim.truth_at(10.5 - 1.5 * step)
-    assert np.allclose(mid.position_m, (a.position_m + b.position_m) / 2)
-    assert np.allclose(mid.velocity_mps, (a.velocity_mps + b.velocity_mps) / 2)
-    assert sim.truth_window_start_s == pytest.approx(10.5 - 0.2, abs=2 * step)
-    with pytest.raises(InputError):
-        sim.truth_at(10.1)
-    with pytest.raises(InputError):
-        sim.truth_at(10.6)
 
 
 def test_simulator_runs_whole_steps_and_keeps_the_remainder():

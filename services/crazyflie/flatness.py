@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
 
@@ -58,28 +59,11 @@ def body_frame(thrust_axis: np.ndarray, yaw_rad: float) -> np.ndarray:
 
 
 def quaternion_from_matrix(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix (Shepperd's method: the largest pivot)."""
+    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix."""
     r = np.asarray(rotation, dtype=np.float64)
     if r.shape != (3, 3) or not np.isfinite(r).all():
         raise InputError("rotation", rotation, "must be a finite 3x3 matrix")
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    pivots = (trace, r[0, 0], r[1, 1], r[2, 2])
-    k = int(np.argmax(pivots))
-    if k == 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4.0]
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
-        q = [s / 4.0, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 + r[1, 1] - r[0, 0] - r[2, 2], 0.0))
-        q = [(r[0, 1] + r[1, 0]) / s, s / 4.0, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + r[2, 2] - r[0, 0] - r[1, 1], 0.0))
-        q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4.0, (r[1, 0] - r[0, 1]) / s]
-    quat = np.array(q)
-    quat /= np.linalg.norm(quat)
-    return -quat if quat[3] < 0.0 else quat
+    return Rotation.from_matrix(r).as_quat(canonical=True)
 
 
 def thrust_vector(acceleration_mps2: np.ndarray) -> np.ndarray:

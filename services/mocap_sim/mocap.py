@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
 from common.messages import Pose
@@ -55,25 +56,6 @@ def _number(obj: object, name: str, lo: float, hi: float) -> None:
         raise InputError(name, value, f"must be a number in [{lo}, {hi}]")
 
 
-def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b of [x, y, z, w] quaternions."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
-
-
-def rotation_quaternion(rotation_vector: np.ndarray) -> np.ndarray:
-    """[x, y, z, w] of the rotation by |r| about r/|r|."""
-    angle = float(np.linalg.norm(rotation_vector))
-    if angle == 0.0:
-        return np.array([0.0, 0.0, 0.0, 1.0])
-    axis = np.asarray(rotation_vector) / angle
-    return np.concatenate([axis * math.sin(angle / 2.0), [math.cos(angle / 2.0)]])
-
-
 class MotionCapture:
     """Turns truth samples into Pose messages (or None for a lost frame)."""
 
@@ -93,8 +75,8 @@ class MotionCapture:
         if self._lost(capture_since_start_s):
             return None
         c, rng = self.config, self._rng
-        turn = rotation_quaternion(rng.normal(0.0, c.orientation_noise_rad, 3))
-        orientation = quaternion_multiply(truth.orientation_xyzw, turn)
+        turn = Rotation.from_rotvec(rng.normal(0.0, c.orientation_noise_rad, 3))
+        orientation = (Rotation.from_quat(truth.orientation_xyzw) * turn).as_quat()
         return Pose(stamp_ns=stamp_ns, seq=seq, capture_ns=capture_ns,
                     position_m=truth.position_m + rng.normal(0.0, c.position_noise_m, 3),
                     orientation_xyzw=orientation / np.linalg.norm(orientation),
