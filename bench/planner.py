@@ -1,4 +1,4 @@
-"""Planner benchmark (issue 3): QP update+solve time, full cycle time and OSQP iterations over complete in-process
+"""Planner benchmark: QP update+solve time, full cycle time and OSQP iterations over complete in-process
 episodes on structured3d, for HF-MPC and Dijkstra-MPC, plus success counts.
 
     .venv/bin/python bench/planner.py [--starts 0,10,20,30,40 | --starts all] [--out FILE]

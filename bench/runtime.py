@@ -1,4 +1,4 @@
-"""Runtime benchmark of the distributed stack (issue 4, SPEC §10): one real flight on arena (every service its own
+"""Runtime benchmark of the distributed stack: one real flight on arena (every service its own
 process, loopback Zenoh) with a benchmark peer of its own attached to the running mesh; and, separately, a small
 experiment on how fast a stalled or restarted Zenoh peer carries data again.
 

@@ -1,4 +1,4 @@
-"""`summary.json` of a distributed flight, computed from its MCAP log alone (SPEC §7 "Flight", issue 4).
+"""`summary.json` of a distributed flight, computed from its MCAP log alone (docs/architecture.md).
 
 Everything comes from what the recorder wrote, so the summary can be recomputed from `flight.mcap` by anyone:
 - reference: the accepted plans (validator/accepted), each from its t0 until the next one starts, past its horizon

@@ -49,11 +49,11 @@ OUTAGE_S = 1.5                      # how long a killed service stays away befor
 STALL_S = 2.5
 HORIZON_S = PlannerConfig().horizon_stages * PlannerConfig().dt_s
 # When the horizon runs out the reference brakes from cruise (~1 m/s) to rest along the last plan's braking tail
-# (~0.8 s, ~0.4 m; common.braking) and holds where it ends. The old fallback stepped the reference to rest at the
-# horizon's end: the vehicle overshot by 6.5-12.3 cm and needed 0.9 s to settle. Tracking the continuous tail, it
-# must be at the hold point soon after the tail ends, and stay put.
+# (~0.8 s, ~0.4 m; common.braking) and holds where it ends. Stepping the reference to rest at the horizon's end
+# instead made the vehicle overshoot by 6.5-12.3 cm and settle in 0.9 s. Tracking the continuous tail, it must be
+# at the hold point soon after the tail ends, and stay put.
 HOVER_SETTLE_S = 0.25               # after the tail's end (measured: within 0.6 cm of the hold by then)
-HOVER_OVERSHOOT_M = 0.05            # bound on |measured − held| from the tail's end on (the old step: 0.2)
+HOVER_OVERSHOOT_M = 0.05            # bound on |measured − held| from the tail's end on (a step to rest: 0.2)
 BRAKE_TRACKING_M = 0.06             # bound on |measured − reference| during the brake (tracking a 1 m/s move)
 HOVER_TOLERANCE_M = 0.05            # measured poses within this of the held position ("a few cm")
 SETPOINT_GAP_MAX_S = 0.3           # well inside the firmware's 0.5 s watchdog

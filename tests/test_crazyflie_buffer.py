@@ -196,7 +196,7 @@ def test_the_streamed_fallback_stays_within_the_vehicle_limits():
         assert np.linalg.norm(s.velocity_mps) <= limits.v_max_mps * (1 + 1e-9)
         assert np.linalg.norm(s.acceleration_mps2) <= limits.a_max_mps2 * (1 + 1e-9)
         assert np.linalg.norm(s.jerk_mps3) <= limits.j_max_mps3 * (1 + 1e-9)
-    # the old fallback stepped from the end velocity to rest: now the speed falls through the tail
+    # from the end velocity the speed falls through the tail to rest, without a step
     speeds = np.array([np.linalg.norm(s.velocity_mps) for s in samples if s.mode == "brake"])
     assert speeds[0] > 0.9 and speeds[-1] < 0.01
 
@@ -209,7 +209,7 @@ def test_a_plan_resumed_during_the_brake_or_the_hold_continues_from_there():
     t_mid = horizon_end + 0.25
     braking_state = buffer.state_at(t_mid)
     assert np.linalg.norm(braking_state[3:6]) > 0.1
-    stale_hover = rest(exact(cruising()).end_state()[:3])       # the old fallback's state
+    stale_hover = rest(exact(cruising()).end_state()[:3])       # at rest where the horizon ends: not the reference
     refused = buffer.offer(plan(stale_hover, t_mid, move_x(), plan_id=8), now_s=t_mid - 0.05)
     assert not refused.accepted and refused.reason == "discontinuous"
     assert buffer.offer(plan(braking_state, t_mid, move_x(), plan_id=9), now_s=t_mid - 0.05).accepted

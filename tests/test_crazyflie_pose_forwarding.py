@@ -1,4 +1,4 @@
-"""Mocap poses forwarded to the vehicle on arrival (issue 4): cflib's extpos packet as the simulated firmware
+"""Mocap poses forwarded to the vehicle on arrival: cflib's extpos packet as the simulated firmware
 decodes it, what the firmware does with it, how mocap_sim matches it to the frame it carries, the sim backend's
 cflib code path over a real UDP socket, and both processes together (`--link-log`)."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The planner process takes its executing plan from `validator/accepted`, not from verdicts (SPEC §8.4, issue 4).
+"""The planner process takes its executing plan from `validator/accepted`, not from verdicts.
 
 Real field and planner processes on loopback Zenoh with the fake vehicle of test_planner_validator_process (it
 flies the accepted plans exactly). The validator is played by the test with the real ValidatorNode: it validates

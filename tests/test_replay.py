@@ -12,7 +12,7 @@ they are its receive times, and a recorder starved of CPU receives in bursts (me
 cutoff may still have been in flight; when the first diverging cycle has such an input, the replay is re-run with
 that input's delivery flipped (exactly, from the start: the node is not copyable). The flips are reported and
 bounded; the tolerance stays 1e-9. The candidate itself naming the pose (seq) and the verdicts it was made from
-would make this search unnecessary (see the report of issue 4).
+would make this search unnecessary.
 
 Test data `tests/data/arena_short.mcap` is a short real flight of the whole stack, recorded with
     python -m services.launch --timeout 3 --log DIR        (arena; the mission is cut short on purpose)

@@ -453,7 +453,7 @@ def test_query_worker_drops_when_full_instead_of_blocking():
         worker.close()
 
 
-# ---------------------------------------------------------------------------------------------------- issue 4
+# ------------------------------------------------------------------------------------------------ reconnecting
 
 def test_config_reconnects_fast_unless_the_file_says_otherwise(tmp_path):
     retry = json.loads(rt.zenoh_config(parse()).get_json("connect/retry"))
