@@ -9,6 +9,7 @@ counted every hostile message (`received_<topic>`) and refused at least those th
 `-m slow` runs the same with ≥ 10⁴ messages per key."""
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 
@@ -72,11 +73,14 @@ def _with_float(wire: dict, field: str, index: int, value: float) -> None:
 
 
 class Insider:
-    """The latest real payload per key (seen by the insider's operator client) and the hostile variants of it."""
+    """The latest real payload per key (seen by the insider's operator client, which also sees what the insiders
+    send: those are skipped, or hostile variants would be made of hostile variants, growing a megabyte of padding
+    with every oversize one) and the hostile variants of it."""
 
     def __init__(self, watcher: zenoh.Session):
         self._lock = threading.Lock()
         self.real: dict[str, bytes] = {}
+        self._sent: set[bytes] = set()
         self._subs = [watcher.declare_subscriber(_key(name), self._keeper(name)) for name in KEYS if name != "goal"]
         self.real["goal"] = msgpack.packb({"schema": 1, "type": "Goal", "stamp_ns": wall_clock_ns(), "seq": 0,
                                            "center_m": [[3], np.array([1.5, 1.5, 1.0]).tobytes()],
@@ -84,9 +88,17 @@ class Insider:
 
     def _keeper(self, name: str):
         def keep(sample: zenoh.Sample) -> None:
+            payload = sample.payload.to_bytes()
             with self._lock:
-                self.real[name] = sample.payload.to_bytes()
+                if _digest(payload) not in self._sent:
+                    self.real[name] = payload
         return keep
+
+    def sending(self, payload: bytes) -> bytes:
+        """Note `payload` as the insiders' own (before it is sent) and return it."""
+        with self._lock:
+            self._sent.add(_digest(payload))
+        return payload
 
     def latest(self, name: str) -> bytes:
         with self._lock:
@@ -95,6 +107,10 @@ class Insider:
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+
+
+def _digest(payload: bytes) -> bytes:
+    return hashlib.blake2b(payload, digest_size=16).digest()
 
 
 def hostile_payload(real: bytes, mutation: str, draw) -> bytes:
@@ -180,7 +196,8 @@ def _pair(payload: bytes) -> tuple | None:
 def _send_cases(insider: Insider, clients: dict, sent: dict, refused: dict, pairs: dict, pace_s: float) -> None:
     for name, payload in issue_cases(insider):
         pairs[name].append(_pair(payload))
-        clients[KEYS[name][0]].put(_key(name), payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        clients[KEYS[name][0]].put(_key(name), insider.sending(payload),
+                                   congestion_control=zenoh.CongestionControl.BLOCK)
         sent[name] += 1
         refused[name] += 1
         time.sleep(pace_s)
@@ -196,7 +213,7 @@ def _send_hostile(insider: Insider, clients: dict, name: str, examples: int, sen
     def send(mutation, data):
         payload = hostile_payload(insider.latest(name), mutation, data.draw)
         pairs[name].append(_pair(payload))
-        publisher.put(payload)
+        publisher.put(insider.sending(payload))
         sent[name] += 1
         refused[name] += mutation in ALWAYS_REFUSED
         time.sleep(pace_s)
