@@ -1,4 +1,4 @@
-"""Field-build benchmark (SPEC §10): the fast and reference harmonic solvers, a tight solve, Dijkstra, and memory.
+"""Field-build benchmark (docs/architecture.md): the fast and reference harmonic solvers, a tight solve, Dijkstra, and memory.
 
     .venv/bin/python bench/field_build.py [--cases structured3d:0.08,structured3d:0.04,maze:0.3] [--repeat 3]
         [--reference-cap-sweeps 200] [--full-reference-below 1000000] [--out FILE]
@@ -36,7 +36,7 @@ from services.field.harmonic import HarmonicSolution, solve_harmonic  # noqa: E4
 
 DEFAULT_CASES = "structured3d:0.08,structured3d:0.04,maze:0.3"
 TIGHT_TOL = 1e-12
-TARGETS = {   # SPEC §10: (scene, h) -> limits
+TARGETS = {   # docs/architecture.md: (scene, h) -> limits
     ("structured3d", 0.08): {"fast_seconds_max": 1.0, "speed_ratio_min": 50.0, "max_du_vs_tight_max": 1e-5},
     ("structured3d", 0.04): {"fast_seconds_max": 10.0, "peak_rss_mb_max": 2048.0},
     ("maze", 0.3): {"fast_seconds_max": 0.5},

@@ -3,7 +3,7 @@ episodes on structured3d, for HF-MPC and Dijkstra-MPC, plus success counts.
 
     .venv/bin/python bench/planner.py [--starts 0,10,20,30,40 | --starts all] [--out FILE]
 
-JSON on stdout. Fields are built once (not timed here: see bench/field_build.py). Targets (SPEC §10): QP median
+JSON on stdout. Fields are built once (not timed here: see bench/field_build.py). Targets (docs/architecture.md): QP median
 ≤ 1 ms, max ≤ 5 ms per episode; the paper's flight computer: 23.8 ms median.
 """
 from __future__ import annotations

@@ -4,7 +4,7 @@ Each scenario flies plan → commit 2 stages with an analytic direction field (n
 scene, with the default PlannerConfig (its real time limit). A cycle without a candidate executes the previous plan
 flown on, as the streamer would. Output: JSON (stdout, or --out PATH) with median / p95 / max of update+solve wall
 time, OSQP's own solve time, the whole `plan` call, and iterations, per scenario and over all cycles.
-Targets (SPEC §10): update+solve median <= 1 ms, max <= 5 ms.
+Targets (docs/architecture.md): update+solve median <= 1 ms, max <= 5 ms.
 
     .venv/bin/python bench/planner_qp.py [--out results.json] [--repeat 3]
 """

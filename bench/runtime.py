@@ -10,7 +10,7 @@ differences between processes are meaningful. Definitions (flight):
 - streamer period: differences of consecutive Setpoint.stamp_ns (the streamer's tick time) from the MCAP, while
   the planner is planning in its own process (first to last candidate); |period − 10 ms| p50/p99/max. The same
   for the arrivals of the full-state packets at the simulated vehicle (`vehicle_setpoint_period_jitter_ms`).
-- pose → vehicle (the SPEC's "pose → setpoint path"; `pose_to_vehicle_ms`): what actually reaches the vehicle.
+- pose → vehicle (the "pose → setpoint path" target; `pose_to_vehicle_ms`): what actually reaches the vehicle.
   The streamer forwards every mocap pose to the vehicle on arrival (extpos.send_extpose, over the same cflib UDP
   link as the setpoints); mocap_sim matches each external-pose packet that reaches the simulated vehicle to the
   frame it carries and logs (`--link-log`) its arrival time: arrival − Pose.stamp_ns of that frame (mocap_sim's

@@ -1,4 +1,4 @@
-"""The voxel grid and the planning domain Ω of a scene (SPEC §4.1).
+"""The voxel grid and the planning domain Ω of a scene (docs/methods.md).
 
 Grid origin = workspace min, shape = ceil(extent / h) per axis, voxel i covers [origin + h·i, origin + h·(i+1))
 with centre origin + h·(i+½); index order (ix, iy, iz), x slowest. A voxel is unsafe when its centre is within
@@ -19,7 +19,7 @@ from scipy import ndimage
 from common.errors import InputError
 from common.scene import Scene
 
-TIE_EPS = 1e-9          # distance == r (up to this) is unsafe, deterministically (SPEC §4.1)
+TIE_EPS = 1e-9          # distance == r (up to this) is unsafe, deterministically (docs/methods.md)
 NEAR_TIE_M = 1e-6       # a voxel whose safety changes if r moved by this much is reported as decided by a tie
 _SHAPE_EPS = 1e-9       # ceil(extent / h) tolerance, so 12 / 0.08 = 150.00000000000003 gives 150 cells
 
@@ -126,7 +126,7 @@ class Domain:
 
 
 def build_domain(scene: Scene, resolution: float | None = None) -> Domain:
-    """Unsafe, goal and Ω masks of `scene` on its grid (SPEC §4.1); `resolution` overrides the scene's h."""
+    """Unsafe, goal and Ω masks of `scene` on its grid (docs/methods.md); `resolution` overrides the scene's h."""
     h = scene.resolution if resolution is None else resolution
     if isinstance(h, bool) or not isinstance(h, (int, float)) or not (math.isfinite(h) and h > 0):
         raise InputError("resolution", h, "must be a finite number > 0")

@@ -1,4 +1,4 @@
-"""2-D occupancy images extruded over a z slab (SPEC §3 `[image]`): pixel classes, rectangles, world boxes.
+"""2-D occupancy images extruded over a z slab (docs/reference.md `[image]`): pixel classes, rectangles, world boxes.
 
 Grey 0 is obstacle, 255 is goal, anything else is free. Pixel (row, col) covers world
 x ∈ [ox + col·m, ox + (col+1)·m], y ∈ [oy + (rows−1−row)·m, oy + (rows−row)·m] (row 0 is the top, max y).

@@ -1,4 +1,4 @@
-"""Seeded perfect-maze scenes (SPEC §3 `maze.toml`): a recursive-backtracker maze, walls merged into boxes.
+"""Seeded perfect-maze scenes (docs/reference.md `maze.toml`): a recursive-backtracker maze, walls merged into boxes.
 
 Geometry (defaults): cells on a 1.2 m pitch, walls 0.2 m thick, so corridors are 1.0 m wide between wall faces;
 the walls are extruded over z ∈ [0, 2] m. Wall line k occupies [k·pitch + margin, k·pitch + margin + wall] on its

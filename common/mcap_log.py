@@ -1,4 +1,4 @@
-"""The MCAP flight log (SPEC §9): its layout, and reading it back — complete or cut short by a kill.
+"""The MCAP flight log (docs/architecture.md): its layout, and reading it back — complete or cut short by a kill.
 
 Layout (what `services/recorder` writes):
 - one raw channel per Zenoh key: topic = the key, `message_encoding = "msgpack"`, the payload bytes exactly as

@@ -1,4 +1,4 @@
-"""Wire messages (SPEC §8.3): one frozen dataclass per message and the msgpack codec for all of them.
+"""Wire messages (docs/architecture.md): one frozen dataclass per message and the msgpack codec for all of them.
 
 Wire form: a msgpack map with string keys — `schema` (= SCHEMA_VERSION), `type` (the class name), `stamp_ns`
 (wall clock at creation, ns since the Unix epoch), `seq` (per-publisher counter), then the message's own fields.
@@ -31,7 +31,7 @@ _INT64_MAX = 2 ** 63 - 1
 _UNIT_TOLERANCE = 1e-6           # |‖q‖ − 1| allowed for unit quaternions and unit directions
 
 PLANNER_METHODS = ("hf", "dijkstra", "ipc")
-X0_SOURCES = ("reference", "measured")      # where a candidate's initial state came from (SPEC §5 step 1)
+X0_SOURCES = ("reference", "measured")      # where a candidate's initial state came from (docs/methods.md step 1)
 SETPOINT_MODES = ("track", "brake", "hold", "land")    # a validated trajectory / its braking tail / at rest after it
 #                                                         / the certified landing leg (docs/architecture.md, Landing)
 SERVICE_STATES = ("starting", "ok", "degraded", "fault", "stopping")

@@ -1,4 +1,4 @@
-"""Episode metrics and the success rule (SPEC §7), computed on the continuous trajectory to stated tolerances.
+"""Episode metrics and the success rule (docs/reference.md), computed on the continuous trajectory to stated tolerances.
 
 - path length ∫|v|dt: |v| is the root of a quartic per segment; segments are cut at the roots of its derivative
   (so a stop, where |v| has a kink, falls on a cut) and integrated by adaptive Gauss–Legendre (~1e-12 relative).
@@ -284,7 +284,7 @@ def success_time_s(traj: Trajectory, *, goal_center: np.ndarray, goal_radius_m: 
 
 # --- one episode --------------------------------------------------------------------------------------------------
 def episode_metrics(traj: Trajectory, scene: Scene, rule: SuccessRule = SuccessRule()) -> dict[str, object]:
-    """The trajectory part of SPEC §7's `--json`: success, collision, duration_s, path_length_m, min_clearance_m,
+    """The trajectory part of docs/reference.md's `--json`: success, collision, duration_s, path_length_m, min_clearance_m,
     rms_jerk, plus success_time_s (None without success).
 
     A successful episode ends at its success time, so then every metric covers [start, success time]; otherwise the

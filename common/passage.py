@@ -1,4 +1,4 @@
-"""Passage class (SPEC §3 `[[passage]]`): which designated openings a trajectory passes through, in order.
+"""Passage class (docs/reference.md `[[passage]]`): which designated openings a trajectory passes through, in order.
 
 A trajectory crosses a passage when its position enters the passage's box. Positions are sampled so that
 consecutive samples are at most `spacing_m` apart along the path (bounded by the segment's maximum speed), which

@@ -1,4 +1,4 @@
-"""The executing reference (SPEC §8.4), as the planner and the validator rebuild it from accepted plans: each
+"""The executing reference (docs/architecture.md), as the planner and the validator rebuild it from accepted plans: each
 accepted plan from its t0 until the next accepted plan starts; past its horizon the braking tail of its end state
 (`common.braking`, default limits: what the streamer's buffer flies), then the tail's end position at rest (the
 hover the streamer falls back to); exact at stage boundaries (the rolled-out state itself, so that a plan starting there

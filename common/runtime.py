@@ -31,7 +31,7 @@ from common.inbound import EnvelopeConfig, InboundGate
 from common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
 from common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
 
-LEASE_MS = 1000     # a stalled peer is detected after ~lease (SPEC §8.4); Zenoh's own default is 10 s
+LEASE_MS = 1000     # a stalled peer is detected after ~lease (docs/architecture.md); Zenoh's own default is 10 s
 # A link closed by the lease (a stalled peer) or by a peer's death is re-established by the side that connects,
 # retrying at this period. Zenoh's default backs off 1 s → 4 s: where only one side connects (a client of a router,
 # a peer on another host that cannot connect back) a restarted peer carried data again only 0.45-1.2 s after it

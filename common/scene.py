@@ -1,9 +1,9 @@
-"""Scene model (SPEC §3): workspace, vehicle, grid, goal, obstacles, starts, passages, optional image map.
+"""Scene model (docs/reference.md): workspace, vehicle, grid, goal, obstacles, starts, passages, optional image map.
 
 The data model comes first, then `load_scene`: TOML parsing with strict validation (unknown keys, types, shapes,
 finiteness, positivity, box ordering, goal and start placement), each error an InputError naming the dotted key.
 Image maps (`[image]`) contribute their obstacle pixels as merged boxes and their goal pixels as rectangles.
-An optional `[episode] timeout_s` (default 60 s) is a compatible extension of the SPEC.
+An optional `[episode] timeout_s` (default 60 s) extends the scene format (docs/reference.md).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from common.image_map import image_goal_rectangles, image_obstacle_boxes
 from common.png import decode_png, grey_levels
 
 SCHEMA = 1
-DEFAULT_TIMEOUT_S = 60.0    # episode timeout when [episode] timeout_s is absent (SPEC §7: structured scenes)
+DEFAULT_TIMEOUT_S = 60.0    # episode timeout when [episode] timeout_s is absent (docs/reference.md: structured scenes)
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class Scene:
     starts: np.ndarray          # (S, 3)
     passages: tuple[Passage, ...] = ()
     image: ImageMap | None = None
-    timeout_s: float = DEFAULT_TIMEOUT_S   # episode timeout (SPEC §7)
+    timeout_s: float = DEFAULT_TIMEOUT_S   # episode timeout (docs/reference.md)
     goal_pixels_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))  # image goal pixels (G, lo/hi, xy)
     source: Path | None = None  # the TOML file it came from
     content_hash: str = ""      # sha256 of the TOML text (and image bytes), for field-file provenance
@@ -84,7 +84,7 @@ _TOP_KEYS = ("schema", "name", "workspace", "vehicle", "grid", "goal", "obstacle
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Read and strictly validate a scene TOML file (SPEC §3). Every problem is an InputError naming its key."""
+    """Read and strictly validate a scene TOML file (docs/reference.md). Every problem is an InputError naming its key."""
     source = Path(path)
     toml_bytes = _read_bytes(source, "scene")
     try:

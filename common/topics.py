@@ -1,4 +1,4 @@
-"""The one table of Zenoh key expressions (SPEC §8.2): template, payload type, nominal rate, recorded or not.
+"""The one table of Zenoh key expressions (docs/architecture.md): template, payload type, nominal rate, recorded or not.
 
 Templates use `{vehicle}`, `{service}` and `{field}` placeholders. Ids are validated before rendering so that no
 id can widen a key into a wildcard or split it into more chunks.
@@ -14,7 +14,7 @@ from common.messages import (DirectionQuery, DirectionReply, FieldInfo, Goal, Me
 
 DEFAULT_VEHICLE = "cf1"
 RECORD_ALL = "hfmpc/**"         # what the recorder subscribes to
-# Every process of SPEC §8.1, plus `mocap` (a real motion-capture bridge) and `operator` (who sends goals).
+# Every process of docs/architecture.md, plus `mocap` (a real motion-capture bridge) and `operator` (who sends goals).
 SERVICES = ("field", "planner", "validator", "crazyflie", "mocap_sim", "mocap", "recorder", "viz", "operator")
 # `/` would split a chunk, `*` `$` widen it, `#` `?` are forbidden by Zenoh; whitespace and control characters
 # are refused too (they make keys unreadable in logs and shells).

@@ -1,4 +1,4 @@
-"""Piecewise constant-jerk trajectories (SPEC §7 `--traj`) and exact extrema of their segment polynomials.
+"""Piecewise constant-jerk trajectories (docs/reference.md `--traj`) and exact extrema of their segment polynomials.
 
 A trajectory is M segments; segment k starts at time t0_s[k] in state x0[k] = [p, v, a] and applies jerk[k] for
 dt_s[k] seconds, so within it position is a cubic, velocity a quadratic and acceleration a linear polynomial of the
@@ -20,7 +20,7 @@ import numpy as np
 from common import dynamics
 from common.errors import InputError
 
-NPZ_KEYS = ("t0", "dt", "x0", "jerk")       # SPEC §7 `--traj` arrays, in this order
+NPZ_KEYS = ("t0", "dt", "x0", "jerk")       # docs/reference.md `--traj` arrays, in this order
 _TIME_REL_EPS = 16.0 * np.finfo(np.float64).eps
 _TIME_ABS_TOL_S = 1e-9
 
@@ -131,7 +131,7 @@ class Trajectory:
         """The part on [start_s, t_end_s]."""
         return self.slice(self.start_s, t_end_s)
 
-    # --- npz (SPEC §7 `--traj`) ---------------------------------------------------------------------------------
+    # --- npz (docs/reference.md `--traj`) ---------------------------------------------------------------------------------
     def to_npz_arrays(self) -> dict[str, np.ndarray]:
         return {"t0": self.t0_s.copy(), "dt": self.dt_s.copy(), "x0": self.x0.copy(), "jerk": self.jerk.copy()}
 

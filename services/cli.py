@@ -1,4 +1,4 @@
-"""The `hfmpc` command (SPEC §2). Each subcommand's work lives in a library module; this file only parses.
+"""The `hfmpc` command (docs/reference.md). Each subcommand's work lives in a library module; this file only parses.
 
 Bad input of any kind (InputError) becomes one line on stderr and exit status 2.
 """

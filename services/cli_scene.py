@@ -1,6 +1,6 @@
 """`hfmpc scene check SCENE [--json PATH]`: validate a scene, build its domain, print a summary and warnings.
 
-Route lengths are the reverse-Dijkstra cost-to-goal (26-connected over Ω, SPEC §4.4) at each start's voxel.
+Route lengths are the reverse-Dijkstra cost-to-goal (26-connected over Ω, docs/methods.md) at each start's voxel.
 """
 from __future__ import annotations
 

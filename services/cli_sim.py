@@ -1,4 +1,4 @@
-"""`hfmpc sim SCENE --method hf|dijkstra|ipc ...`: one in-process episode, written as SPEC §7 `--json` / `--traj`.
+"""`hfmpc sim SCENE --method hf|dijkstra|ipc ...`: one in-process episode, written as docs/reference.md `--json` / `--traj`.
 
 Top-level imports stay light (`hfmpc --help` builds every parser); the planners load inside `run`.
 """

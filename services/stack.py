@@ -12,7 +12,7 @@ are explicit, the peers it connects to are already up). That standby process is
 `python -m services.stack spare NAME READY-FILE SERVICE-ARGS...`.
 
 Two topologies. The default is a loopback mesh of peers (every service listens on its own port and connects to
-all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (SPEC §8.5): one
+all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (docs/architecture.md): one
 `RouterHost` per machine, its router process (`python -m services.router`) started before the services, and every
 service a client of its host's router with the role config `<clients_dir>/<service>.json5`. A host may carry a
 command prefix (`ip netns exec NS`), which is how the two-host test puts ground and vehicle in network namespaces.
@@ -180,7 +180,8 @@ def _zenoh_args(config: StackConfig, name: str) -> list[str]:
     # restarted one dials the earlier ones again, the later ones redial it): two peers that dial each other race on
     # every reconnect. Measured after a 2.5 s SIGSTOP of one of two peers: queries answered again within 0.2 s in
     # 30 of 30 trials dialled one way, 2.2–2.4 s in 2 of 35 dialled both ways; in the stack, once, never.
-    return ["--listen", endpoint(config.ports[name])] + [arg for e in _dialled(config, name) for arg in ("--connect", e)]
+    dials = [arg for e in _dialled(config, name) for arg in ("--connect", e)]
+    return ["--listen", endpoint(config.ports[name])] + dials
 
 
 def _dialled(config: StackConfig, name: str) -> list[str]:

@@ -1,4 +1,4 @@
-"""Shared helpers of the process-level fault-injection tests (tests/test_faults_*.py, SPEC §8.4).
+"""Shared helpers of the process-level fault-injection tests (tests/test_faults_*.py, docs/architecture.md).
 
 A test flies the whole stack (services.launch.run_flight: every service its own process on loopback Zenoh, the
 arena scene) with a fault script that kills, stalls and restarts processes mid-flight, then asserts from what the
@@ -6,7 +6,7 @@ recorder wrote. Pieces:
 - `fly`: one flight with a script; the script gets the Stack, a `Watch` (live counts of accepted plans and the
   latest setpoint, on the launcher's Zenoh session) and the list to append its `Fault`s to;
 - `Recording`: everything of one MCAP log, read once;
-- `hover_after`: the fallback that follows an outage of the plan supply (SPEC §8.4 row 1: the braking tail of the
+- `hover_after`: the fallback that follows an outage of the plan supply (docs/architecture.md row 1: the braking tail of the
   last plan, then the hold where it ends), from the setpoints;
 - `fuzz_corpus`: malformed and hostile payloads for a message type, each of which `decode` must refuse.
 """
@@ -44,7 +44,7 @@ ARENA = REPO / "scenes" / "arena.toml"
 VEHICLE = "cf1"
 OUTAGE_S = 1.5                      # how long a killed service stays away before its restart
 # How long a stalled (SIGSTOP) service stays stopped: beyond the 1 s liveliness lease, so that its peers see it go
-# (SPEC §8.4), and long enough that the hover after the horizon (<= 0.6 s) and its braking tail (~0.8 s) can be
+# (docs/architecture.md), and long enough that the hover after the horizon (<= 0.6 s) and its braking tail (~0.8 s) can be
 # judged (>= 1 s of hold).
 STALL_S = 2.5
 HORIZON_S = PlannerConfig().horizon_stages * PlannerConfig().dt_s
@@ -388,7 +388,7 @@ def hover_after(rec: Recording, fault: Fault) -> Hover:
 
 
 def assert_hover(rec: Recording, fault: Fault) -> Hover:
-    """SPEC §8.4: no new plan during the outage; the streamer finishes the last validated horizon, brakes along its
+    """docs/architecture.md: no new plan during the outage; the streamer finishes the last validated horizon, brakes along its
     braking tail (mode brake, the tail's exact states: no step), then holds the tail's end position at rest (mode
     hold, zero velocity and acceleration); the vehicle follows and stays there, and the streamer's Status says
     why."""

@@ -62,7 +62,7 @@ def _corner_weight(t: list[float], corner: tuple[int, int, int]) -> float:
 
 
 def reference_harmonic_directions(u: np.ndarray, origin: np.ndarray, h: float, points: np.ndarray) -> np.ndarray:
-    """SPEC §4.3 by plain loops: rescale the 8 corner log values, gradient of the trilinear interpolant, normalise."""
+    """docs/methods.md by plain loops: rescale the 8 corner log values, gradient of the trilinear interpolant, normalise."""
     out = np.zeros((len(points), 3))
     for k, p in enumerate(points):
         base, t = _cell(p, origin, h)

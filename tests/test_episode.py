@@ -22,7 +22,7 @@ from services.validator.validate import ValidatorConfig
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 STRUCTURED_SAMPLE = (0, 21, 49)
-SPEC_JSON_KEYS = {"scene", "method", "start_index", "start", "goal", "success", "collision", "timeout", "duration_s",
+DOCUMENTED_JSON_KEYS = {"scene", "method", "start_index", "start", "goal", "success", "collision", "timeout", "duration_s",
                   "path_length_m", "min_clearance_m", "rms_jerk", "cycles", "rejected", "failed_solves", "qp_ms",
                   "passage"}
 
@@ -102,7 +102,7 @@ def test_arena_cli_writes_the_json_and_traj_contract(tmp_path):
     assert main(["sim", str(SCENES / "arena.toml"), "--method", "hf", "--json", str(out), "--traj",
                  str(traj_path)]) == 0
     report = json.loads(out.read_text())
-    assert SPEC_JSON_KEYS <= set(report)
+    assert DOCUMENTED_JSON_KEYS <= set(report)
     assert set(report["qp_ms"]) == {"median", "p95", "max"}
     _assert_clean_success(report)
     # Anyone can recompute every metric from the --traj file alone.

@@ -1,4 +1,4 @@
-"""SPEC §8.4, bad input: two real flights of the whole stack (arena, every service its own process).
+"""docs/architecture.md, bad input: two real flights of the whole stack (arena, every service its own process).
 - Mocap blackout: mocap_sim (started last, so that its clock starts with the flight) loses every frame for 1 s
   mid-flight (`--blackout`): the planner publishes no candidate while the latest pose is older than 0.25 s, says
   so, and resumes when poses return; the mission completes.
@@ -25,13 +25,13 @@ from services.stack import FIELD_ID, SERVICE_ORDER
 MOCAP_LAST = tuple(name for name in SERVICE_ORDER if name != "mocap_sim") + ("mocap_sim",)
 # mocap_sim's clock starts with it: ~0.6 s to the first pose, 2 s take-off, then about 7 s of flight.
 BLACKOUT_START_S, BLACKOUT_S = 4.5, 1.0
-MOCAP_STALE_S = 0.25            # SPEC §8.4
+MOCAP_STALE_S = 0.25            # docs/architecture.md
 PERIOD_S = PlannerConfig().period_s
 FUZZ_ROUNDS = 3
 REPEAT_WINDOW_S = EnvelopeConfig().window_s      # InboundGate: exact repeats within this are replays
 TYPES = {"pose": Pose, "candidate": Trajectory, "accepted": Trajectory, "verdict": Verdict, "goal": Goal,
          "field_query": DirectionQuery}
-# Who subscribes to what (SPEC §8.2); the recorder records every published key.
+# Who subscribes to what (docs/architecture.md); the recorder records every published key.
 # Subscribers that keep only the newest pose (the planner and the validator take one per cycle / candidate): a
 # fuzzed pose overwritten by a real one before it is taken is never seen, so for those only an upper bound holds.
 LATEST_ONLY = {("planner", "pose"), ("validator", "pose")}

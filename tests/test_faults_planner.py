@@ -1,4 +1,4 @@
-"""SPEC §8.4, the planner dies or stalls: one real flight of the whole stack (arena, every service its own process)
+"""docs/architecture.md, the planner dies or stalls: one real flight of the whole stack (arena, every service its own process)
 in which the planner is killed (-9) mid-flight and restarted 1.5 s later, and later stalled (SIGSTOP) for 2 s
 and continued. After each outage the streamer finishes the last validated horizon and hovers; then the mission
 resumes and reaches the goal. Everything is asserted from the recorded MCAP."""

@@ -1,4 +1,4 @@
-"""SPEC §8.4, the validator or the field service dies or stalls: one real flight of the whole stack (arena, every
+"""docs/architecture.md, the validator or the field service dies or stalls: one real flight of the whole stack (arena, every
 service its own process) with four outages in a row — validator kill -9 then restart 1.5 s later, validator SIGSTOP
 then SIGCONT 2 s later, the same for the field service. During each no plan is accepted, the planner
 counts what it misses, the streamer finishes the last validated horizon, brakes along its braking tail and hovers;

@@ -1,4 +1,4 @@
-"""SPEC §8.4, the vehicle side and the log: one real flight of the whole stack (arena, every service its own
+"""docs/architecture.md, the vehicle side and the log: one real flight of the whole stack (arena, every service its own
 process) with a witness recorder (a second `services.recorder` process) next to the stack's own.
 1. Mid-flight the streamer (crazyflie) is killed (-9) and a prepared spare takes over within 0.5 s: streaming
    resumes before the simulated firmware's watchdog levels out, and the mission goes on.
@@ -21,7 +21,7 @@ pytestmark = pytest.mark.process
 
 WATCHDOG_LEVEL_OUT_S, WATCHDOG_MOTORS_OFF_S = 0.5, 2.0      # the firmware's (and mocap_sim's) supervisor
 WATCHDOG_LATE_S = 0.4           # a loaded core may delay the simulator's tick and its Status that much
-RECORDER_LOSS_S = 1.0           # SPEC §8.4: a killed recorder loses at most this much
+RECORDER_LOSS_S = 1.0           # docs/architecture.md: a killed recorder loses at most this much
 
 
 def prepare(stack, log) -> None:

@@ -1,4 +1,4 @@
-"""One real distributed flight (SPEC §8–§10): every service of the stack as its own process on loopback Zenoh, the
+"""One real distributed flight (docs/architecture.md): every service of the stack as its own process on loopback Zenoh, the
 arena flown start → goal through `services.launch.run_flight`, shared by the tests of this module. Checked from the
 outside: the summary, the MCAP log read back with `common.mcap_log` (the mcap package's own readers), the nominal
 rate of every topic the flight uses, the Foxglove channels, exit codes, and a replay of the planner's candidates from
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ARENA = ROOT / "scenes" / "arena.toml"
 VEHICLE = "cf1"
 RATE_TOLERANCE = 0.15
-# Services whose Status the flight publishes (SPEC §8.1; viz is not part of the stack).
+# Services whose Status the flight publishes (docs/architecture.md; viz is not part of the stack).
 STATUS_SERVICES = SERVICE_ORDER
 SUMMARY_KEYS = {"scene", "vehicle", "accepted_plans", "candidates", "rejected_updates", "qp_ms", "missed_deadlines",
                 "missions_completed", "poses", "success", "collision", "duration_s", "planned_path_length_m",

@@ -1,4 +1,4 @@
-"""Voxel grid and domain (SPEC §4.1) against a slow every-cell × every-box reference and analytic cases."""
+"""Voxel grid and domain (docs/methods.md) against a slow every-cell × every-box reference and analytic cases."""
 from __future__ import annotations
 
 from collections import deque

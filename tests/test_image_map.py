@@ -1,4 +1,4 @@
-"""Image maps: pixel rectangles cover the obstacle pixels exactly, world coordinates follow SPEC §3."""
+"""Image maps: pixel rectangles cover the obstacle pixels exactly, world coordinates follow docs/reference.md"""
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,5 @@
 """Adapted IPC episodes end to end: structured3d sample starts succeed, the report has run_episode's keys, and
-`hfmpc sim --method ipc` writes the SPEC §7 json/traj (metrics recomputable from the traj file alone)."""
+`hfmpc sim --method ipc` writes the docs/reference.md json/traj (metrics recomputable from the traj file alone)."""
 from __future__ import annotations
 
 import argparse

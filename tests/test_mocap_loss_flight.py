@@ -1,4 +1,4 @@
-"""SPEC §8.4, mocap loss: a real flight of the whole stack (arena, every service its own process, the main job's
+"""docs/architecture.md, mocap loss: a real flight of the whole stack (arena, every service its own process, the main job's
 supervisor) in which mocap_sim loses every frame for 2 s mid-flight (`--blackout`). After the poses have been
 stale for 1 s the streamer stops taking plans, flies the last certified plan and its braking tail to rest and
 certifies the landing there: straight down a clear column (then it exits with EXIT_LANDED and the supervisor ends

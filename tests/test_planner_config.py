@@ -1,4 +1,4 @@
-"""PlannerConfig: paper Table I and SPEC §5 defaults; bad values name their field."""
+"""PlannerConfig: paper Table I and docs/methods.md defaults; bad values name their field."""
 import dataclasses
 
 import pytest

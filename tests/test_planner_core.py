@@ -357,7 +357,7 @@ def test_near_the_goal_it_slows_and_stops_inside_the_goal_region():
     after = slice(inside[0], None)
     assert np.all(distance[after] <= 0.3)                           # and stayed in once there
     assert speed[-1] < 0.01 and np.linalg.norm(samples[-1, 6:9]) < 0.05
-    # the success rule (SPEC §7): speed <= 0.3 and |a| <= 0.5 for 0.3 s inside the region
+    # the success rule (docs/reference.md): speed <= 0.3 and |a| <= 0.5 for 0.3 s inside the region
     settled = np.flatnonzero((distance <= 0.3) & (speed <= 0.3) & (np.linalg.norm(samples[:, 6:9], axis=1) <= 0.5))
     assert len(settled) * 0.05 / 25 >= 0.3
     assert box_distances(samples[:, 0:3], scene.obstacles_lo, scene.obstacles_hi).min() >= R

@@ -1,4 +1,4 @@
-"""SPEC §6 property: every trajectory the QP reports as solved passes the continuous-time validator — its limit
+"""docs/methods.md property: every trajectory the QP reports as solved passes the continuous-time validator — its limit
 checks and its geometry checks — from random states in the free space of a real scene, guided by a real field."""
 from __future__ import annotations
 

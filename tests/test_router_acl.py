@@ -1,4 +1,4 @@
-"""The shipped router profile enforces SPEC §8.5 (real Zenoh sessions on loopback: a router and clients of each
+"""The shipped router profile enforces docs/architecture.md (real Zenoh sessions on loopback: a router and clients of each
 role, from deploy/router.json5 and deploy/clients/*.json5): usrpwd refuses wrong credentials; each role puts only
 its own keys; viz only subscribes and queries; the operator sends goals. Every "denied" case is paired with the
 legitimate sender's message on the same key arriving, so that a broken subscriber cannot pass for a working ACL."""

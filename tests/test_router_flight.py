@@ -1,4 +1,4 @@
-"""The normal flight through one router with usrpwd + ACL (SPEC §8.5; `run_all.sh --profile router`): every
+"""The normal flight through one router with usrpwd + ACL (docs/architecture.md; `run_all.sh --profile router`): every
 service a client of its role, the arena flown start → goal. Mid-flight a viz client puts forged plans and setpoints
 on the command keys: nothing of it reaches the recorder or the streamer, while every legitimate topic does."""
 from __future__ import annotations

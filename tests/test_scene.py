@@ -1,4 +1,4 @@
-"""Scene loading (SPEC §3): strict validation, image maps, shipped scenes."""
+"""Scene loading (docs/reference.md): strict validation, image maps, shipped scenes."""
 from __future__ import annotations
 
 import hashlib

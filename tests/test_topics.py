@@ -1,4 +1,4 @@
-"""The topic table: keys exactly as SPEC §8.2, id validation, parsing keys back to topics."""
+"""The topic table: keys exactly as docs/architecture.md, id validation, parsing keys back to topics."""
 from __future__ import annotations
 
 import pytest
@@ -7,7 +7,7 @@ from common import messages as m
 from common import topics as t
 from common.errors import InputError
 
-SPEC_KEYS = {   # SPEC §8.2, literally, with <v> = cf1, <service> = planner, <f> = maze
+DOCUMENTED_KEYS = {   # docs/architecture.md, literally, with <v> = cf1, <service> = planner, <f> = maze
     "pose": ("hfmpc/cf1/mocap/pose", m.Pose),
     "candidate": ("hfmpc/cf1/planner/candidate", m.Trajectory),
     "verdict": ("hfmpc/cf1/validator/verdict", m.Verdict),
@@ -26,8 +26,8 @@ def ids_for(topic: t.Topic) -> dict[str, str]:
 
 
 def test_table_renders_the_spec_keys():
-    assert set(t.TOPICS) == set(SPEC_KEYS)
-    for name, (key, payload) in SPEC_KEYS.items():
+    assert set(t.TOPICS) == set(DOCUMENTED_KEYS)
+    for name, (key, payload) in DOCUMENTED_KEYS.items():
         topic = t.TOPICS[name]
         assert t.render(name, **ids_for(topic)) == key
         assert topic.message is payload
@@ -79,7 +79,7 @@ def test_reserved_and_unknown_names():
 
 
 def test_parse_inverts_render():
-    for name, (key, _payload) in SPEC_KEYS.items():
+    for name, (key, _payload) in DOCUMENTED_KEYS.items():
         topic, ids = t.parse(key)
         assert topic.name == name and ids == ids_for(topic)
         assert t.render(name, **ids) == key

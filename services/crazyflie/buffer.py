@@ -2,7 +2,7 @@
 seconds since the buffer's epoch (a wall-clock instant), then the braking tail of the last plan's end state
 (`common.braking`), then the tail's end position at rest.
 
-Semantics (SPEC §8.4):
+Semantics (docs/architecture.md):
 - An accepted plan replaces the buffered future from its start time t0 on; what lies before t0 is kept.
 - A plan is rejected when it is stale (t0 older than `staleness_limit_s`, or its horizon already over), for the
   future (t0 more than `max_lead_s` ahead: taken, it would make every real plan after it out of order), out of

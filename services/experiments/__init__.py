@@ -1,5 +1,5 @@
 """`hfmpc bench`: the paper's experiments (Structured 3-D, maze, flight) as resumable episode jobs, their tables in
-results.json and report.md, and the paper-style figures (SPEC §2, §7; paper section IV).
+results.json and report.md, and the paper-style figures (docs/reference.md; paper section IV).
 
 - cli.py: the subcommand's parser and handler (light imports);  bench.py: runs the suites, writes the outputs;
 - jobs.py: episode jobs, worker processes, resumable storage, field files;  progress.py: the stderr progress bar;

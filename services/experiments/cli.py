@@ -1,5 +1,5 @@
 """`hfmpc bench structured|maze|flight|all [--out DIR] [--workers N] [--starts LIST] [--maze-starts LIST]
-[--methods hf,dijkstra,ipc] [--flights K] [--flight-logs DIR ...]` (SPEC §2).
+[--methods hf,dijkstra,ipc] [--flights K] [--flight-logs DIR ...]` (docs/reference.md).
 
 Top-level imports stay light: `hfmpc --help` builds this parser; the benchmark itself is imported by `run`.
 """

@@ -1,6 +1,6 @@
 """Episode jobs (suite, scene, method, start index), run in worker processes and stored resumably.
 
-Each finished episode is OUT/episodes/<suite>/<method>/start_<i>.json (the SPEC §7 report plus a `bench` entry
+Each finished episode is OUT/episodes/<suite>/<method>/start_<i>.json (the docs/reference.md report plus a `bench` entry
 recording the job's inputs and wall time) and start_<i>.npz (the `--traj` arrays). A later run reuses an episode
 when both files exist and the recorded inputs — scene content hash, method, configuration fingerprint — equal the
 job's; otherwise it runs the episode again. Fields are built once by the parent into OUT/fields/ (reused while they
@@ -59,7 +59,7 @@ class Job:
 @dataclass(frozen=True)
 class EpisodeRecord:
     job: Job
-    report: dict | None     # the SPEC §7 report; None when the episode raised
+    report: dict | None     # the docs/reference.md report; None when the episode raised
     wall_s: float
     reused: bool            # read back from an earlier run instead of run now
     error: str = ""

@@ -266,7 +266,7 @@ def build_report(results: dict, out_dir: Path) -> str:
         lines += flight_section(results["flight"])
         comparison += flight_comparison(results["flight"])
     lines += ["## Comparison with the paper", "", *comparison, "",
-              "The paper's scenes are not published; ours are our own designs of the same kind (SPEC §3), so only "
+              "The paper's scenes are not published; ours are our own designs of the same kind (docs/reference.md), so only "
               "orderings and tendencies are comparable, not the numbers themselves.", "", "## Figures", ""]
     for name, where in results["figures"].items():
         if where.startswith("skipped"):

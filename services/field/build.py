@@ -1,4 +1,4 @@
-"""Build a guidance field for a scene: the domain (SPEC §4.1), then the harmonic (§4.2) or Dijkstra (§4.4) solve."""
+"""Build a guidance field for a scene: the domain (docs/methods.md), then the harmonic (§4.2) or Dijkstra (§4.4) solve."""
 from __future__ import annotations
 
 import time

@@ -1,4 +1,4 @@
-"""Handlers of `hfmpc field build|info|query` (SPEC §2); parsing lives in services/cli.py."""
+"""Handlers of `hfmpc field build|info|query` (docs/reference.md); parsing lives in services/cli.py."""
 from __future__ import annotations
 
 import argparse

@@ -1,4 +1,4 @@
-"""Dijkstra guidance field (SPEC §4.4): reverse 26-connected Dijkstra from the goal voxels over Ω.
+"""Dijkstra guidance field (docs/methods.md): reverse 26-connected Dijkstra from the goal voxels over Ω.
 
 Edge costs are Euclidean, h·{1, √2, √3}; a diagonal move is allowed only when every voxel of the unit block it
 spans is in Ω (no corner cutting). Each voxel stores the unit vector to its minimum-cost successor, i.e. the

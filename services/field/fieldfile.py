@@ -1,4 +1,4 @@
-"""Field objects and field files (SPEC §4.5).
+"""Field objects and field files (docs/reference.md).
 
 A field file is an `.npz` (read without pickle) holding the arrays that answer queries — `u` (log H, float64, −inf
 outside Ω) for a harmonic field; `direction` and `cost` for a Dijkstra field — plus `meta` (UTF-8 canonical JSON)
@@ -25,7 +25,7 @@ FIELD_SCHEMA = 1
 ARRAYS = {"harmonic": ("u",), "dijkstra": ("direction", "cost")}
 # Keys of info() that come from the Field's own attributes rather than from `meta`.
 GRID_KEYS = ("schema", "method", "origin", "h", "shape")
-# Provenance every field carries (SPEC §4.5); null where a key does not apply (e.g. tol of a Dijkstra field).
+# Provenance every field carries (docs/reference.md); null where a key does not apply (e.g. tol of a Dijkstra field).
 REQUIRED_META = ("scene_name", "scene_hash", "goal_center", "goal_radius", "solver", "tol", "sweeps", "residual",
                  "build_seconds")
 ZIP_MAGIC = b"PK\x03\x04"

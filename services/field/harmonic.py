@@ -1,4 +1,4 @@
-"""Log-space harmonic field solvers (SPEC §4.2): the paper's reference Gauss-Seidel and a fast multigrid solver.
+"""Log-space harmonic field solvers (docs/methods.md): the paper's reference Gauss-Seidel and a fast multigrid solver.
 
 Problem: on a 3-D grid, `fixed` voxels keep u = log H from `u0` (−inf allowed: H = 0; values at free voxels are
 ignored); every other voxel solves the 7-point Laplace equation H_i = mean of its 6 neighbours, neighbours outside
@@ -29,7 +29,7 @@ no path to finite Dirichlet data have H = 0 exactly: they get u = −inf and are
    s_i ≥ max_nb s_j − log 6 fills what the coarse grid lost (narrow corridors and windows) with a lower bound.
 Plain SOR is deliberately absent: in relative units a long corridor is an advection problem (bias b = the
 difference of the up- and downstream neighbour weights), and over-relaxed Gauss-Seidel amplifies downstream waves
-there unless omega < 2 / (1 + b) — the divergence for omega ≳ 1.8 that SPEC §4.2 reports.
+there unless omega < 2 / (1 + b) — the divergence for omega ≳ 1.8 that docs/methods.md reports.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Direction queries on voxel-centre fields (SPEC §4.3, §4.4), vectorised over K points.
+"""Direction queries on voxel-centre fields (docs/methods.md), vectorised over K points.
 
 Nodes sit at voxel centres origin + h·(i + ½); a query at p uses the 8 nodes around it (nodes outside the array
 count as unsafe). Points must lie in the grid box [origin, origin + h·shape] and be finite.

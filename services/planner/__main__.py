@@ -1,5 +1,5 @@
 """`python -m services.planner --scene SCENE --field-id ID [--method hf|dijkstra] [shared flags]`: the planner
-process (SPEC §8.1).
+process (docs/architecture.md).
 
 At 10 Hz (absolute deadlines) it runs one PlannerNode cycle from the latest pose on `hfmpc/<v>/mocap/pose`, with
 directions from the field service (`hfmpc/field/<ID>/query`), and publishes the candidate on

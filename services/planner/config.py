@@ -1,4 +1,4 @@
-"""HF-MPC planner parameters: paper Table I, the defaults SPEC §5 fixes, and the QP/OSQP settings we chose."""
+"""HF-MPC planner parameters: paper Table I, the defaults docs/methods.md fixes, and the QP/OSQP settings we chose."""
 from __future__ import annotations
 
 import math
@@ -29,7 +29,7 @@ class PlannerConfig:
     q_vN: float = 2.0
     q_aN: float = 0.5
     q_pN: float = 3.0
-    # Speed reference s_k and terminal position ramp (SPEC §5 defaults).
+    # Speed reference s_k and terminal position ramp (docs/methods.md defaults).
     cruise_speed_mps: float = 0.95
     speed_floor_mps: float = 0.18
     terminal_ramp_m: float = 0.75

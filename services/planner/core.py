@@ -1,4 +1,4 @@
-"""The direction-field-agnostic planner core (SPEC §5 steps 1–4): one HF-MPC cycle, no Zenoh.
+"""The direction-field-agnostic planner core (docs/methods.md steps 1–4): one HF-MPC cycle, no Zenoh.
 
 `PlannerCore.plan` takes a direction provider `directions_fn(points (N,3)) -> (N,3)` (unit rows, zero rows where
 there is no guidance) — harmonic or Dijkstra, in process or over Zenoh — so HF-MPC and Dijkstra-MPC are this same

@@ -1,4 +1,4 @@
-"""One in-process episode (SPEC §7): plan → validate → commit two stages, at the 10 Hz cycle, until the vehicle
+"""One in-process episode (docs/reference.md): plan → validate → commit two stages, at the 10 Hz cycle, until the vehicle
 succeeds, collides or times out.
 
 The executed trajectory is the committed reference itself (perfect tracking, as in the paper's simulations): it
@@ -46,7 +46,7 @@ class EpisodeConfig:
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    report: dict                # the SPEC §7 `--json` object
+    report: dict                # the docs/reference.md `--json` object
     trajectory: Trajectory      # executed, constant-jerk segments (the `--traj` arrays)
     cycle_log: dict             # per cycle: qp_ms, cycle_ms, iterations, accepted (numpy arrays, for benchmarks)
 

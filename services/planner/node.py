@@ -1,4 +1,4 @@
-"""The planner process's logic as a deterministic state machine (SPEC §5, §8): poses, verdicts and goals in, at
+"""The planner process's logic as a deterministic state machine (docs/methods.md and docs/architecture.md): poses, verdicts and goals in, at
 most one candidate per cycle out, against an explicit clock (`now_ns`, wall clock) and direction provider. No
 Zenoh: `services/planner/__main__.py` wires it, and a recorded MCAP drives it again.
 
@@ -9,7 +9,7 @@ has a full period to be made, validated and delivered, and the streamer always h
 
 Reference. The streamer flies each accepted plan from its t0 until the next accepted plan starts and holds a plan's
 end position at rest once its horizon is over; `common.reference.ReferenceHistory` rebuilds that reference from the
-accepted plans. x0 is the reference at t0 (SPEC §5 step 1) unless the latest pose deviates from the reference at its
+accepted plans. x0 is the reference at t0 (docs/methods.md step 1) unless the latest pose deviates from the reference at its
 capture time by more than the replan threshold: then the measured state, carried forward to t0 at the measured
 velocity (x0_source = "measured"). The first plan starts at the pose, at rest. The nominal is the executing plan's
 future.
@@ -80,7 +80,7 @@ class PlannerNodeConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     limits: VehicleLimits = field(default_factory=VehicleLimits)
     success: SuccessRule = field(default_factory=SuccessRule)   # mission complete: this rule on the reference
-    mocap_stale_s: float = 0.25         # no candidates while the latest pose is older than this (SPEC §8.4)
+    mocap_stale_s: float = 0.25         # no candidates while the latest pose is older than this (docs/architecture.md)
     history_s: float = 2.0              # reference kept behind the newest accepted plan's start
     candidates_kept: int = 8            # candidates a late answer is still matched to (bookkeeping)
 

@@ -1,4 +1,4 @@
-"""The HF-MPC quadratic program (paper eq. mpc-objective, SPEC §5 step 4), set up once and updated in place.
+"""The HF-MPC quadratic program (paper eq. mpc-objective, docs/methods.md step 4), set up once and updated in place.
 
 Formulation: condensed over the jerk *deviations* δ_k = j_k − j̄_k from the nominal rollout (36 variables).
 - Condensed: the states are an exact function of the jerks (no dynamics residual — what OSQP returns is what the
@@ -50,7 +50,7 @@ _ACCEPTED_OSQP = {osqp.SolverStatus.OSQP_SOLVED: "solved",
 
 
 # ------------------------------------------------------------------------------------------------------------------
-# Objective parameters (SPEC §5 step 4)
+# Objective parameters (docs/methods.md step 4)
 
 def goal_distances(points: np.ndarray, goal_center: np.ndarray, goal_radius_m: float) -> np.ndarray:
     """d_G: distance from each point to the goal ball (0 inside): shape (...)."""

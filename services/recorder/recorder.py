@@ -1,6 +1,6 @@
 """McapRecorder: writes what the recorder receives into an MCAP log (layout: `common.mcap_log`). No Zenoh here.
 
-Durability against kill -9 (SPEC §8.4: at most ~1 s lost). A chunk only becomes readable once it is written
+Durability against kill -9 (docs/architecture.md: at most ~1 s lost). A chunk only becomes readable once it is written
 whole, and `mcap.writer.Writer` on its own closes a chunk when it outgrows `chunk_size`, then leaves the bytes in
 the file object's buffer. The recorder therefore closes chunks itself through `Writer.flush()` (public in mcap
 1.6: finishes the open chunk, writes everything buffered, flushes the file object), on two triggers:

@@ -1,5 +1,5 @@
 """`hfmpc router [--profile deploy/router.json5] [--listen E]... [--connect E]... [--credentials FILE]`: run a
-Zenoh router with usrpwd and ACL (SPEC §8.5) until SIGINT/SIGTERM, then close it cleanly (exit 0)."""
+Zenoh router with usrpwd and ACL (docs/architecture.md) until SIGINT/SIGTERM, then close it cleanly (exit 0)."""
 from __future__ import annotations
 
 import argparse

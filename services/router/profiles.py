@@ -1,4 +1,4 @@
-"""The Zenoh configuration files of a routed deployment (SPEC §8.5), generated from the role table so that they
+"""The Zenoh configuration files of a routed deployment (docs/architecture.md), generated from the role table so that they
 cannot drift from the topic table: `python -m services.router.profiles --credentials FILE --out DIR [--check]`.
 
 - `router.json5`: the main (ground) router: usrpwd against the credentials file, ACL deny-by-default with one policy
@@ -28,7 +28,7 @@ GROUND_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"
 GROUND_ENDPOINT = f"tcp/10.0.0.1:{ROUTER_PORT}"     # the vehicle router's uplink; replace with --connect
 GROUND_ROUTER_ZID = "6866706d6367726e"              # fixed, so that the vehicle router can tell it by its id
 VEHICLE_ROUTER_USER = "vehicle-router"
-LEASE_MS = 1000         # = common.runtime.LEASE_MS: a lost peer or host is seen after ~1 s (SPEC §8.4)
+LEASE_MS = 1000         # = common.runtime.LEASE_MS: a lost peer or host is seen after ~1 s (docs/architecture.md)
 KEEP_ALIVE = 4
 # A router whose uplink dropped retries quickly, so that a short outage costs little more than itself.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}

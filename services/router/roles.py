@@ -1,4 +1,4 @@
-"""Who may send what through the router (SPEC §8.2, §8.5): one `Role` per service of `common.topics.SERVICES`, its
+"""Who may send what through the router (docs/architecture.md): one `Role` per service of `common.topics.SERVICES`, its
 key expressions rendered from the topic table, and the ACL items it needs as a Zenoh client.
 
 A role lists what it publishes (put), holds (liveliness tokens), serves (queryables and their replies), reads

@@ -1,4 +1,4 @@
-"""`python -m services.validator --scene SCENE [shared flags]`: the validator process (SPEC §6, §8.1).
+"""`python -m services.validator --scene SCENE [shared flags]`: the validator process (docs/methods.md and docs/architecture.md).
 
 Checks every candidate on `hfmpc/<v>/planner/candidate` with ValidatorNode against the scene (loaded once),
 publishes the accepted plan on `hfmpc/<v>/validator/accepted` and then a Verdict for every candidate on

@@ -1,4 +1,4 @@
-"""The validator process's logic as a deterministic state machine (SPEC §6, §8): candidates in, a Verdict and the
+"""The validator process's logic as a deterministic state machine (docs/methods.md and docs/architecture.md): candidates in, a Verdict and the
 accepted Trajectory out, against an explicit clock. No Zenoh: `services/validator/__main__.py` wires it, and a
 recorded MCAP (raw candidate payloads + their receive times) drives it again.
 

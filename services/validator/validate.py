@@ -1,4 +1,4 @@
-"""Continuous-time validation of planner candidates (SPEC §6). Library only: no Zenoh.
+"""Continuous-time validation of planner candidates (docs/methods.md). Library only: no Zenoh.
 
 Every check is a certificate over the whole horizon, so a pass implies the constraint holds for all t:
 - well_formed:  shapes x0 (9,), t0 and dt scalars, jerks (1 <= N <= max_stages, 3); all finite;

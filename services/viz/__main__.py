@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         view = LiveView(args.vehicle, args.field_id, scene, slice_config=SliceConfig(spacing_m=args.slice_spacing))
         server = VizServer(args.vehicle, args.host, args.port)
         try:
-            # No liveliness token: the viz role may only subscribe and query (SPEC §8.5).
+            # No liveliness token: the viz role may only subscribe and query (docs/architecture.md).
             live = not args.replay
             envelope = EnvelopeConfig.for_scene(scene, live=live) if scene is not None else EnvelopeConfig(live=live)
             with service_session("viz", args, alive=False, envelope=envelope) as ctx:

@@ -1,6 +1,6 @@
-"""A* on the shared voxel grid's free set Ω (SPEC §5.1): 26-connected, Euclidean edge costs h·{1, √2, √3}, no
+"""A* on the shared voxel grid's free set Ω (docs/methods.md): 26-connected, Euclidean edge costs h·{1, √2, √3}, no
 corner cutting (a diagonal move needs every voxel of the unit block it spans in Ω) — the graph of the Dijkstra
-field (SPEC §4.4), so the two agree on every shortest-route length.
+field (docs/methods.md), so the two agree on every shortest-route length.
 
 Heuristic: the 3-D octile distance h·(√3 d₁ + √2 (d₂ − d₁) + (d₃ − d₂)) with d₁ ≤ d₂ ≤ d₃ the sorted |Δindex|:
 the exact cost on an obstacle-free grid, hence admissible and consistent, and A* returns a shortest route.

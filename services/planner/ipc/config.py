@@ -1,4 +1,4 @@
-"""Adapted IPC baseline parameters (SPEC §5.1): which come from IPC (Liu et al. 2024), which the SPEC fixes for
+"""Adapted IPC baseline parameters (docs/methods.md): which come from IPC (Liu et al. 2024), which the project fixes for
 every method, and which are ours (IPC's LiDAR-map pipeline does not carry over to a known box map as is)."""
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ class IpcConfig:
     dt_s: float = 0.1
     horizon_stages: int = 15
     rate_hz: float = 100.0
-    # SPEC §5 / shared with HF-MPC: cruise speed; the reference slows into the goal as min(v, sqrt(2 a_max d)).
+    # docs/methods.md / shared with HF-MPC: cruise speed; the reference slows into the goal as min(v, sqrt(2 a_max d)).
     cruise_speed_mps: float = 0.95
     # Ours: the reference speed ramps up from the vehicle's speed along the path at most this fast (half of
     # a_max: the jerk limit makes the full a_max unreachable at first), so the corridors a stage is assigned to
@@ -39,7 +39,7 @@ class IpcConfig:
     # Ours: a shortcut must keep this much beyond the inflation from every obstacle and workspace face (when no
     # shortcut does, the raw A* edge is kept with the bare inflation), so paths do not graze inflated obstacles.
     los_margin_m: float = 0.05
-    # Ours (the "shrunk for the vehicle" of SPEC §5.1): corridor bounding box = the segment's bounding box grown
+    # Ours (the "shrunk for the vehicle" of docs/methods.md): corridor bounding box = the segment's bounding box grown
     # by this, cut to the inflated workspace; obstacle planes are pushed toward the segment by up to
     # corridor_shrink_m, never past it.
     corridor_box_margin_m: float = 0.6

@@ -1,4 +1,4 @@
-"""Safe Flight Corridors from the known obstacle boxes (SPEC §5.1), in the spirit of Liu et al. 2017.
+"""Safe Flight Corridors from the known obstacle boxes (docs/methods.md), in the spirit of Liu et al. 2017.
 
 Around each path segment: the segment's bounding box grown by a margin and cut to the inflated workspace, then one
 separating half-space per obstacle whose inflated (rounded) box reaches into that bounding box. The half-space's

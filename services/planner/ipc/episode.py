@@ -1,4 +1,4 @@
-"""One Adapted IPC episode in process (SPEC §5.1, §7): A* → simplification → corridors once (static known map),
+"""One Adapted IPC episode in process (docs/methods.md and docs/reference.md): A* → simplification → corridors once (static known map),
 then the jerk MPC re-solved at 100 Hz until success, collision or timeout.
 
 Execution: each solve's first-stage jerk is applied for one solve period (10 ms), so the executed trajectory is
