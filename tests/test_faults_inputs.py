@@ -188,7 +188,8 @@ def test_the_recorder_records_and_counts_every_fuzz_payload(fuzzed):
     assert after, "no recorder Status after the fuzzing"
     counts = after[-1].counters     # a flood is recorded as counts, not bytes: exact repeats, beyond the budget
     # (real messages repeated byte for byte, the validator's repeated accepted record, count as repeats too)
-    recorded = counts.get("malformed", 0) + counts.get("repeats_not_recorded", 0) + counts.get("flood_not_recorded", 0)
+    recorded = counts.get("malformed", 0) + sum(counts.get(f"{why}_not_recorded", 0)
+                                                for why in ("repeats", "flood", "oversize"))
     assert counts.get("malformed", 0) <= published <= recorded, (counts, sent)
     assert after[-1].counters.get("queue_dropped", 0) == 0
 

@@ -21,7 +21,7 @@ from services.field.build import build_field
 from services.field.client import FieldQueryError, FieldTimeout
 from services.planner.config import PlannerConfig
 from services.planner.episode import run_episode
-from services.planner.node import PlannerNode, PlannerNodeConfig
+from services.planner.node import PlannerNode, PlannerNodeConfig, plan_digest
 from services.validator.node import ValidatorNode
 from services.validator.validate import ValidatorGeometry, validate
 
@@ -519,10 +519,26 @@ def test_a_plan_accepted_after_the_preparation_makes_it_stale(node, scene, direc
     later = T_START_NS + 2 * PERIOD_NS
     assert node.prepare(later, directions)
     follow(node, later)
-    node.on_accepted(dataclasses.replace(second, plan_id=second.plan_id + 100, t0_ns=second.t0_ns + STAGE_NS,
-                                         x0=node.reference.state_at(second.t0_ns + STAGE_NS)))
+    late = dataclasses.replace(second, plan_id=second.plan_id + 100, t0_ns=second.t0_ns + STAGE_NS,
+                               x0=node.reference.state_at(second.t0_ns + STAGE_NS))
+    node._sent[late.plan_id] = plan_digest(late)     # as if it had been one of ours: its record comes late
+    node.on_accepted(late)
     node.cycle(later, directions)
     assert counters.get("prepared_misses") == 1
+
+
+def test_an_accepted_record_that_is_not_our_candidate_is_refused(node, scene, directions, counters):
+    """A record on the validator's key under one of our plan ids but with other content (a faulty insider's
+    variant, which a flood can make the only one to arrive), or under an id we never sent: taking it would make
+    our reference differ from the validator's, and every later candidate discontinuous."""
+    first = first_plan(node, scene, directions)
+    altered_jerk = first.jerk_mps3.copy()
+    altered_jerk[3, 0] += 0.5
+    node.on_accepted(dataclasses.replace(first, jerk_mps3=altered_jerk, seq=first.seq + 1000))
+    node.on_accepted(dataclasses.replace(first, plan_id=first.plan_id + 7))
+    assert node.reference.latest is None and counters.get("foreign_accepted") == 2
+    node.on_accepted(first)
+    assert node.reference.latest.plan_id == first.plan_id and counters.get("accepted") == 1
 
 
 def test_nothing_is_prepared_when_the_next_start_is_not_foreseeable(node, scene, directions, counters):
@@ -544,3 +560,26 @@ def test_nothing_is_prepared_when_the_next_start_is_not_foreseeable(node, scene,
     with pytest.raises(InputError) as raised:
         node.prepare(-1, directions)
     assert raised.value.field == "cycle_ns"
+
+
+def test_candidates_refused_as_discontinuous_twice_make_the_next_start_measured(node, scene, directions, counters):
+    """The validator holds a plan that is not ours (a record we refused as not ours, a restarted validator): our
+    reference cannot continue it, so after two continuity refusals the next candidate starts from the measured
+    state, which needs no continuity with it."""
+    first = first_plan(node, scene, directions)
+    answer(node, first)
+    now = T_START_NS
+    for _ in range(2):
+        now += PERIOD_NS
+        follow(node, now)
+        refused = node.cycle(now, directions)
+        assert refused.x0_source == "reference"
+        answer(node, refused, accepted=False)            # ("continuity",)
+    now += PERIOD_NS
+    follow(node, now)
+    resync = node.cycle(now, directions)
+    assert resync.x0_source == "measured" and counters.get("measured_resyncs") == 1
+    answer(node, resync)
+    now += PERIOD_NS
+    follow(node, now)
+    assert node.cycle(now, directions).x0_source == "reference"

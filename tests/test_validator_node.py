@@ -13,8 +13,8 @@ import pytest
 from common.messages import Pose, Status, Trajectory, Verdict, decode, encode
 from common.runtime import Counters
 from common.scene import load_scene
-from common.reference import plan_tail
-from services.validator.node import OUT_OF_ORDER, ValidatorNode, readable_plan_id
+from common.reference import plan_state_at, plan_tail
+from services.validator.node import OUT_OF_ORDER, PLAN_ID_REUSED, ValidatorNode, readable_plan_id
 from services.validator.validate import ValidatorGeometry
 from test_reference import analytic_state, gentle_jerks
 
@@ -149,6 +149,19 @@ def test_a_candidate_starting_before_the_executing_plan_is_out_of_order(node, co
     assert not verdict.accepted and verdict.failed == (OUT_OF_ORDER,) and accepted is None
     assert verdict.worst[OUT_OF_ORDER] == pytest.approx(0.05, abs=1e-12)
     assert counters.get(f"failed_{OUT_OF_ORDER}") == 1
+
+
+def test_a_candidate_reusing_the_executing_plans_id_is_refused(node, counters):
+    """Another trajectory under the executing plan's id (a faulty insider's variant of the real candidate): taken,
+    the validator's reference would differ from what the planner and the streamer hold under that id."""
+    t0 = EPOCH_NS + 10 * STAGE_NS
+    assert node.on_candidate(plan(1, t0, at_rest(START), source="measured"), t0)[0].accepted
+    later = t0 + 2 * STAGE_NS
+    variant = plan(1, later, plan_state_at(node.executing, later))
+    verdict, accepted = node.on_candidate(variant, later)
+    assert not verdict.accepted and verdict.failed == (PLAN_ID_REUSED,) and accepted is None
+    assert counters.get(f"failed_{PLAN_ID_REUSED}") == 1
+    assert node.on_candidate(plan(2, later, plan_state_at(node.executing, later)), later)[0].accepted
 
 
 def test_limits_and_obstacles_are_checked(node):

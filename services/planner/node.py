@@ -35,6 +35,7 @@ validated plan.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import json
 import math
@@ -142,14 +143,33 @@ def _wall_ns(name: str, value: object) -> int:
     return int(value)
 
 
+SENT_KEPT = 256         # candidates remembered for checking accepted records (25 s at 10 Hz)
+# After this many of our candidates in a row refused as discontinuous, the next starts from the measured state: the
+# validator's executing plan is not ours (a restarted validator, or a plan we refused as not ours), and a measured
+# start needs no continuity with it.
+RESYNC_AFTER_DISCONTINUOUS = 2
+
+
+def plan_digest(plan: Trajectory) -> bytes:
+    """What makes a plan the plan it is (not its stamp, seq or solve time)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{plan.plan_id}|{plan.epoch_ns}|{plan.t0_ns}|{plan.dt_s!r}|{plan.committed_stages}|{plan.method}|"
+             f"{plan.x0_source}|".encode())
+    h.update(np.ascontiguousarray(plan.x0, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(plan.jerk_mps3, dtype="<f8").tobytes())
+    return h.digest()
+
+
 class PlannerNode:
     """HF-MPC (or Dijkstra-MPC) for one vehicle, cycle by cycle. Counters: `cycles`, `candidates`, `accepted`
     (accepted records taken as executing), `rejected`, `unanswered` (no answer by the next cycle), `late_verdicts`
-    (answers after that), `unknown_verdicts`, `foreign_accepted` (another planner's plan: other epoch),
+    (answers after that), `unknown_verdicts`, `foreign_accepted` (not one of our candidates as we sent it: another
+    planner's, or altered),
     `accepted_verdicts_without_plan` (its plan never came), `out_of_order_verdicts`, `failed_solves`,
     `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `poses_refused_<why>` (common.pose_gate), `goals`,
     `goals_rejected`, `missions_completed`, `prepared_hits` / `prepared_misses` (a cycle that found a prepared
-    plan took it / had other inputs)."""
+    plan took it / had other inputs), `measured_resyncs` (a measured start after candidates refused as
+    discontinuous, RESYNC_AFTER_DISCONTINUOUS)."""
 
     def __init__(self, scene: Scene, counters: EventCounter, *, field_id: str, method: str = "hf",
                  config: PlannerNodeConfig = PlannerNodeConfig()):
@@ -171,9 +191,13 @@ class PlannerNode:
         # verdict is pending) or "verdict" (an accepted verdict came, the plan is pending)
         self._candidates: OrderedDict[int, str] = OrderedDict()
         self._made_at: dict[int, int] = {}           # plan_id → its index among the plans made
+        # what each recent candidate was (plan_id → content digest): an accepted record must be one of them, byte
+        # for byte, whoever holds the validator's key
+        self._sent: OrderedDict[int, bytes] = OrderedDict()
         self.awaiting_verdict: int | None = None     # the last cycle's candidate, until its accepted record or verdict
         self._last_candidate: int | None = None
         self._silent_cycles = 0                      # consecutive cycles whose previous candidate got no verdict
+        self._discontinuous_in_a_row = 0             # our candidates refused for continuity since the last accepted
         self.epoch_ns: int | None = None
         self._plans_made = 0
         self._seq = itertools.count()
@@ -262,6 +286,11 @@ class PlannerNode:
         if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
             self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
             return
+        if self._sent.get(plan.plan_id) != plan_digest(plan):
+            # not what we sent under that id (or an id we never sent): taken, our reference would no longer be the
+            # validator's, and every later candidate would be refused as discontinuous
+            self._counters.increment("foreign_accepted")
+            return
         latest = self.reference.latest
         if latest is not None and latest.plan_id == plan.plan_id:
             self._counters.increment("repeated_accepted")   # the validator said again which plan it holds
@@ -277,6 +306,7 @@ class PlannerNode:
         except InputError:  # older than the executing plan: the validator broke the order
             self._counters.increment("out_of_order_verdicts")
             return
+        self._discontinuous_in_a_row = 0
         self._counters.increment("accepted")
 
     def on_verdict(self, verdict: Verdict) -> None:
@@ -296,6 +326,8 @@ class PlannerNode:
             self._forget(verdict.plan_id)
         if not verdict.accepted:
             self._counters.increment("rejected")
+            if "continuity" in verdict.failed:
+                self._discontinuous_in_a_row += 1
 
     @property
     def answer_pending(self) -> bool:
@@ -375,8 +407,15 @@ class PlannerNode:
             t0_ns=t0_ns, dt_s=self.config.planner.dt_s, x0=x0, jerk_mps3=result.jerks,
             committed_stages=self.config.planner.committed_stages, method=self.method,
             solve_ms=result.update_solve_ms, x0_source=source)
+        if source == "measured" and self._discontinuous_in_a_row >= RESYNC_AFTER_DISCONTINUOUS:
+            self._counters.increment("measured_resyncs")
+        if source == "measured":
+            self._discontinuous_in_a_row = 0
         self._candidates[candidate.plan_id] = "sent"
         self._made_at[candidate.plan_id] = self._plans_made
+        self._sent[candidate.plan_id] = plan_digest(candidate)
+        while len(self._sent) > SENT_KEPT:
+            self._sent.popitem(last=False)
         self._forget_old()
         self.awaiting_verdict = self._last_candidate = candidate.plan_id
         self._counters.increment("candidates")
@@ -466,7 +505,8 @@ class PlannerNode:
         measured = np.concatenate([pose.position_m, pose.velocity_mps, np.zeros(3)])
         choice = select_initial_state(self.reference.state_at(pose.capture_ns), measured,
                                       self.config.planner.replan_threshold_m)
-        if choice.source == "measured":
+        resync = self._discontinuous_in_a_row >= RESYNC_AFTER_DISCONTINUOUS
+        if choice.source == "measured" or resync:
             lead_s = (t0_ns - pose.capture_ns) * 1e-9
             x0 = np.concatenate([pose.position_m + lead_s * pose.velocity_mps, pose.velocity_mps, np.zeros(3)])
         else:
@@ -476,7 +516,7 @@ class PlannerNode:
         prev_jerks = None       # past the executing horizon the reference rests: so does the nominal
         if stage < executing.stages:
             prev_jerks = aligned_previous(executing.jerk_mps3[stage:], pc.horizon_stages, pc.committed_stages)
-        return x0, choice.source, prev_jerks, self.reference.jerk_before(t0_ns)
+        return x0, "measured" if resync else choice.source, prev_jerks, self.reference.jerk_before(t0_ns)
 
     def warm_up(self) -> None:
         """Load the kernels the success check uses (compiled or from the cache) on a throwaway trajectory, without

@@ -31,6 +31,10 @@ from services.validator.validate import ValidatorConfig, ValidatorGeometry, vali
 
 OUT_OF_ORDER = "out_of_order"      # failures of the node itself, next to validate's CHECKS
 MEASURED_START = "measured_start"
+# A candidate that names the executing plan's plan_id but is another trajectory: taken, the validator's reference
+# would no longer be what the planner and the streamer hold under that id (both take an id once), and every later
+# candidate would be refused as discontinuous.
+PLAN_ID_REUSED = "plan_id_reused"
 MEASURED_START_TOL_M = 0.15         # a replan from the measured state starts this close to the latest pose
 MEASURED_POSE_MAX_AGE_S = 0.5       # and that pose is at most this old
 _INT64_MAX = 2 ** 63 - 1
@@ -100,6 +104,8 @@ class ValidatorNode:
         self._counters.increment("candidates")
         start = time.perf_counter()
         last = self.executing
+        if last is not None and candidate.plan_id == last.plan_id:
+            return self._reject(now_ns, candidate.plan_id, (PLAN_ID_REUSED,), {}, time.perf_counter() - start), None
         if last is not None and candidate.t0_ns < last.t0_ns:
             early_s = (last.t0_ns - candidate.t0_ns) * 1e-9
             return self._reject(now_ns, candidate.plan_id, (OUT_OF_ORDER,), {OUT_OF_ORDER: early_s},
