@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from common.errors import InputError
+from common.flags import parse_xyz
 
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}
 METHODS = (*FIELD_METHOD, "ipc")
@@ -87,14 +88,7 @@ def _start_of(scene, args: argparse.Namespace):
     import numpy as np
 
     if args.from_xyz is not None:
-        try:
-            values = [float(v) for v in args.from_xyz.split(",")]
-        except ValueError:
-            raise InputError("--from", args.from_xyz, "must be x,y,z") from None
-        start = np.array(values)
-        if start.shape != (3,) or not np.isfinite(start).all():
-            raise InputError("--from", args.from_xyz, "must be three finite numbers x,y,z")
-        return start, None
+        return parse_xyz("--from", args.from_xyz), None
     index = 0 if args.start is None else args.start
     if not 0 <= index < len(scene.starts):
         raise InputError("--start", index, f"scene {scene.name!r} has starts 0..{len(scene.starts) - 1}")

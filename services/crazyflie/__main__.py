@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 from common.errors import InputError
+from common.flags import parse_xyz
 from common.inbound import EnvelopeConfig
 from common.messages import Pose, Trajectory, encode, wall_clock_ns
 from common.pose_gate import PoseGateConfig
@@ -64,18 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_xyz(flag: str, text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise InputError(flag, text, "expected X,Y,Z (three numbers)") from None
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise InputError(flag, text, "expected X,Y,Z (three finite numbers)")
-    return values
-
-
 def flight_config(args: argparse.Namespace, scene: Scene) -> FlightConfig:
-    return FlightConfig(start_m=parse_xyz("--start", args.start), yaw_rad=math.radians(args.yaw_deg),
+    return FlightConfig(start_m=tuple(parse_xyz("--start", args.start)), yaw_rad=math.radians(args.yaw_deg),
                         takeoff_duration_s=args.takeoff_duration, land_duration_s=args.land_duration,
                         buffer=BufferConfig(staleness_limit_s=args.staleness_ms / 1e3),
                         pose_gate=PoseGateConfig.for_scene(scene))

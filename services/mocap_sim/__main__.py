@@ -14,9 +14,8 @@ import sys
 import time
 from typing import TextIO
 
-import numpy as np
-
 from common.errors import InputError
+from common.flags import parse_xyz
 from common.messages import encode, wall_clock_ns
 from common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
 from services.mocap_sim.mocap import MocapConfig, MotionCapture
@@ -54,16 +53,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--link-log", metavar="FILE.csv", help="record what reaches the simulated vehicle")
     add_realtime_flag(parser, "mocap_sim")
     return parser
-
-
-def parse_xyz(flag: str, text: str) -> np.ndarray:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise InputError(flag, text, "expected X,Y,Z (three numbers)") from None
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise InputError(flag, text, "expected X,Y,Z (three finite numbers)")
-    return np.array(values)
 
 
 def parse_blackout(text: str) -> tuple[float, float]:
