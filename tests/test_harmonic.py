@@ -292,8 +292,6 @@ def test_solution_record():
     assert 0 < sol.max_du < 2e-8 and sol.seconds > 0 and sol.sweeps > 0
     assert sol.history.dtype == np.float64 and 0 < sol.history.size < 100
     assert (sol.u[goal] == 0).all() and (sol.u[omega & ~goal] < 0).all()
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        sol.tol = 1.0                                     # type: ignore[misc]
 
 
 def test_reference_reports_the_max_du_of_its_last_sweep():

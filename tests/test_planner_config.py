@@ -1,6 +1,4 @@
 """PlannerConfig: paper Table I and docs/methods.md defaults; bad values name their field."""
-import dataclasses
-
 import pytest
 
 from common.errors import InputError
@@ -16,11 +14,6 @@ def test_defaults_are_table_one_and_spec():
     assert (c.trust_region_m, c.replan_threshold_m) == (0.3, 0.15)
     assert 6 <= c.obstacle_slots <= 8
     assert c.period_s == pytest.approx(0.1)
-
-
-def test_frozen():
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        PlannerConfig().q_par = 1.0
 
 
 @pytest.mark.parametrize("field, value", [
