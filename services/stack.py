@@ -180,8 +180,11 @@ def _zenoh_args(config: StackConfig, name: str) -> list[str]:
     # restarted one dials the earlier ones again, the later ones redial it): two peers that dial each other race on
     # every reconnect. Measured after a 2.5 s SIGSTOP of one of two peers: queries answered again within 0.2 s in
     # 30 of 30 trials dialled one way, 2.2–2.4 s in 2 of 35 dialled both ways; in the stack, once, never.
-    dials = [arg for e in _dialled(config, name) for arg in ("--connect", e)]
-    return ["--listen", endpoint(config.ports[name])] + dials
+    return ["--listen", endpoint(config.ports[name])] + _connect_flags(_dialled(config, name))
+
+
+def _connect_flags(endpoints: list[str]) -> list[str]:
+    return [arg for e in endpoints for arg in ("--connect", e)]
 
 
 def _dialled(config: StackConfig, name: str) -> list[str]:
@@ -196,7 +199,7 @@ def _standby_zenoh_args(config: StackConfig, name: str, generation: int) -> list
     services that dial this one dial both), and what the service dials."""
     ports = config.standby_ports[name]
     own = ports[generation % len(ports)]
-    return ["--listen", endpoint(own)] + [arg for e in _dialled(config, name) for arg in ("--connect", e)]
+    return ["--listen", endpoint(own)] + _connect_flags(_dialled(config, name))
 
 
 def _prefix(config: StackConfig, name: str) -> list[str]:

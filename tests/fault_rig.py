@@ -37,7 +37,7 @@ from common.scene import load_scene
 from common.topics import render, status_key
 from services import launch
 from services.planner.config import PlannerConfig
-from services.stack import Stack, StackConfig, endpoint
+from services.stack import SERVICE_ORDER, Stack, StackConfig, endpoint
 
 REPO = Path(__file__).resolve().parents[1]
 ARENA = REPO / "scenes" / "arena.toml"
@@ -56,7 +56,9 @@ HOVER_SETTLE_S = 0.25               # after the tail's end (measured: within 0.6
 HOVER_OVERSHOOT_M = 0.05            # bound on |measured − held| from the tail's end on (a step to rest: 0.2)
 BRAKE_TRACKING_M = 0.06             # bound on |measured − reference| during the brake (tracking a 1 m/s move)
 HOVER_TOLERANCE_M = 0.05            # measured poses within this of the held position ("a few cm")
-SETPOINT_GAP_MAX_S = 0.3           # well inside the firmware's 0.5 s watchdog
+SETPOINT_GAP_MAX_S = 0.3
+# mocap_sim started last, so that its clock (blackouts, dropouts) starts with the flight
+MOCAP_LAST = tuple(name for name in SERVICE_ORDER if name != "mocap_sim") + ("mocap_sim",)           # well inside the firmware's 0.5 s watchdog
 FLIGHT_TIMEOUT_S = 90.0             # generous: a loaded 2-core machine, several outages in one flight
 WAIT_TIMEOUT_S = 60.0               # for any single condition a script waits for
 

@@ -164,16 +164,17 @@ def _prepared(args: argparse.Namespace) -> tuple[Scene, FlightConfig, float, str
 
 
 def _fly(ctx: ServiceContext, args: argparse.Namespace, config: FlightConfig, spin_s: float, uri: str,
-         geometry: ValidatorGeometry, known_pose: Pose | None = None) -> bool:
+         geometry: ValidatorGeometry, known_pose: tuple[Pose, float] | None = None) -> bool:
     """Connect the vehicle and stream until done; True when the streamer landed on its own (mocap lost).
-    `known_pose`: the latest pose a standby received before it took over (it holds there at its first tick)."""
+    `known_pose`: (pose, monotonic arrival) of the latest pose a standby received before it took over, if it is
+    still fresh (it holds there at its first tick; a stale one would be taken for where the vehicle is now)."""
     backend = make_backend(args.backend, uri, ctx.counters)
     try:
         backend.connect()
         ctx.log.info("%s backend on %s; start %s", args.backend, uri, list(config.start_m))
         streamer = Streamer(config, backend, ctx.counters, wall_clock_ns(), ctx.log, geometry=geometry)
         if known_pose is not None:
-            streamer.on_pose(known_pose, time.monotonic())
+            streamer.on_pose(*known_pose)
         serve(ctx, streamer, spin_s, tick_at_once=known_pose is not None)
         ctx.publish_status("stopping", "landed after losing motion capture" if streamer.landed_on_its_own else "")
         return streamer.landed_on_its_own
@@ -206,12 +207,12 @@ def _run(argv: list[str] | None, ready: Callable[[], None] | None = None,
                              envelope=EnvelopeConfig.for_scene(scene)) as ctx:
             known = None
             if go is not None:
-                latest: list[Pose] = []
+                latest: list[tuple[Pose, float]] = []
 
                 def keep(sample: Any) -> None:
                     pose = admit(ctx.gate, sample, Pose)
                     if pose is not None:
-                        latest[:] = [pose]
+                        latest[:] = [(pose, time.monotonic())]
 
                 watching = ctx.session.declare_subscriber(ctx.key("pose"),
                                                           guarded(ctx.counters, ctx.log, "keeping a pose", keep))
@@ -221,7 +222,8 @@ def _run(argv: list[str] | None, ready: Callable[[], None] | None = None,
                 if not taking_over:
                     return 0
                 ctx.declare_alive()
-                known = latest[0] if latest else None
+                fresh = latest and time.monotonic() - latest[0][1] <= config.pose_timeout_s
+                known = latest[0] if fresh else None
             landed = _fly(ctx, args, config, spin_s, uri, geometry, known)
     except InputError as exc:
         print(f"crazyflie: error: {exc}", file=sys.stderr)

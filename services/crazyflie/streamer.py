@@ -39,7 +39,7 @@ from common.errors import InputError
 from common.messages import Pose, Setpoint, Trajectory
 from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
 from common.inbound import PACKET_LIMIT_M
-from services.validator.landing import Landing, LandingConfig, certify_landing, column_clearance
+from services.validator.landing import LandingConfig, certify_landing, column_clearance
 from services.validator.validate import ValidatorGeometry, validate
 from services.crazyflie.backends import Backend
 from services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
@@ -181,7 +181,6 @@ class Streamer:
         self._stop_requested = False
         self._hold_reason = ""          # why the vehicle holds instead of landing
         self._clock_note = ""           # a wall-clock step taken at once, until the next accepted plan
-        self._landing: Landing | None = None    # the landing being flown
         self._takeoff_problem = self._takeoff_column_problem()
         self._mocap_lost_after_s = config.pose_timeout_s + config.mocap_loss_land_s
 
@@ -307,7 +306,6 @@ class Streamer:
             self._log.error("%s", self._hold_reason)
             self._enter("holding")
             return
-        self._landing = landing
         self._counters.increment(f"landings_{landing.kind}")
         self._log.warning("certified landing: %s", landing.describe())
         if landing.leg is None:
