@@ -20,10 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from common.braking import BrakingConfig, braking_tail, braking_tail_reference  # noqa: E402
+from hfmpc.common.braking import BrakingConfig, braking_tail, braking_tail_reference  # noqa: E402
 
 SPEED_MAX_MPS = 1.5
 ACCEL_MAX_MPS2 = 3.0

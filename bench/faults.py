@@ -7,7 +7,7 @@ insider sends most cheaply and what every gate must refuse: replays of the last 
     .venv/bin/python bench/faults.py [--keys pose,candidate,...] [--rate 10000] [--seconds 3] [--out FILE]
     .venv/bin/python bench/faults.py --resume 5 [--out FILE]
 
---resume RUNS: the supervision benchmark instead. RUNS flights of the main job's supervisor (services.supervisor),
+--resume RUNS: the supervision benchmark instead. RUNS flights of the main job's supervisor (hfmpc.services.supervisor),
 each killing (SIGKILL, from outside the stack) the recorder, field, validator, crazyflie and planner in turn, 4
 accepted plans apart. Per service, p50 and max over the runs of: the restart latency (death seen → new process;
 summary.json restart_log), the first accepted plan after the kill (its Verdict stamp − the kill; for the recorder
@@ -34,16 +34,16 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common.mcap_log import messages_on
-from common.messages import Setpoint, Status, Trajectory, wall_clock_ns
-from common.scene import load_scene
-from common.topics import render, status_key
-from services.launch import _ensure_field, run_flight
-from services.stack import SERVICE_ORDER, StackConfig
-from services.supervisor import RestartPolicy
+from hfmpc.common.mcap_log import messages_on
+from hfmpc.common.messages import Setpoint, Status, Trajectory, wall_clock_ns
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import render, status_key
+from hfmpc.services.launch import _ensure_field, run_flight
+from hfmpc.services.stack import SERVICE_ORDER, StackConfig
+from hfmpc.services.supervisor import RestartPolicy
+from hfmpc.common.resources import shipped_scene
 
-ROOT = Path(__file__).resolve().parents[1]
-ARENA = ROOT / "scenes" / "arena.toml"
+ARENA = shipped_scene("arena")
 VEHICLE = "cf1"
 RESTARTABLE = ("recorder", "field", "validator", "crazyflie", "planner")    # killed in this order (--resume)
 KEYS = ("none", "pose", "candidate", "verdict", "accepted", "goal", "setpoint")     # none: the baseline flight

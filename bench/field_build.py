@@ -26,13 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from common.grid import build_domain  # noqa: E402
-from common.scene import load_scene  # noqa: E402
-from services.field.dijkstra import solve_dijkstra  # noqa: E402
-from services.field.harmonic import HarmonicSolution, solve_harmonic  # noqa: E402
+from hfmpc.common.grid import build_domain  # noqa: E402
+from hfmpc.common.scene import load_scene  # noqa: E402
+from hfmpc.common.dijkstra import solve_dijkstra  # noqa: E402
+from hfmpc.services.field.harmonic import HarmonicSolution, solve_harmonic  # noqa: E402
+from hfmpc.common.resources import shipped_scene
 
 DEFAULT_CASES = "structured3d:0.08,structured3d:0.04,maze:0.3"
 TIGHT_TOL = 1e-12
@@ -58,7 +57,7 @@ def warm_up() -> None:
 
 
 def domain_of(scene_name: str, h: float):
-    return build_domain(load_scene(ROOT / "scenes" / f"{scene_name}.toml"), h)
+    return build_domain(load_scene(shipped_scene(scene_name)), h)
 
 
 def status_mb(key: str) -> float:

@@ -17,20 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from common.scene import load_scene  # noqa: E402
-from services.experiments.stats import percentiles  # noqa: E402
-from services.field.build import build_field  # noqa: E402
-from services.planner.episode import run_episode  # noqa: E402
+from hfmpc.common.scene import load_scene  # noqa: E402
+from hfmpc.services.experiments.stats import percentiles  # noqa: E402
+from hfmpc.services.field.build import build_field  # noqa: E402
+from hfmpc.services.planner.episode import run_episode  # noqa: E402
+from hfmpc.common.resources import shipped_scene
 
 METHODS = {"hf": "harmonic", "dijkstra": "dijkstra"}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", default=str(ROOT / "scenes" / "structured3d.toml"))
+    parser.add_argument("--scene", default=str(shipped_scene("structured3d")))
     parser.add_argument("--starts", default="0,10,20,30,40", help="comma-separated indices, or 'all'")
     parser.add_argument("--out", help="also write the JSON here")
     args = parser.parse_args()

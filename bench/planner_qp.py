@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.dynamics import rollout
-from common.limits import VehicleLimits
-from common.scene import Goal, Scene, Vehicle
-from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore
+from hfmpc.common.dynamics import rollout
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.scene import Goal, Scene, Vehicle
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.core import PlannerCore
 
 TARGET_MEDIAN_MS, TARGET_MAX_MS = 1.0, 5.0
 

@@ -18,7 +18,7 @@ differences between processes are meaningful. Definitions (flight):
   pose → setpoint latency exists any more; `pose_delivery_ms` is the one Zenoh hop (publish → receive by the
   benchmark peer) inside it. Frames never matched (dropped on the way) are counted.
 - field query round trip: FieldClient.directions with 12 points from the benchmark's session against a field
-  service process of its own (`python -m services.field`, loopback), after the flight, send → decoded reply. Not
+  service process of its own (`python -m hfmpc.services.field`, loopback), after the flight, send → decoded reply. Not
   during the flight: 50 extra queries a second there loaded the field service and the 2 cores, and made the
   planner cycle measured next to it ~5 ms slower at p50.
 - planner cycle incl. field query and validation (`planner_cycle_to_validation_end_ms`, the target): from
@@ -39,7 +39,7 @@ services now — the later-started dials — and a client of a router or a peer 
 back). The child is stalled (SIGSTOP for longer than the lease, SIGCONT) and
 restarted on the same port (kill -9, down 1.5 s, started again); reported: time from SIGCONT / from the new
 process's session open to the first sample received, with Zenoh's default connect retry (1 s, doubling to 4 s)
-and with the runtime's (common.runtime.RETRY_PERIOD_MS).
+and with the runtime's (hfmpc.common.runtime.RETRY_PERIOD_MS).
 """
 from __future__ import annotations
 
@@ -59,24 +59,23 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from common.errors import InputError  # noqa: E402
-from common.mcap_log import messages_on  # noqa: E402
-from common.messages import Pose, Setpoint, Status, Trajectory, Verdict, decode  # noqa: E402
-from common.runtime import RETRY_PERIOD_MS, zenoh_config  # noqa: E402
-from common.scene import load_scene  # noqa: E402
-from common.topics import render  # noqa: E402
-from services.field.build import build_field  # noqa: E402
-from services.field.client import FieldClient, FieldQueryError  # noqa: E402
-from services.field.fieldfile import save_field  # noqa: E402
-from services.launch import run_flight  # noqa: E402
-from services.stack import FIELD_ID, StackConfig, endpoint, free_tcp_port  # noqa: E402
+from hfmpc.common.errors import InputError  # noqa: E402
+from hfmpc.common.mcap_log import messages_on  # noqa: E402
+from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, Verdict, decode  # noqa: E402
+from hfmpc.common.runtime import RETRY_PERIOD_MS, zenoh_config  # noqa: E402
+from hfmpc.common.scene import load_scene  # noqa: E402
+from hfmpc.common.topics import render  # noqa: E402
+from hfmpc.services.field.build import build_field  # noqa: E402
+from hfmpc.common.field_client import FieldClient, FieldQueryError  # noqa: E402
+from hfmpc.services.field.fieldfile import save_field  # noqa: E402
+from hfmpc.services.launch import run_flight  # noqa: E402
+from hfmpc.services.stack import FIELD_ID, StackConfig, endpoint, free_tcp_port  # noqa: E402
+from hfmpc.common.resources import shipped_scene
 
-ARENA = ROOT / "scenes" / "arena.toml"
+ARENA = shipped_scene("arena")
 VEHICLE = "cf1"
 STREAM_PERIOD_NS = 10_000_000
 QUERY_POINTS = 12
@@ -183,9 +182,8 @@ def _time_field_queries(field_path: Path, points: np.ndarray, out: list[int], fa
                         count: int) -> None:
     """`count` round trips against a field service process of its own (as the planner's: default scheduling)."""
     port = free_tcp_port()
-    service = subprocess.Popen([sys.executable, "-m", "services.field", "--vehicle", VEHICLE, "--log-level",
-                                "warning", "--listen", endpoint(port), "--field", f"{FIELD_ID}={field_path}"],
-                               cwd=ROOT)
+    service = subprocess.Popen([sys.executable, "-m", "hfmpc.services.field", "--vehicle", VEHICLE, "--log-level",
+                                "warning", "--listen", endpoint(port), "--field", f"{FIELD_ID}={field_path}"])
     try:
         if not _wait_listening([port], 60.0, threading.Event()):
             failures.append("the field service did not start listening")
@@ -347,7 +345,7 @@ def _reconnect_trial(topology: str, config: str | None) -> dict:
                  own_at if mesh else "-", config or "-"]
 
     def spawn() -> tuple[subprocess.Popen, float]:
-        proc = subprocess.Popen(child_cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        proc = subprocess.Popen(child_cmd, stdout=subprocess.PIPE, text=True)
         line = proc.stdout.readline().split()
         if len(line) != 2 or line[0] != "open":
             proc.kill()

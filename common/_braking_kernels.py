@@ -1,10 +1,10 @@
-"""Numba kernel of the braking tail's stage-length search (`common.braking.braking_tail` is its validating wrapper).
+"""Numba kernel of the braking tail's stage-length search (`hfmpc.common.braking.braking_tail` is its validating wrapper).
 
-The arithmetic follows `common.braking.limit_ratios` (the numpy reference) operation by operation — the same
+The arithmetic follows `hfmpc.common.braking.limit_ratios` (the numpy reference) operation by operation — the same
 products, sums and divisions in the same order, 3-sums in the order numpy's reductions take, the quartic maxima by the
-very helpers `common.trajectory.polynomial_max` runs — so the two agree to the last bit in practice (tests allow 1e-12).
+very helpers `hfmpc.common.trajectory.polynomial_max` runs — so the two agree to the last bit in practice (tests allow 1e-12).
 
-numba's cache=True keys a kernel on this file only: after an edit of the common.trajectory helpers, delete
+numba's cache=True keys a kernel on this file only: after an edit of the hfmpc.common.trajectory helpers, delete
 common/__pycache__/_braking_kernels.* or the cached kernel keeps the old helpers.
 """
 from __future__ import annotations
@@ -14,7 +14,7 @@ import math
 import numba
 import numpy as np
 
-from common.trajectory import _derivative_roots, _fill_derivatives, _horner
+from hfmpc.common.trajectory import _derivative_roots, _fill_derivatives, _horner
 
 _QUARTIC = 4
 
@@ -33,7 +33,7 @@ def _dot3(u, w):
 
 @numba.njit(cache=True)
 def _fill_speed_squared(v, a, j, c2, coeffs):
-    """coeffs = ascending coefficients of ‖v + a tau + j tau²/2‖² (as common.braking._speed_squared_max)."""
+    """coeffs = ascending coefficients of ‖v + a tau + j tau²/2‖² (as hfmpc.common.braking._speed_squared_max)."""
     for i in range(3):
         c2[i] = 0.5 * j[i]
     coeffs[0] = _dot3(v, v)
@@ -50,7 +50,7 @@ def _end_value(coeffs, t):
 
 @numba.njit(cache=True)
 def _quartic_max(coeffs, t, deriv, roots, scratch):
-    """max over [0, t], as common.trajectory._batch_max computes it for one row."""
+    """max over [0, t], as hfmpc.common.trajectory._batch_max computes it for one row."""
     value = _end_value(coeffs, t)
     _fill_derivatives(coeffs, deriv)
     count = _derivative_roots(deriv, 1, 0.0, t, roots, scratch)
@@ -61,7 +61,7 @@ def _quartic_max(coeffs, t, deriv, roots, scratch):
 
 @numba.njit(cache=True)
 def _fill_stages(v0, a0, t, work):
-    """work[0:4] = j1, j2 (as common.braking.braking_jerks), then v and a after stage 1."""
+    """work[0:4] = j1, j2 (as hfmpc.common.braking.braking_jerks), then v and a after stage 1."""
     for i in range(3):
         work[0, i] = -v0[i] / (t * t) - 1.5 * a0[i] / t
         work[1, i] = v0[i] / (t * t) + 0.5 * a0[i] / t
@@ -97,7 +97,7 @@ def _ratio(lower, t, v_max, coeffs, deriv, roots, scratch):
 
 @numba.njit(cache=True)
 def _search_stage(x, accel0_mps2, step_s, n, k_low, bound, v_max, a_max, j_max, jerks_out):
-    """(k, ratio, feasible) for the state x = [p, v, a], as common.braking.braking_tail_reference decides: the first
+    """(k, ratio, feasible) for the state x = [p, v, a], as hfmpc.common.braking.braking_tail_reference decides: the first
     k >= k_low with ratio(k·step_s) <= bound, else the k in 1..n of the least ratio (ties: the smaller k); the
     tail's two jerks go to jerks_out (2, 3). k = 0 when a ratio is not finite (a state too large to brake).
 

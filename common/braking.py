@@ -9,7 +9,7 @@ Closed form (stage length T, jerks j1 then j2; per axis, exact under the triple 
   ⇒ j1 = −v0/T² − 3 a0/(2T),  j2 = v0/T² + a0/(2T).
 T is the smallest value k·grid_step_s (k = 1, 2, … up to max_stage_s) for which the whole tail satisfies the
 Euclidean limits ‖v‖ ≤ v_max, ‖a‖ ≤ a_max, ‖j‖ ≤ j_max, each checked exactly: jerk is constant per stage, ‖a‖ of a
-linear a(t) peaks at a stage end, ‖v‖² is a quartic per stage maximised with `common.trajectory.polynomial_max`.
+linear a(t) peaks at a stage end, ‖v‖² is a quartic per stage maximised with `hfmpc.common.trajectory.polynomial_max`.
 For v0 alone the profile is symmetric (j1 = −j2), ‖a‖ peaks at ‖v0‖/T mid-way and the tail travels v0·T.
 
 A state from which no grid T satisfies the limits (e.g. ‖v‖ at v_max and still speeding up: every continuation
@@ -17,7 +17,7 @@ exceeds v_max) still gets a tail to rest: the grid T with the smallest worst rat
 ‖j‖/j_max), flagged `within_limits = False`. A state at rest gets the empty tail, and so does one within
 REST_TOL of rest (the rounding residue of a rest-to-rest plan, ~1e-16): holding it steps v and a by less than that.
 
-The grid search runs in one numba kernel (`common._braking_kernels`, the same arithmetic in the same order);
+The grid search runs in one numba kernel (`hfmpc.common._braking_kernels`, the same arithmetic in the same order);
 `braking_tail_reference` is the same search over numpy `limit_ratios`, kept as the slow reference.
 """
 from __future__ import annotations
@@ -28,11 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common import dynamics
-from common._braking_kernels import _search_stage
-from common.errors import InputError
-from common.limits import VehicleLimits
-from common.trajectory import Trajectory, polynomial_max
+from hfmpc.common import dynamics
+from hfmpc.common._braking_kernels import _search_stage
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.trajectory import Trajectory, polynomial_max
 
 REST_TOL = 1e-9         # m/s and m/s²: per component, what counts as at rest
 _FIRST_CHUNK = 16       # grid values examined in the first batch: the first feasible T is usually a few steps above

@@ -1,6 +1,8 @@
 """The one error type for bad input: it names the offending field and value."""
 from __future__ import annotations
 
+import numpy as np
+
 
 class InputError(ValueError):
     """Raised for any invalid user input (scene files, CLI arguments, messages, field files).
@@ -18,3 +20,10 @@ class InputError(ValueError):
 def _short(value: object, limit: int = 120) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def describe(value: object) -> object:
+    """Arrays by shape and dtype (error messages stay one line), anything else as itself."""
+    if isinstance(value, np.ndarray):
+        return f"array(shape={value.shape}, dtype={value.dtype})"
+    return value

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 
 def parse_xyz(flag: str, text: str) -> np.ndarray:

@@ -85,7 +85,7 @@ def supporting_halfspace(point: np.ndarray, lo: np.ndarray, hi: np.ndarray, radi
 
 def checked_boxes(name: str, lo: object, hi: object) -> tuple[np.ndarray, np.ndarray]:
     """Float64 copies of a box set (B, 3) each, finite, lo <= hi per axis; InputError names the bad box."""
-    from common.errors import InputError  # local: this section was appended to a file that predates it
+    from hfmpc.common.errors import InputError  # local: this section was appended to a file that predates it
 
     arrays = []
     for part, value in (("lo", lo), ("hi", hi)):
@@ -110,7 +110,7 @@ def checked_boxes(name: str, lo: object, hi: object) -> tuple[np.ndarray, np.nda
 
 def checked_workspace(ws_min: object, ws_max: object) -> tuple[np.ndarray, np.ndarray]:
     """Float64 copies of the workspace corners (3,) each, finite, min < max per axis."""
-    from common.errors import InputError  # local: this section was appended to a file that predates it
+    from hfmpc.common.errors import InputError  # local: this section was appended to a file that predates it
 
     if np.shape(ws_min) != (3,) or np.shape(ws_max) != (3,):
         raise InputError("workspace", (ws_min, ws_max), "workspace_min and workspace_max must have shape (3,)")

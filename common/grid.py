@@ -16,12 +16,20 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from common.errors import InputError
-from common.scene import Scene
+from hfmpc.common.errors import InputError
+from hfmpc.common.scene import Scene
 
 TIE_EPS = 1e-9          # distance == r (up to this) is unsafe, deterministically (docs/methods.md)
 NEAR_TIE_M = 1e-6       # a voxel whose safety changes if r moved by this much is reported as decided by a tie
 _SHAPE_EPS = 1e-9       # ceil(extent / h) tolerance, so 12 / 0.08 = 150.00000000000003 gives 150 cells
+
+
+def check_spacing(h: float) -> float:
+    """Validated grid spacing h in m: a finite real number > 0."""
+    if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(h) and h > 0):
+        raise InputError("h", h, "grid spacing must be a finite number > 0")
+    return float(h)
 
 
 @dataclass(frozen=True, eq=False)

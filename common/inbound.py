@@ -1,19 +1,19 @@
 """The inbound gate every service puts in front of its handlers (docs/architecture.md, "Inbound gate"): decoding
 proves a message well formed, the envelope proves it plausible, and the replay window proves it new. No Zenoh:
-`common.runtime` feeds it Zenoh samples, the log readers feed it recorded payloads with their receive times.
+`hfmpc.common.runtime` feeds it Zenoh samples, the log readers feed it recorded payloads with their receive times.
 
 Every payload is counted as `received_<topic>` (the topic-table name of its key), then passes these steps, each
 refusal counted by reason (`refused_flood`, `refused_oversize`, `malformed`, `refused_time`, `refused_replay`,
 `refused_values`) and logged rate-limited:
 1. size: the payload's length, read before any copy, at most `MAX_PAYLOAD_BYTES` (Zenoh's own
-   `max_message_size` stops bigger ones earlier, see `common.runtime`);
+   `max_message_size` stops bigger ones earlier, see `hfmpc.common.runtime`);
 2. repeat and rate: a payload whose exact bytes came on the key within the time window is a replay, refused
    before anything else costs, so that a flood of replays cannot spend the rate budget of the real messages
    (every payload's digest is kept, refused ones too: a digest can be claimed only by its own bytes); then a
    token bucket per key, refilled at `flood_factor` times the topic's nominal rate (the topic table's;
    `default_rate_hz` for topics sent on demand), holding half a second of it: a flood costs a counter increment
    per message beyond that, not a decode, so it cannot starve the service's own work of the CPU and the GIL;
-3. decode (`common.messages.decode`: types, shapes, finiteness);
+3. decode (`hfmpc.common.messages.decode`: types, shapes, finiteness);
 4. time: `stamp_ns` within ±`clock_skew_s` of the receiver's wall clock; a Pose's `capture_ns` not after
    now + `clock_skew_s` nor older than `max_age_s`; a Trajectory's `t0_ns` not after now + two planner periods
    (a plan for the far future would make every real plan look out of order) nor older than `max_age_s`;
@@ -44,14 +44,14 @@ from typing import Protocol, TypeVar
 
 import numpy as np
 
-from common.braking import braking_tail
-from common.errors import InputError
-from common.geometry import checked_workspace
-from common.limits import VehicleLimits
-from common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Trajectory, decode,
+from hfmpc.common.braking import braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import checked_workspace
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Trajectory, decode,
                              wall_clock_ns)
-from common.topics import parse
-from common.trajectory import Trajectory as Segments
+from hfmpc.common.topics import parse
+from hfmpc.common.trajectory import Trajectory as Segments
 
 PACKET_LIMIT_M = 32.767         # int16 mm: the position range of a full-state setpoint packet
 REASONS = ("flood", "oversize", "malformed", "time", "replay", "values")

@@ -5,7 +5,7 @@ import math
 import numbers
 from dataclasses import dataclass
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -5,11 +5,11 @@ the walls are extruded over z ∈ [0, 2] m. Wall line k occupies [k·pitch + mar
 axis, and the workspace ends `margin` beyond the outer walls. At h = 0.30 with r = 0.15 the wall faces sit 0.05 m
 off the voxel boundaries: every corridor keeps 3 free voxels across, and no x/y voxel is decided by the tie rule.
 
-    python -m common.maze --seed 7 --out scenes/maze.toml [--image-out scenes/maze_image.toml]
+    python -m hfmpc.common.maze --seed 7 --out scenes/maze.toml [--image-out scenes/maze_image.toml]
 
 writes the box scene and optionally the same maze as an image map (`maze.png` next to it, one pixel = 0.05 m,
 wall pixels 0, free 160, a 2×2-pixel goal mark 255). The goal and the 10 starts are chosen so that their shortest
-grid routes (the Dijkstra field of `services.field.dijkstra`) are as close as possible to 10 lengths evenly spaced
+grid routes (the Dijkstra field of `hfmpc.common.dijkstra`) are as close as possible to 10 lengths evenly spaced
 over 28.4–92.8 m, the paper's range.
 """
 from __future__ import annotations
@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import InputError
-from common.png import write_png
-from common.scene import Goal, Scene, Vehicle
+from hfmpc.common.errors import InputError
+from hfmpc.common.png import write_png
+from hfmpc.common.scene import Goal, Scene, Vehicle
 
 
 @dataclass(frozen=True)
@@ -196,8 +196,8 @@ def choose_goal_and_starts(walls: MazeWalls, layout: MazeLayout, config: MazeSce
     target within 1 m wins. Route lengths are the Dijkstra field's cost at the start voxel.
     """
     # imported here: only the offline generator needs the field code, `common` stays importable without it
-    from common.grid import build_domain
-    from services.field.dijkstra import solve_dijkstra
+    from hfmpc.common.grid import build_domain
+    from hfmpc.common.dijkstra import solve_dijkstra
 
     targets = np.linspace(config.route_min_m, config.route_max_m, config.n_starts)
     cells_x, cells_y = walls.along_x.shape[1], walls.along_y.shape[1]
@@ -254,7 +254,7 @@ def scene_toml(scene: Scene, comment: str, image: dict | None = None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m common.maze", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.common.maze", description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, required=True)
     parser.add_argument("--out", required=True, help="box scene TOML to write")
     parser.add_argument("--image-out", help="also write this image-map scene TOML (and maze.png next to it)")
@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"maze: error: {exc}", file=sys.stderr)
         return 2
     scene = maze_scene(walls, layout, config, goal, starts)
-    command = f"python -m common.maze --seed {args.seed} --cells {layout.cells_x} {layout.cells_y} --out {args.out}"
+    command = f"python -m hfmpc.common.maze --seed {args.seed} --cells {layout.cells_x} {layout.cells_y} --out {args.out}"
     if args.image_out:
         command += f" --image-out {args.image_out}"
     routes = ", ".join(f"{x:.1f}" for x in lengths)

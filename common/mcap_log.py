@@ -10,7 +10,7 @@ Layout (what `services/recorder` writes):
   the scene) and per vehicle `viz/<v>/vehicle` (PoseInFrame), `viz/<v>/goal`, `viz/<v>/planned_path`,
   `viz/<v>/executed_path` (SceneUpdate).
 
-Reading uses only the `mcap` package's readers and `common.messages.decode`, so it checks the recorder rather
+Reading uses only the `mcap` package's readers and `hfmpc.common.messages.decode`, so it checks the recorder rather
 than trusting it: `make_reader` (the summary section) for complete files, and for a file without its summary —
 a recorder killed before `finish()` — `NonSeekingReader` over the file's complete records only (the record
 framing is walked first, so the half-written record at the cut is never parsed). Messages come in file order
@@ -37,9 +37,9 @@ from mcap.records import Channel, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from common.errors import InputError
-from common.messages import MESSAGE_TYPES, Message, Pose, Trajectory, decode
-from common.topics import DEFAULT_VEHICLE, render, validate_vehicle
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import MESSAGE_TYPES, Message, Pose, Trajectory, decode
+from hfmpc.common.topics import DEFAULT_VEHICLE, render, validate_vehicle
 
 RAW_ENCODING = "msgpack"
 JSON_ENCODING = "json"
@@ -370,7 +370,7 @@ def topic_rates(path: str | os.PathLike) -> dict[str, float]:
 def messages_on(path: str | os.PathLike, key: str, message_type: type[M], gate: Any = None
                 ) -> list[tuple[int, M]]:
     """(log_time_ns, message) of every well-formed `message_type` message recorded on `key`, in file order. With
-    `gate` (a `common.inbound.InboundGate`) only those it admits at their receive time, as the receiving service's
+    `gate` (a `hfmpc.common.inbound.InboundGate`) only those it admits at their receive time, as the receiving service's
     own gate would have: a hostile message in the log is counted there, not used."""
     if message_type not in MESSAGE_TYPES:
         raise InputError("message_type", message_type, "not a message type")

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import msgpack
 import numpy as np
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 1 << 20      # no message comes near this; bigger payloads are refused before parsing

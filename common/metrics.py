@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import dynamics
-from common.errors import InputError
-from common.geometry import box_signed_distances, checked_boxes, checked_workspace, nearest_box_distance
-from common.scene import Scene
-from common.trajectory import Trajectory, polynomial_roots
+from hfmpc.common import dynamics
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_signed_distances, checked_boxes, checked_workspace, nearest_box_distance
+from hfmpc.common.scene import Scene
+from hfmpc.common.trajectory import Trajectory, polynomial_roots
 
 CLEARANCE_TOL_M = 1e-6
 _PATH_REL_TOL = 1e-12
@@ -49,7 +49,7 @@ class SuccessRule:
 
 def _trajectory(traj: object) -> Trajectory:
     if not isinstance(traj, Trajectory):
-        raise InputError("traj", type(traj).__name__, "must be a common.trajectory.Trajectory")
+        raise InputError("traj", type(traj).__name__, "must be a hfmpc.common.trajectory.Trajectory")
     return traj
 
 
@@ -292,7 +292,7 @@ def episode_metrics(traj: Trajectory, scene: Scene, rule: SuccessRule = SuccessR
     """
     traj = _trajectory(traj)
     if not isinstance(scene, Scene):
-        raise InputError("scene", type(scene).__name__, "must be a common.scene.Scene")
+        raise InputError("scene", type(scene).__name__, "must be a hfmpc.common.scene.Scene")
     geometry = dict(obstacles_lo=scene.obstacles_lo, obstacles_hi=scene.obstacles_hi,
                     workspace_min=scene.workspace_min, workspace_max=scene.workspace_max,
                     body_radius_m=scene.vehicle.body_radius)

@@ -10,8 +10,8 @@ from typing import Sequence
 
 import numpy as np
 
-from common.scene import Passage
-from common.trajectory import Trajectory
+from hfmpc.common.scene import Passage
+from hfmpc.common.trajectory import Trajectory
 
 
 def passages_crossed(traj: Trajectory, passages: Sequence[Passage], spacing_m: float = 0.01) -> list[str]:

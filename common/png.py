@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 _READ_MODES = {"L": "L", "LA": "LA", "RGB": "RGB", "RGBA": "RGBA", "P": "RGB", "1": "L"}   # as read → as returned
 _WRITE_MODES = {1: "L", 2: "LA", 3: "RGB", 4: "RGBA"}                                       # channels → mode

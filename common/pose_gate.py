@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import InputError
-from common.geometry import checked_workspace
-from common.messages import Pose, Trajectory
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import checked_workspace
+from hfmpc.common.messages import Pose, Trajectory
 
 POSE_REFUSALS = ("non_monotone", "outside_workspace", "teleport")
 
@@ -69,7 +69,7 @@ class PoseGate:
     def judge(self, pose: Pose) -> str:
         """'' and take `pose`, or the reason it is refused (one of POSE_REFUSALS)."""
         if not isinstance(pose, Pose):
-            raise InputError("pose", type(pose).__name__, "must be a common.messages.Pose")
+            raise InputError("pose", type(pose).__name__, "must be a hfmpc.common.messages.Pose")
         p = pose.position_m
         if (p < self._lo).any() or (p > self._hi).any():
             return "outside_workspace"

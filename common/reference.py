@@ -1,6 +1,6 @@
 """The executing reference (docs/architecture.md), as the planner and the validator rebuild it from accepted plans: each
 accepted plan from its t0 until the next accepted plan starts; past its horizon the braking tail of its end state
-(`common.braking`, default limits: what the streamer's buffer flies), then the tail's end position at rest (the
+(`hfmpc.common.braking`, default limits: what the streamer's buffer flies), then the tail's end position at rest (the
 hover the streamer falls back to); exact at stage boundaries (the rolled-out state itself, so that a plan starting there
 continues its predecessor bit for bit). Times are wall clock ns.
 
@@ -14,11 +14,11 @@ import numbers
 
 import numpy as np
 
-from common import dynamics
-from common.braking import BrakingTail, braking_tail
-from common.errors import InputError
-from common.messages import Trajectory
-from common.trajectory import Trajectory as Segments
+from hfmpc.common import dynamics
+from hfmpc.common.braking import BrakingTail, braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Trajectory
+from hfmpc.common.trajectory import Trajectory as Segments
 
 _BOUNDARY_TOL_S = 1e-9             # a time this close to a stage boundary is that boundary
 
@@ -46,7 +46,7 @@ def plan_state_at(plan: Trajectory, t_ns: int) -> np.ndarray:
     tail of the end state, then its end position at rest, which is what the streamer flies once a plan runs out.
     """
     if not isinstance(plan, Trajectory):
-        raise InputError("plan", type(plan).__name__, "must be a common.messages.Trajectory")
+        raise InputError("plan", type(plan).__name__, "must be a hfmpc.common.messages.Trajectory")
     if isinstance(t_ns, bool) or not isinstance(t_ns, (int, np.integer)):
         raise InputError("t_ns", t_ns, "must be an integer (wall clock ns)")
     tau = (int(t_ns) - plan.t0_ns) * 1e-9
@@ -102,7 +102,7 @@ class ReferenceHistory:
     def accept(self, plan: Trajectory) -> None:
         """`plan` replaces the reference from its t0 on (plans arrive in start order)."""
         if not isinstance(plan, Trajectory):
-            raise InputError("plan", type(plan).__name__, "must be a common.messages.Trajectory")
+            raise InputError("plan", type(plan).__name__, "must be a hfmpc.common.messages.Trajectory")
         if self._plans and plan.t0_ns < self._plans[-1].t0_ns:
             raise InputError("plan.t0_ns", plan.t0_ns,
                              f"before the start of the plan accepted last ({self._plans[-1].t0_ns})")

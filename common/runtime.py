@@ -26,10 +26,10 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from common.errors import InputError
-from common.inbound import EnvelopeConfig, InboundGate
-from common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
-from common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
+from hfmpc.common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
 
 LEASE_MS = 1000     # a stalled peer is detected after ~lease (docs/architecture.md); Zenoh's own default is 10 s
 # A link closed by the lease (a stalled peer) or by a peer's death is re-established by the side that connects,
@@ -307,7 +307,7 @@ class ServiceContext:
     counters: Counters
     log: logging.Logger
     scheduling: str = "off"          # what apply_realtime could apply: fifo, nice or off
-    gate: InboundGate | None = None  # every inbound message passes it (common.inbound)
+    gate: InboundGate | None = None  # every inbound message passes it (hfmpc.common.inbound)
     _status_seq: Iterator[int] = field(default_factory=itertools.count)
     _alive_token: Any = None
 

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import InputError
-from common.geometry import box_distances
-from common.image_map import image_goal_rectangles, image_obstacle_boxes
-from common.png import decode_png, grey_levels
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.common.image_map import image_goal_rectangles, image_obstacle_boxes
+from hfmpc.common.png import decode_png, grey_levels
 
 SCHEMA = 1
 DEFAULT_TIMEOUT_S = 60.0    # episode timeout when [episode] timeout_s is absent (docs/reference.md: structured scenes)

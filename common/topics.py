@@ -8,8 +8,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from common.errors import InputError
-from common.messages import (DirectionQuery, DirectionReply, FieldInfo, Goal, Message, Pose, Setpoint, Status,
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import (DirectionQuery, DirectionReply, FieldInfo, Goal, Message, Pose, Setpoint, Status,
                              Trajectory, Verdict)
 
 DEFAULT_VEHICLE = "cf1"

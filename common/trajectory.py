@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from common import dynamics
-from common.errors import InputError
+from hfmpc.common import dynamics
+from hfmpc.common.errors import InputError
 
 NPZ_KEYS = ("t0", "dt", "x0", "jerk")       # docs/reference.md `--traj` arrays, in this order
 _TIME_REL_EPS = 16.0 * np.finfo(np.float64).eps

@@ -17,4 +17,4 @@ for scene in arena structured3d maze; do
     fi
   done
 done
-exec "$root/.venv/bin/python" -m services.launch "$@"
+exec "$root/.venv/bin/python" -m hfmpc.services.launch "$@"

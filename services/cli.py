@@ -8,26 +8,26 @@ import argparse
 import importlib
 import sys
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 # subcommand path -> "module:function"; the function takes the parsed argparse.Namespace and returns an exit code.
 HANDLERS = {
-    ("scene", "check"): "services.cli_scene:run_check",
-    ("field", "build"): "services.field.cli:run_build",
-    ("field", "info"): "services.field.cli:run_info",
-    ("field", "query"): "services.field.cli:run_query",
-    ("sim",): "services.cli_sim:run",
-    ("plot",): "services.viz.plot_cli:run",
-    ("router",): "services.router.cli:run",
-    ("bench",): "services.experiments.cli:run",
+    ("scene", "check"): "hfmpc.services.cli_scene:run_check",
+    ("field", "build"): "hfmpc.services.field.cli:run_build",
+    ("field", "info"): "hfmpc.services.field.cli:run_info",
+    ("field", "query"): "hfmpc.services.field.cli:run_query",
+    ("sim",): "hfmpc.services.cli_sim:run",
+    ("plot",): "hfmpc.services.viz.plot_cli:run",
+    ("router",): "hfmpc.services.router.cli:run",
+    ("bench",): "hfmpc.services.experiments.cli:run",
 }
 
 # subcommands whose flags live beside their handler: command -> (module with add_arguments, help)
 EXTENSIONS = {
-    "sim": ("services.cli_sim", "one in-process episode (hf, dijkstra or ipc)"),
-    "plot": ("services.viz.plot_cli", "PNG figures of a recorded flight (MCAP)"),
-    "router": ("services.router.cli", "Zenoh router with usrpwd authentication and access control"),
-    "bench": ("services.experiments.cli", "the paper's experiments: results.json, report.md, figures"),
+    "sim": ("hfmpc.services.cli_sim", "one in-process episode (hf, dijkstra or ipc)"),
+    "plot": ("hfmpc.services.viz.plot_cli", "PNG figures of a recorded flight (MCAP)"),
+    "router": ("hfmpc.services.router.cli", "Zenoh router with usrpwd authentication and access control"),
+    "bench": ("hfmpc.services.experiments.cli", "the paper's experiments: results.json, report.md, figures"),
 }
 
 

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import InputError
-from common.geometry import clearance
-from common.grid import Domain, build_domain
-from common.scene import Scene, load_scene
-from services.field.dijkstra import solve_dijkstra
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import clearance
+from hfmpc.common.grid import Domain, build_domain
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.dijkstra import solve_dijkstra
 
 START_CLEARANCE_WARN_VOXELS = 1.0   # warn when a start is within r + this many voxels of an obstacle or face
 

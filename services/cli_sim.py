@@ -9,8 +9,8 @@ import json
 import sys
 from pathlib import Path
 
-from common.errors import InputError
-from common.flags import parse_xyz
+from hfmpc.common.errors import InputError
+from hfmpc.common.flags import parse_xyz
 
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}
 METHODS = (*FIELD_METHOD, "ipc")
@@ -30,8 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from common.grid import build_domain
-    from common.scene import load_scene
+    from hfmpc.common.grid import build_domain
+    from hfmpc.common.scene import load_scene
 
     scene = load_scene(args.scene)
     if args.method not in METHODS:
@@ -41,12 +41,12 @@ def run(args: argparse.Namespace) -> int:
     start, start_index = _start_of(scene, args)
     progress = _progress_printer(scene.timeout_s)
     if args.method == "ipc":
-        from services.planner.ipc.episode import run_ipc_episode
+        from hfmpc.services.planner.ipc.episode import run_ipc_episode
 
         build_domain(scene).require_in_omega(start, _start_name(start_index))
         result = run_ipc_episode(scene, start, start_index=start_index, progress=progress)
     else:
-        from services.planner.episode import run_episode
+        from hfmpc.services.planner.episode import run_episode
 
         field = _field_for(scene, args.method, args.field)
         build_domain(scene, field.h).require_in_omega(start, _start_name(start_index))
@@ -69,8 +69,8 @@ def _start_name(start_index: int | None) -> str:
 
 
 def _field_for(scene, method: str, path: str | None):
-    from services.field.build import build_field
-    from services.field.fieldfile import load_field
+    from hfmpc.services.field.build import build_field
+    from hfmpc.services.field.fieldfile import load_field
 
     want = FIELD_METHOD[method]
     if path is None:

@@ -2,10 +2,10 @@
 
 Everything comes from what the recorder wrote, so the summary can be recomputed from `flight.mcap` by anyone:
 - reference: the accepted plans (validator/accepted), each from its t0 until the next one starts, past its horizon
-  its braking tail and then rest (common.reference.ReferenceHistory: the rule the streamer flies);
+  its braking tail and then rest (hfmpc.common.reference.ReferenceHistory: the rule the streamer flies);
 - tracking error: |measured position − reference position at the pose's capture time| over the streamed span;
-- minimum planned clearance: exact body clearance of that reference (common.metrics.min_clearance_m);
-- success: the reference completes the goal dwell (common.metrics) and the last measured pose lies in the goal ball,
+- minimum planned clearance: exact body clearance of that reference (hfmpc.common.metrics.min_clearance_m);
+- success: the reference completes the goal dwell (hfmpc.common.metrics) and the last measured pose lies in the goal ball,
   with no measured pose of the planned span inside an obstacle or outside the workspace (body clearance ≥ 0);
 - landing: after the planned span, the final pose, whether it is on the floor, the landing counters of the
   streamer, and the closest any pose of the way down came to a box (body radius subtracted; below 0 is a
@@ -13,10 +13,10 @@ Everything comes from what the recorder wrote, so the summary can be recomputed 
 - QP solve times from the candidates' solve_ms; rejected updates from the verdicts; missed deadlines from the
   last Status counters of the planner and the streamer.
 
-Every recorded message is read through the inbound gate (`common.inbound`) at its receive time, as the services
+Every recorded message is read through the inbound gate (`hfmpc.common.inbound`) at its receive time, as the services
 read it, and the reference is built from the accepted plans the streamer flew (a setpoint names its plan; a log
 without setpoints: every accepted plan), so a hostile message in the log is counted under `refused_in_log`, never
-used or a traceback. Poses pass the pose gate too (`common.pose_gate`), as every consumer reads them: a hostile
+used or a traceback. Poses pass the pose gate too (`hfmpc.common.pose_gate`), as every consumer reads them: a hostile
 teleport in the log must not read as a collision. A real crash that throws the vehicle further than the gate
 allows shows as `pose_teleport` (and the tracking error of the poses after it) under `refused_in_log`.
 """
@@ -27,15 +27,15 @@ import logging
 
 import numpy as np
 
-from common.geometry import box_distances, clearance
-from common.inbound import EnvelopeConfig, InboundGate
-from common.mcap_log import PoseLog, accepted_plans, messages_on, poses
-from common.messages import Setpoint, Status, Trajectory, Verdict
-from common.pose_gate import PoseGate, PoseGateConfig
-from common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
-from common.reference import ReferenceHistory, plan_tail
-from common.scene import Scene
-from common.topics import render, status_key
+from hfmpc.common.geometry import box_distances, clearance
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.mcap_log import PoseLog, accepted_plans, messages_on, poses
+from hfmpc.common.messages import Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
+from hfmpc.common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
+from hfmpc.common.reference import ReferenceHistory, plan_tail
+from hfmpc.common.scene import Scene
+from hfmpc.common.topics import render, status_key
 
 
 def _stats(values: np.ndarray) -> dict[str, float | None]:

@@ -1,4 +1,4 @@
-"""`python -m services.launch` (behind `deploy/run_all.sh`): start every service of the stack as its own process on
+"""`python -m hfmpc.services.launch` (behind `deploy/run_all.sh`): start every service of the stack as its own process on
 this machine, fly the scene's start → goal in real time, write `<log>/flight.mcap` and `<log>/summary.json`, and exit
 0 on success. Ctrl-C (or any failure) stops all children cleanly.
 
@@ -24,19 +24,19 @@ from pathlib import Path
 
 import zenoh
 
-from common.errors import InputError
-from common.inbound import EnvelopeConfig, InboundGate
-from common.mcap_log import merge_logs
-from common.messages import Status
-from common.runtime import Counters, admit, guarded, zenoh_config
-from common.scene import load_scene
-from services.field.build import build_field
-from services.field.fieldfile import load_field, save_field
-from services.flight_summary import flight_summary
-from services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
-from services.supervisor import RestartPolicy, Supervisor
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.mcap_log import merge_logs
+from hfmpc.common.messages import Status
+from hfmpc.common.resources import fields_dir, runs_dir, shipped_scene
+from hfmpc.common.runtime import Counters, admit, guarded, zenoh_config
+from hfmpc.common.scene import load_scene
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import load_field, save_field
+from hfmpc.services.flight_summary import flight_summary
+from hfmpc.services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
+from hfmpc.services.supervisor import RestartPolicy, Supervisor
 
-ROOT = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
 TAKEOFF_TIMEOUT_S = 30.0    # streamer: first mocap pose, estimator, high-level take-off to the start
 SETTLE_S = 1.0              # hover in the goal after the planner reports the mission complete
@@ -100,7 +100,7 @@ class Monitor:
 def _ensure_field(scene_path: Path, method: str, field_path: Path | None) -> Path:
     scene = load_scene(scene_path)
     want = {"hf": "harmonic", "dijkstra": "dijkstra"}[method]
-    path = field_path or ROOT / "fields" / f"{scene.name}.{want}.npz"
+    path = field_path or fields_dir() / f"{scene.name}.{want}.npz"
     if path.exists():
         field = load_field(path)
         if field.meta.get("scene_hash") == scene.content_hash and field.method == want:
@@ -172,7 +172,7 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                supervise: RestartPolicy | None = None) -> tuple[bool, dict]:
     """Start the stack, wait for the mission to end (or timeout/failure/stop), stop the stack, summarise.
 
-    With `supervise`, dead services are restarted during the flight (services.supervisor; warm spares are
+    With `supervise`, dead services are restarted during the flight (hfmpc.services.supervisor; warm spares are
     prepared before the planner starts) and the summary counts the restarts; a mission that completes despite
     them is a success. Without it any unexpected exit ends the flight as a failure.
 
@@ -305,7 +305,7 @@ def _merge_segments(stack: Stack) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="run_all.sh", description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", default=str(ROOT / "scenes" / "arena.toml"))
+    parser.add_argument("--scene", default=str(shipped_scene("arena")))
     parser.add_argument("--log", help="output folder (default runs/<UTC time>)")
     parser.add_argument("--timeout", type=float, help="mission timeout in s (default: the scene's episode timeout)")
     parser.add_argument("--backend", choices=["sim", "radio"], default="sim")
@@ -327,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         scene = load_scene(scene_path)
         field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        log_dir = Path(args.log or ROOT / "runs" / stamp).resolve()
+        log_dir = Path(args.log or runs_dir() / stamp).resolve()
         timeout_s = args.timeout if args.timeout is not None else scene.timeout_s
         if not timeout_s > 0:
             raise InputError("--timeout", args.timeout, "must be > 0")

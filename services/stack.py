@@ -1,6 +1,6 @@
 """The distributed stack on one machine: which processes, with which flags, on which loopback endpoints.
 
-Used by `deploy/run_all.sh` (through services.launch) and by the process-level fault-injection tests, which kill,
+Used by `deploy/run_all.sh` (through hfmpc.services.launch) and by the process-level fault-injection tests, which kill,
 stall and restart single processes of a running stack. Imports no Zenoh: it only builds command lines and
 supervises child processes.
 
@@ -9,11 +9,11 @@ delay at open), longer than the 0.5 s the vehicle's firmware waits for setpoints
 (`Stack.prepare_spare`) is a standby process that has done the imports and warm-up already and waits for the word
 to run the service (`Stack.swap_in_spare`); it opens its Zenoh session without the scouting delay (its endpoints
 are explicit, the peers it connects to are already up). That standby process is
-`python -m services.stack spare NAME READY-FILE SERVICE-ARGS...`.
+`python -m hfmpc.services.stack spare NAME READY-FILE SERVICE-ARGS...`.
 
 Two topologies. The default is a loopback mesh of peers (every service listens on its own port and connects to
 all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (docs/architecture.md): one
-`RouterHost` per machine, its router process (`python -m services.router`) started before the services, and every
+`RouterHost` per machine, its router process (`python -m hfmpc.services.router`) started before the services, and every
 service a client of its host's router with the role config `<clients_dir>/<service>.json5`. A host may carry a
 command prefix (`ip netns exec NS`), which is how the two-host test puts ground and vehicle in network namespaces.
 """
@@ -34,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import InputError
-from common.scene import Scene
+from hfmpc.common import resources
+from hfmpc.common.errors import InputError
+from hfmpc.common.scene import Scene
 
 # Start order: the recorder first so that it sees everything; the field before its clients; the vehicle side before
 # the planner so that the first plan finds the streamer ready.
@@ -47,7 +48,6 @@ FIELD_ID = "main"
 # Zenoh settings of a spare: no scouting delay at open (the default waits 0.5 s for peers to appear).
 SPARE_ZENOH_JSON5 = "{ scouting: { delay: 0 } }\n"
 SPARE_START_TIMEOUT_S = 30.0
-REPO = Path(__file__).resolve().parents[1]
 ROUTER_PREFIX = "router@"         # Stack.procs name of a host's router: router@<host>
 
 
@@ -96,13 +96,14 @@ class Routing:
         raise InputError("routing", service, "runs on no host")
 
 
-def local_routing(port: int | None = None, deploy_dir: Path = REPO / "deploy", *, reachable: bool = False
+def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, reachable: bool = False
                   ) -> Routing:
     """Every service on this machine, through one router (deploy/router.json5) on a loopback port; `reachable`:
     the router listens on every interface at `port`, so a viz or operator on another machine can connect."""
     port = port or free_tcp_port()
     at = endpoint(port)
     listen = f"tcp/0.0.0.0:{port}" if reachable else at
+    deploy_dir = deploy_dir or resources.deploy_dir()
     host = RouterHost("local", SERVICE_ORDER, deploy_dir / "router.json5", (listen,), at)
     return Routing((host,), deploy_dir / "clients", at)
 
@@ -154,7 +155,7 @@ def log_segment_path(log_dir: Path, segment: int) -> Path:
 
 
 def service_args(config: StackConfig, name: str, segment: int = 0, zenoh_args: list[str] | None = None) -> list[str]:
-    """The flags of one service of the stack (its command line after `python -m services.<name>`); `segment`:
+    """The flags of one service of the stack (its command line after `python -m hfmpc.services.<name>`); `segment`:
     the recorder's log segment; `zenoh_args`: instead of the service's own endpoints."""
     start = np.asarray(config.scene.starts[0], dtype=np.float64)
     scene = str(config.scene_path)
@@ -221,7 +222,7 @@ def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[s
     standby = _standby_zenoh_args(config, name, generation) if name in STANDBY_SERVICES and config.routing is None \
         else None
     argv = service_args(config, name, generation if name == "recorder" else 0, standby)
-    return [*_prefix(config, name), sys.executable, "-m", "services.stack", "spare", name,
+    return [*_prefix(config, name), sys.executable, "-m", "hfmpc.services.stack", "spare", name,
             str(_spare_ready_path(config.log_dir, name)), *argv, *fast_open]
 
 
@@ -229,7 +230,7 @@ def router_command(config: StackConfig, host: RouterHost) -> list[str]:
     """The command line of `host`'s router; it touches `router_ready_path` once it listens."""
     endpoints = [arg for e in host.listen for arg in ("--listen", e)]
     endpoints += [arg for e in host.connect for arg in ("--connect", e)]
-    return [*host.command_prefix, sys.executable, "-m", "services.router", "--profile", str(host.profile),
+    return [*host.command_prefix, sys.executable, "-m", "hfmpc.services.router", "--profile", str(host.profile),
             *endpoints, "--ready-file", str(router_ready_path(config.log_dir, host))]
 
 
@@ -259,7 +260,7 @@ class Stack:
         log = open(self.config.log_dir / f"{name}.log", "ab")
         env = dict(os.environ, NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         try:
-            return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=stdin, env=env, cwd=REPO)
+            return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=stdin, env=env)
         finally:
             log.close()
 
@@ -453,8 +454,8 @@ def _spare_ready_path(log_dir: Path, name: str) -> Path:
 
 
 # What a spare runs ahead of time beyond importing the service (module, function without arguments).
-SPARE_WARM_UPS = {"crazyflie": ("services.crazyflie.buffer", "warm_up"),
-                  "recorder": ("services.recorder.recorder", "warm_up")}
+SPARE_WARM_UPS = {"crazyflie": ("hfmpc.services.crazyflie.buffer", "warm_up"),
+                  "recorder": ("hfmpc.services.recorder.recorder", "warm_up")}
 
 
 def _run_spare(name: str, ready_path: Path, service_argv: list[str]) -> int:
@@ -478,6 +479,6 @@ def _run_spare(name: str, ready_path: Path, service_argv: list[str]) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) < 4 or sys.argv[1] != "spare":
-        print("usage: python -m services.stack spare NAME READY-FILE SERVICE-ARGS...", file=sys.stderr)
+        print("usage: python -m hfmpc.services.stack spare NAME READY-FILE SERVICE-ARGS...", file=sys.stderr)
         sys.exit(2)
     sys.exit(_run_spare(sys.argv[2], Path(sys.argv[3]), sys.argv[4:]))

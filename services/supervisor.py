@@ -22,9 +22,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from common.errors import InputError
-from common.runtime import EXIT_LANDED
-from services.stack import Stack
+from hfmpc.common.errors import InputError
+from hfmpc.common.runtime import EXIT_LANDED
+from hfmpc.services.stack import Stack
 
 SUPERVISED = ("planner", "validator", "field", "recorder", "crazyflie")
 

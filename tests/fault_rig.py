@@ -1,6 +1,6 @@
 """Shared helpers of the process-level fault-injection tests (tests/test_faults_*.py, docs/architecture.md).
 
-A test flies the whole stack (services.launch.run_flight: every service its own process on loopback Zenoh, the
+A test flies the whole stack (hfmpc.services.launch.run_flight: every service its own process on loopback Zenoh, the
 arena scene) with a fault script that kills, stalls and restarts processes mid-flight, then asserts from what the
 recorder wrote. Pieces:
 - `fly`: one flight with a script; the script gets the Stack, a `Watch` (live counts of accepted plans and the
@@ -28,16 +28,16 @@ import msgpack
 import numpy as np
 import zenoh
 
-from common import dynamics
-from common.braking import BrakingTail, braking_tail
-from common.mcap_log import LIVELINESS_TOPIC, read_messages
-from common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Status, Trajectory,
+from hfmpc.common import dynamics
+from hfmpc.common.braking import BrakingTail, braking_tail
+from hfmpc.common.mcap_log import LIVELINESS_TOPIC, read_messages
+from hfmpc.common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Status, Trajectory,
                              Verdict, decode, encode, wall_clock_ns)
-from common.scene import load_scene
-from common.topics import render, status_key
-from services import launch
-from services.planner.config import PlannerConfig
-from services.stack import SERVICE_ORDER, Stack, StackConfig, endpoint
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import render, status_key
+from hfmpc.services import launch
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.stack import SERVICE_ORDER, Stack, StackConfig, endpoint
 
 REPO = Path(__file__).resolve().parents[1]
 ARENA = REPO / "scenes" / "arena.toml"
@@ -49,7 +49,7 @@ OUTAGE_S = 1.5                      # how long a killed service stays away befor
 STALL_S = 2.5
 HORIZON_S = PlannerConfig().horizon_stages * PlannerConfig().dt_s
 # When the horizon runs out the reference brakes from cruise (~1 m/s) to rest along the last plan's braking tail
-# (~0.8 s, ~0.4 m; common.braking) and holds where it ends. Stepping the reference to rest at the horizon's end
+# (~0.8 s, ~0.4 m; hfmpc.common.braking) and holds where it ends. Stepping the reference to rest at the horizon's end
 # instead made the vehicle overshoot by 6.5-12.3 cm and settle in 0.9 s. Tracking the continuous tail, it must be
 # at the hold point soon after the tail ends, and stay put.
 HOVER_SETTLE_S = 0.25               # after the tail's end (measured: within 0.6 cm of the hold by then)
@@ -221,7 +221,7 @@ def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
 # A second recorder (a witness) next to the stack's own
 
 class WitnessRecorder:
-    """`python -m services.recorder` connected to every process of a running stack, under another vehicle id so
+    """`python -m hfmpc.services.recorder` connected to every process of a running stack, under another vehicle id so
     that its Status and liveliness keys do not mix with the stack recorder's (it still records `hfmpc/**`)."""
 
     VEHICLE = "witness"
@@ -234,7 +234,7 @@ class WitnessRecorder:
         log = open(config.log_dir / "witness.log", "ab")
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "services.recorder", "--vehicle", self.VEHICLE, "--out", str(out),
+                [sys.executable, "-m", "hfmpc.services.recorder", "--vehicle", self.VEHICLE, "--out", str(out),
                  "--scene", str(config.scene_path), *mesh], stdout=log, stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL, cwd=REPO)
         finally:

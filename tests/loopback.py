@@ -5,7 +5,7 @@ import json
 
 import zenoh
 
-from services.stack import endpoint, free_tcp_port
+from hfmpc.services.stack import endpoint, free_tcp_port
 
 
 def free_endpoint() -> str:

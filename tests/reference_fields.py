@@ -1,7 +1,7 @@
 """Slow, obviously-correct references for the field code: Dijkstra costs, the two direction queries, and H solved
 as one plain linear system (no log space).
 
-Written independently of services.field (plain Python loops, scipy graph Dijkstra and spsolve), for tests.
+Written independently of hfmpc.services.field (plain Python loops, scipy graph Dijkstra and spsolve), for tests.
 """
 from __future__ import annotations
 

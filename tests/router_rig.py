@@ -10,7 +10,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.router.router import router_config
+from hfmpc.services.router.router import router_config
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"

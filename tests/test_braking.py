@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.braking import (REST_TOL, BrakingConfig, _first_grid_index, braking_jerks, braking_tail,
+from hfmpc.common.braking import (REST_TOL, BrakingConfig, _first_grid_index, braking_jerks, braking_tail,
                             braking_tail_reference, limit_ratios)
-from common.errors import InputError
-from common.limits import VehicleLimits
-from common.trajectory import Trajectory
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.trajectory import Trajectory
 
 LIMITS = VehicleLimits()
 CONFIG = BrakingConfig()
@@ -34,7 +34,7 @@ def in_certified_set(v: np.ndarray, a: np.ndarray, limits: VehicleLimits = LIMIT
         speed + accel ** 2 / (2.0 * limits.j_max_mps3) <= limits.v_max_mps - CERTIFIED_MARGIN_MPS
 
 
-# --- the slow reference: every grid T, jerks from a linear solve, exact extrema from common.trajectory ------------
+# --- the slow reference: every grid T, jerks from a linear solve, exact extrema from hfmpc.common.trajectory ------------
 def reference_tail_ratio(x: np.ndarray, stage_s: float, limits: VehicleLimits) -> tuple[float, Trajectory]:
     v0, a0 = x[3:6], x[6:9]
     t = stage_s

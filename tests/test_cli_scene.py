@@ -10,9 +10,9 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from common.grid import build_domain
-from common.scene import load_scene
-from services.cli import main
+from hfmpc.common.grid import build_domain
+from hfmpc.common.scene import load_scene
+from hfmpc.services.cli import main
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -20,17 +20,17 @@ from cflib.crazyflie.supervisor import Supervisor
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.utils.callbacks import Caller
 
-from common import runtime as rt
-from common.errors import InputError
-from common.messages import Pose
-from services.crazyflie.backends import (HAND_BACK_VALID_MS, RADIO_PARAMETERS, VARIANCE_VARIABLES, LinkError,
+from hfmpc.common import runtime as rt
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Pose
+from hfmpc.services.crazyflie.backends import (HAND_BACK_VALID_MS, RADIO_PARAMETERS, VARIANCE_VARIABLES, LinkError,
                                          RadioBackend, SimBackend, check_uri, make_backend)
-from services.crazyflie.buffer import ReferenceSample
-from services.crazyflie.setpoints import full_state_arguments, make_setpoint
-from services.crazyflie.streamer import FlightConfig, Streamer
-from services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
+from hfmpc.services.crazyflie.buffer import ReferenceSample
+from hfmpc.services.crazyflie.setpoints import full_state_arguments, make_setpoint
+from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
+from hfmpc.services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
                                      NotifySetpointStop, decode_datagram)
-from services.mocap_sim.udp import DatagramReceiver
+from hfmpc.services.mocap_sim.udp import DatagramReceiver
 
 URI = "radio://0/80/2M/E7E7E7E7E7"
 

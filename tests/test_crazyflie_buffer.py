@@ -1,7 +1,7 @@
 """The validated trajectory buffer: new plans replace the future from their start time; non-continuous, stale,
 out-of-order and unpackable plans are refused; after the horizon the braking tail (continuous, within the vehicle
 limits) and then the hold at rest (and the hold before the first plan); samples against
-`common.trajectory.Trajectory.sample` and `common.braking.braking_tail`."""
+`hfmpc.common.trajectory.Trajectory.sample` and `hfmpc.common.braking.braking_tail`."""
 from __future__ import annotations
 
 import json
@@ -14,12 +14,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.braking import BrakingConfig, braking_tail
-from common.errors import InputError
-from common.limits import VehicleLimits
-from common.messages import Trajectory as PlanMessage
-from common.trajectory import Trajectory
-from services.crazyflie.buffer import MODES, REJECT_REASONS, BufferConfig, TrajectoryBuffer
+from hfmpc.common.braking import BrakingConfig, braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.messages import Trajectory as PlanMessage
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.crazyflie.buffer import MODES, REJECT_REASONS, BufferConfig, TrajectoryBuffer
 
 EPOCH_NS = 1_700_000_000_000_000_000
 START = np.array([0.5, 0.5, 0.8])
@@ -332,12 +332,12 @@ def test_bad_arguments_are_refused():
 
 
 # Kernels a plan needs that are entered from Python (the others are inlined into them).
-ENTRY_KERNELS = (("services.validator.validate", "_stage_box_margins"), ("common.dynamics", "_rollout"),
-                 ("common._braking_kernels", "_search_stage"), ("common.trajectory", "_batch_max"))
+ENTRY_KERNELS = (("hfmpc.common.validate", "_stage_box_margins"), ("hfmpc.common.dynamics", "_rollout"),
+                 ("hfmpc.common._braking_kernels", "_search_stage"), ("hfmpc.common.trajectory", "_batch_max"))
 
 
-@pytest.mark.parametrize("warm_up", ["services.crazyflie.buffer:warm_up()",
-                                     "common.inbound:warm_up_value_checks(EnvelopeConfig())"])
+@pytest.mark.parametrize("warm_up", ["hfmpc.services.crazyflie.buffer:warm_up()",
+                                     "hfmpc.common.inbound:warm_up_value_checks(EnvelopeConfig())"])
 def test_warm_up_loads_every_kernel_a_plan_needs(warm_up):
     """In a fresh interpreter (this one has run them all): a kernel loaded lazily at the first real plan stalls the
     100 Hz tick, or the recorder's writer, for tens of ms."""
@@ -345,7 +345,7 @@ def test_warm_up_loads_every_kernel_a_plan_needs(warm_up):
     wanted = ENTRY_KERNELS[1:3] if "inbound" in module else ENTRY_KERNELS
     code = "\n".join([
         "import importlib, json",
-        "from common.inbound import EnvelopeConfig",
+        "from hfmpc.common.inbound import EnvelopeConfig",
         f"from {module} import {call.split('(')[0]}",
         call,
         f"print(json.dumps([len(getattr(importlib.import_module(m), k).signatures) for m, k in {list(wanted)!r}]))"])

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from common.errors import InputError
-from services.crazyflie.flatness import (GRAVITY_MPS2, attitude_and_rates, body_frame, quaternion_from_matrix,
+from hfmpc.common.errors import InputError
+from hfmpc.common.flatness import (GRAVITY_MPS2, attitude_and_rates, body_frame, quaternion_from_matrix,
                                          thrust_vector)
 
 G = GRAVITY_MPS2

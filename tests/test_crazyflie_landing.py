@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.validator.landing import column_clearance
-from services.validator.validate import ValidatorGeometry
+from hfmpc.common.landing import column_clearance
+from hfmpc.common.validate import ValidatorGeometry
 from test_crazyflie_streamer import START, ClosedLoop, straight_move
 
 R = 0.15

@@ -15,16 +15,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import runtime as rt
-from common.errors import InputError
-from common.messages import Pose
-from services.crazyflie.backends import LinkCrazyflie, SimBackend
-from services.mocap_sim import crtp
-from services.mocap_sim.firmware import Firmware
-from services.mocap_sim.mocap import MocapConfig, MotionCapture
-from services.mocap_sim.service import FRAMES_MATCHED, VehicleSim
-from services.mocap_sim.simulator import Simulator
-from services.mocap_sim.udp import DatagramReceiver
+from hfmpc.common import runtime as rt
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Pose
+from hfmpc.services.crazyflie.backends import LinkCrazyflie, SimBackend
+from hfmpc.services.mocap_sim import crtp
+from hfmpc.services.mocap_sim.firmware import Firmware
+from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.service import FRAMES_MATCHED, VehicleSim
+from hfmpc.services.mocap_sim.simulator import Simulator
+from hfmpc.services.mocap_sim.udp import DatagramReceiver
 from loopback import free_endpoint, listening_session
 from test_crazyflie_process import Received, free_udp_port
 
@@ -175,11 +175,11 @@ def test_the_streamer_forwards_every_pose_it_receives_to_the_simulated_vehicle(t
     logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("mocap_sim", "crazyflie")}
     procs = {
         "mocap_sim": subprocess.Popen(
-            [sys.executable, "-m", "services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial", "1.5,1.5,0",
+            [sys.executable, "-m", "hfmpc.services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial", "1.5,1.5,0",
              "--link-log", str(link_log), "--listen", sim_at, "--connect", own, "--log-level", "info"],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["mocap_sim"]),
         "crazyflie": subprocess.Popen(
-            [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
+            [sys.executable, "-m", "hfmpc.services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
              "--start", "1.5,1.5,0.8", "--takeoff-duration", "1.0", "--connect", own, "--connect", sim_at,  # clear of every box
              "--log-level", "info"],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["crazyflie"]),
@@ -254,7 +254,7 @@ def test_real_datagrams_carry_kernel_timestamps():
 
 @pytest.mark.parametrize("spin_ms", ["-1", "10", "nan"])
 def test_a_bad_spin_is_one_line_and_exit_2(spin_ms, capsys):
-    from services.crazyflie.__main__ import main
+    from hfmpc.services.crazyflie.__main__ import main
     code = main(["--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--start", "0.5,0.5,0.8", f"--spin-ms={spin_ms}"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--spin-ms" in err[0]

@@ -1,4 +1,4 @@
-"""`python -m services.mocap_sim` and `python -m services.crazyflie --backend sim` as real processes on loopback
+"""`python -m hfmpc.services.mocap_sim` and `python -m hfmpc.services.crazyflie --backend sim` as real processes on loopback
 Zenoh (scouting off, explicit free ports) and a free UDP port: the test publishes an accepted plan and watches the
 poses — the simulated vehicle takes off, follows the plan, hovers when its horizon runs out — then kills the
 streamer with SIGKILL and watches the simulated firmware level out after 0.5 s and cut the motors after 2 s."""
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.messages import Pose, Setpoint, Status, Trajectory, decode, encode
-from common.trajectory import Trajectory as Reference
+from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, decode, encode
+from hfmpc.common.trajectory import Trajectory as Reference
 from loopback import listening_session
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,11 +63,11 @@ class Vehicle:
         self.logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("mocap_sim", "crazyflie")}
         common = ["--log-level", "info"]
         self.mocap_sim = subprocess.Popen(
-            [sys.executable, "-m", "services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial=-1.5,1.5,0",
+            [sys.executable, "-m", "hfmpc.services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial=-1.5,1.5,0",
              "--listen", sim_endpoint, "--connect", self.endpoint, *common],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=self.logs["mocap_sim"])
         self.crazyflie = subprocess.Popen(
-            [sys.executable, "-m", "services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
+            [sys.executable, "-m", "hfmpc.services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
              f"--start={','.join(map(str, START))}", "--takeoff-duration", str(takeoff_s), "--land-duration",
              str(land_s), "--connect", self.endpoint,
              "--connect", sim_endpoint, *common],
@@ -210,10 +210,10 @@ def test_sigterm_lands_the_vehicle_and_exits_cleanly(tmp_path):
 
 @pytest.mark.process
 @pytest.mark.parametrize("module, argv, fragment", [
-    ("services.crazyflie", ["--backend", "sim", "--scene", "scenes/arena.toml", "--start", "1,2"], "--start"),
-    ("services.crazyflie", ["--backend", "sim", "--scene", "scenes/arena.toml", "--start", "0,0,1", "--uri", "radio://0/80/2M"], "--uri"),
-    ("services.mocap_sim", ["--initial", "0,0,-1"], "floor"),
-    ("services.mocap_sim", ["--blackout", "3"], "--blackout"),
+    ("hfmpc.services.crazyflie", ["--backend", "sim", "--scene", "scenes/arena.toml", "--start", "1,2"], "--start"),
+    ("hfmpc.services.crazyflie", ["--backend", "sim", "--scene", "scenes/arena.toml", "--start", "0,0,1", "--uri", "radio://0/80/2M"], "--uri"),
+    ("hfmpc.services.mocap_sim", ["--initial", "0,0,-1"], "floor"),
+    ("hfmpc.services.mocap_sim", ["--blackout", "3"], "--blackout"),
 ])
 def test_bad_flags_exit_2_with_one_line(module, argv, fragment):
     proc = subprocess.run([sys.executable, "-m", module, *argv], cwd=REPO, capture_output=True, text=True,

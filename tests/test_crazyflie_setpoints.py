@@ -11,12 +11,12 @@ from cflib.crazyflie.commander import Commander
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from common.messages import Setpoint
-from services.crazyflie.buffer import ReferenceSample
-from services.crazyflie.flatness import attitude_and_rates, quaternion_from_matrix
-from services.crazyflie.setpoints import full_state_arguments, make_setpoint, orientation_xyzw
-from services.mocap_sim.crtp import FullStateSetpoint, decode_datagram
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Setpoint
+from hfmpc.services.crazyflie.buffer import ReferenceSample
+from hfmpc.common.flatness import attitude_and_rates, quaternion_from_matrix
+from hfmpc.services.crazyflie.setpoints import full_state_arguments, make_setpoint, orientation_xyzw
+from hfmpc.services.mocap_sim.crtp import FullStateSetpoint, decode_datagram
 
 T_NS = 1_700_000_000_123_456_789
 

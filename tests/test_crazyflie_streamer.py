@@ -11,17 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import runtime as rt
-from common.errors import InputError
-from common.messages import Trajectory as PlanMessage
-from common.scene import load_scene
-from common.trajectory import Trajectory
-from services.crazyflie.backends import SimBackend
-from services.crazyflie.streamer import FlightConfig, Streamer
-from services.mocap_sim.mocap import MocapConfig, MotionCapture
-from services.mocap_sim.service import VehicleSim
-from services.mocap_sim.simulator import Simulator
-from services.validator.validate import ValidatorGeometry
+from hfmpc.common import runtime as rt
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Trajectory as PlanMessage
+from hfmpc.common.scene import load_scene
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.crazyflie.backends import SimBackend
+from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
+from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.service import VehicleSim
+from hfmpc.services.mocap_sim.simulator import Simulator
+from hfmpc.common.validate import ValidatorGeometry
 
 WALL0_NS = 1_700_000_000_000_000_000
 START = (0.5, 0.5, 0.8)

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 from reference_fields import no_corner_cutting_edges, reference_dijkstra_cost
-from services.field.dijkstra import solve_dijkstra
+from hfmpc.common.dijkstra import solve_dijkstra
 
 H = 0.25
 

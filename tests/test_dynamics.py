@@ -1,11 +1,11 @@
-"""common.dynamics: the compiled rollout against `step` applied stage after stage (its reference), bit for bit, and
+"""hfmpc.common.dynamics: the compiled rollout against `step` applied stage after stage (its reference), bit for bit, and
 analytic cases of the triple integrator."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from common import dynamics
+from hfmpc.common import dynamics
 
 
 def stepped(x0, jerks, dt):

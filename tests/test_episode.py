@@ -8,17 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.braking import braking_tail
-from common.errors import InputError
-from common.metrics import episode_metrics
-from common.scene import load_scene
-from common.trajectory import Trajectory
-from services.cli import main
-from services.field.build import build_field
-from services.field.fieldfile import save_field
-from common.limits import VehicleLimits
-from services.planner.episode import EpisodeConfig, run_episode
-from services.validator.validate import ValidatorConfig
+from hfmpc.common.braking import braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.metrics import episode_metrics
+from hfmpc.common.scene import load_scene
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.cli import main
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import save_field
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.services.planner.episode import EpisodeConfig, run_episode
+from hfmpc.common.validate import ValidatorConfig
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 STRUCTURED_SAMPLE = (0, 21, 49)

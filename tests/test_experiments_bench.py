@@ -11,10 +11,10 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from services.experiments.cli import add_arguments, run
-from services.experiments.bench import BenchOptions
-from services.experiments.jobs import episode_paths
+from hfmpc.common.errors import InputError
+from hfmpc.services.experiments.cli import add_arguments, run
+from hfmpc.services.experiments.bench import BenchOptions
+from hfmpc.services.experiments.jobs import episode_paths
 
 RESULT_KEYS = {"schema", "command", "created_utc", "wall_s", "machine", "versions", "options", "notes", "errors",
                "figures", "suite_wall_s", "structured", "maze", "flight"}

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.metrics import path_length_m
-from common.scene import load_scene
-from services.experiments.jobs import (ExperimentConfig, Job, episode_paths, load_trajectory, make_jobs, run_job,
+from hfmpc.common.errors import InputError
+from hfmpc.common.metrics import path_length_m
+from hfmpc.common.scene import load_scene
+from hfmpc.services.experiments.jobs import (ExperimentConfig, Job, episode_paths, load_trajectory, make_jobs, run_job,
                                        run_jobs)
-from services.planner.episode import EpisodeConfig
+from hfmpc.services.planner.episode import EpisodeConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 ARENA = ROOT / "scenes" / "arena.toml"

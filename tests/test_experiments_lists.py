@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from common.errors import InputError
-from services.experiments.lists import parse_index_list
+from hfmpc.common.errors import InputError
+from hfmpc.services.experiments.lists import parse_index_list
 
 
 @pytest.mark.parametrize("text, expected", [

@@ -1,4 +1,4 @@
-"""services.experiments.stats against hand-computed cases and a slow pure-Python type-7 quantile."""
+"""hfmpc.services.experiments.stats against hand-computed cases and a slow pure-Python type-7 quantile."""
 from __future__ import annotations
 
 import math
@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from services.experiments.stats import paired_differences, percentiles, quartiles
+from hfmpc.common.errors import InputError
+from hfmpc.services.experiments.stats import paired_differences, percentiles, quartiles
 
 
 def reference_quantile(values: list[float], p: float) -> float:

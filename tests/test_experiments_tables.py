@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from common.scene import load_scene
-from services.experiments.jobs import EpisodeRecord, Job
-from services.experiments.report import structured_comparison, structured_section
-from services.experiments.structured import summarise_structured
+from hfmpc.common.scene import load_scene
+from hfmpc.services.experiments.jobs import EpisodeRecord, Job
+from hfmpc.services.experiments.report import structured_comparison, structured_section
+from hfmpc.services.experiments.structured import summarise_structured
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = load_scene(ROOT / "scenes" / "structured3d.toml")
@@ -87,9 +87,9 @@ def test_structured_figures_draw_the_different_and_same_passage_cases(summary, t
     import matplotlib.image
     import numpy as np
 
-    from common.trajectory import Trajectory
-    from services.experiments.figures import structured_figures
-    from services.experiments.jobs import episode_paths
+    from hfmpc.common.trajectory import Trajectory
+    from hfmpc.services.experiments.figures import structured_figures
+    from hfmpc.services.experiments.jobs import episode_paths
 
     for method in ("hf", "dijkstra"):
         for i in range(5):

@@ -1,4 +1,4 @@
-"""The fault-injection hooks of services.stack without a flight: the start order is checked, a process killed on
+"""The fault-injection hooks of hfmpc.services.stack without a flight: the start order is checked, a process killed on
 purpose is no unexpected exit and restarts (real services, alone), and a spare process gets ready and leaves
 quietly when it is not used."""
 from __future__ import annotations
@@ -9,9 +9,9 @@ import time
 
 import pytest
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 from fault_rig import REPO, arena_config
-from services.stack import SERVICE_ORDER, Stack, spare_command
+from hfmpc.services.stack import SERVICE_ORDER, Stack, spare_command
 
 
 def test_the_start_order_must_be_an_ordering_of_the_services(tmp_path):
@@ -57,7 +57,7 @@ def test_an_unused_spare_gets_ready_and_exits_cleanly(tmp_path):
 
 
 def test_a_spare_of_an_unknown_service_is_refused(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "services.stack", "spare", "nonsense", str(tmp_path / "r")],
+    result = subprocess.run([sys.executable, "-m", "hfmpc.services.stack", "spare", "nonsense", str(tmp_path / "r")],
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "unknown service 'nonsense'" in result.stderr
     assert not (tmp_path / "r").exists()

@@ -1,5 +1,5 @@
 """docs/architecture.md, the vehicle side and the log: one real flight of the whole stack (arena, every service its own
-process) with a witness recorder (a second `services.recorder` process) next to the stack's own.
+process) with a witness recorder (a second `hfmpc.services.recorder` process) next to the stack's own.
 1. Mid-flight the streamer (crazyflie) is killed (-9) and a prepared spare takes over within 0.5 s: streaming
    resumes before the simulated firmware's watchdog levels out, and the mission goes on.
 2. Later the stack's recorder is killed (-9) mid-flight: its file reads back up to ≤ 1 s before the kill, and
@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.mcap_log import is_complete
-from common.messages import Message, wall_clock_ns
+from hfmpc.common.mcap_log import is_complete
+from hfmpc.common.messages import Message, wall_clock_ns
 from fault_rig import SETPOINT_GAP_MAX_S, Fault, Recording, WitnessRecorder, fly
-from services.flight_summary import flight_summary
+from hfmpc.services.flight_summary import flight_summary
 
 pytestmark = pytest.mark.process
 

@@ -1,4 +1,4 @@
-"""`hfmpc field build|info|query` end to end through services.cli.main on a tiny scene written here."""
+"""`hfmpc field build|info|query` end to end through hfmpc.services.cli.main on a tiny scene written here."""
 from __future__ import annotations
 
 import hashlib
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from services.cli import main
-from services.field.fieldfile import load_field
+from hfmpc.services.cli import main
+from hfmpc.services.field.fieldfile import load_field
 from scene_texts import TINY_SCENE
 
 START = [0.3, 0.3, 0.4]

@@ -1,4 +1,4 @@
-"""Field service: the FieldServer library (bytes in, bytes out) and `python -m services.field` as a real process
+"""Field service: the FieldServer library (bytes in, bytes out) and `python -m hfmpc.services.field` as a real process
 on loopback Zenoh, queried through FieldClient."""
 from __future__ import annotations
 
@@ -16,14 +16,14 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import runtime as rt
-from common.errors import InputError
-from common.messages import DirectionQuery, DirectionReply, FieldInfo, Status, decode, encode
-from common.scene import load_scene
-from services.field.build import build_field
-from services.field.client import FieldClient, FieldQueryError
-from services.field.fieldfile import Field, load_field, save_field
-from services.field.service import FieldServer, load_fields, parse_field_spec
+from hfmpc.common import runtime as rt
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import DirectionQuery, DirectionReply, FieldInfo, Status, decode, encode
+from hfmpc.common.scene import load_scene
+from hfmpc.services.field.build import build_field
+from hfmpc.common.field_client import FieldClient, FieldQueryError
+from hfmpc.services.field.fieldfile import Field, load_field, save_field
+from hfmpc.services.field.service import FieldServer, load_fields, parse_field_spec
 from loopback import free_endpoint, listening_session
 from scene_texts import TINY_SCENE
 
@@ -154,14 +154,14 @@ def test_field_specs(field_files, tmp_path):
 # ---------------------------------------------------------------------------------------------------- process
 
 class FieldProcess:
-    """`python -m services.field` connecting to a test session that listens on a fresh loopback port (the other
+    """`python -m hfmpc.services.field` connecting to a test session that listens on a fresh loopback port (the other
     way round, the test would wait for Zenoh's connect retry while the service starts)."""
 
     def __init__(self, specs: list[str], vehicle: str = "cf1"):
         self.endpoint = free_endpoint()
         self.session = listening_session(self.endpoint)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.field", *sum((["--field", s] for s in specs), []),
+            [sys.executable, "-m", "hfmpc.services.field", *sum((["--field", s] for s in specs), []),
              "--connect", self.endpoint, "--vehicle", vehicle, "--log-level", "warning"],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.alive: list[str] = []
@@ -253,7 +253,7 @@ def test_process_exits_cleanly_on_signal(service, signum):
 
 @pytest.mark.process
 def test_stalled_process_loses_its_liveliness_after_the_short_lease(service):
-    """SIGSTOP keeps the socket open: only the 1 s lease (common.runtime.LEASE_MS) reveals the stall."""
+    """SIGSTOP keeps the socket open: only the 1 s lease (hfmpc.common.runtime.LEASE_MS) reveals the stall."""
     service.proc.send_signal(signal.SIGSTOP)
     try:
         t0 = time.monotonic()
@@ -271,7 +271,7 @@ def test_stalled_process_loses_its_liveliness_after_the_short_lease(service):
 def test_process_bad_field_file_exits_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a field")
-    proc = subprocess.run([sys.executable, "-m", "services.field", "--field", f"x={bad}"], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", "hfmpc.services.field", "--field", f"x={bad}"], cwd=REPO,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from services.field.dijkstra import solve_dijkstra
-from services.field.fieldfile import Field, _canonical_json, _checksum, load_field, save_field
-from services.field.query import dijkstra_directions, harmonic_directions
+from hfmpc.common.errors import InputError
+from hfmpc.common.dijkstra import solve_dijkstra
+from hfmpc.services.field.fieldfile import Field, _canonical_json, _checksum, load_field, save_field
+from hfmpc.services.field.query import dijkstra_directions, harmonic_directions
 
 ORIGIN = np.array([0.0, -1.5, 0.25])
 H = 0.125

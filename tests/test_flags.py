@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.flags import parse_xyz
+from hfmpc.common.errors import InputError
+from hfmpc.common.flags import parse_xyz
 
 
 def test_three_numbers_make_a_point():

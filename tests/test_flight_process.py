@@ -1,6 +1,6 @@
 """One real distributed flight (docs/architecture.md): every service of the stack as its own process on loopback Zenoh, the
-arena flown start → goal through `services.launch.run_flight`, shared by the tests of this module. Checked from the
-outside: the summary, the MCAP log read back with `common.mcap_log` (the mcap package's own readers), the nominal
+arena flown start → goal through `hfmpc.services.launch.run_flight`, shared by the tests of this module. Checked from the
+outside: the summary, the MCAP log read back with `hfmpc.common.mcap_log` (the mcap package's own readers), the nominal
 rate of every topic the flight uses, the Foxglove channels, exit codes, and a replay of the planner's candidates from
 that log (tests/test_replay.py)."""
 from __future__ import annotations
@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.mcap_log import VIZ_SCENE_TOPIC, channels, is_complete, read_messages, viz_topic
-from common.scene import load_scene
-from common.topics import TOPICS, render, status_key
-from services.field.build import build_field
-from services.field.fieldfile import save_field
-from services.launch import run_flight
-from services.stack import SERVICE_ORDER, StackConfig
+from hfmpc.common.mcap_log import VIZ_SCENE_TOPIC, channels, is_complete, read_messages, viz_topic
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import TOPICS, render, status_key
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import save_field
+from hfmpc.services.launch import run_flight
+from hfmpc.services.stack import SERVICE_ORDER, StackConfig
 from test_replay import assert_replays, load_flight_log
 
 pytestmark = pytest.mark.process

@@ -1,4 +1,4 @@
-"""services.flight_summary on synthetic MCAP logs written by the real recorder (McapRecorder): known plans (a
+"""hfmpc.services.flight_summary on synthetic MCAP logs written by the real recorder (McapRecorder): known plans (a
 constant-velocity reference, p(t) = p0 + v·t, chained plan to plan), poses displaced from it by known errors, known
 verdicts, QP times and Status counters → exact tracking error, rejected counts, QP stats, missed deadlines; a pose
 inside an obstacle → collision."""
@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.geometry import clearance
-from common.messages import Pose, Status, Trajectory, Verdict, encode
-from common.reference import plan_tail
-from common.scene import Scene, load_scene
-from common.topics import render, status_key
-from services.flight_summary import flight_summary
-from services.recorder.recorder import McapRecorder
+from hfmpc.common.geometry import clearance
+from hfmpc.common.messages import Pose, Status, Trajectory, Verdict, encode
+from hfmpc.common.reference import plan_tail
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.topics import render, status_key
+from hfmpc.services.flight_summary import flight_summary
+from hfmpc.services.recorder.recorder import McapRecorder
 
 ARENA = Path(__file__).resolve().parents[1] / "scenes" / "arena.toml"
 EPOCH_NS = 1_800_000_000_000_000_000

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.geometry import box_distances, workspace_face_distance
-from common.grid import Domain, VoxelGrid, build_domain
-from common.scene import Goal, Scene, Vehicle, load_scene
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances, workspace_face_distance
+from hfmpc.common.grid import Domain, VoxelGrid, build_domain
+from hfmpc.common.scene import Goal, Scene, Vehicle, load_scene
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -12,9 +12,9 @@ import scipy.sparse.linalg as spla
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from services.field import harmonic
-from services.field.harmonic import HarmonicSolution, solve_harmonic, solve_log_laplace
+from hfmpc.common.errors import InputError
+from hfmpc.services.field import harmonic
+from hfmpc.services.field.harmonic import HarmonicSolution, solve_harmonic, solve_log_laplace
 
 SOLVERS = ("reference", "fast")
 STEPS = ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))

@@ -11,7 +11,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.special import logsumexp
 
-from services.field import _harmonic_kernels as K
+from hfmpc.services.field import _harmonic_kernels as K
 
 LOG6 = math.log(6.0)
 STEPS = ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1))   # kernel direction order d = 0..5

@@ -20,13 +20,13 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.geometry import clearance
-from common.messages import MAX_PAYLOAD_BYTES, wall_clock_ns
-from common.topics import render, status_key
+from hfmpc.common.geometry import clearance
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, wall_clock_ns
+from hfmpc.common.topics import render, status_key
 from fault_rig import Recording, assert_flight_succeeded, fly
 from router_rig import open_client
-from services import launch
-from services.stack import ROUTER_PREFIX, SERVICE_ORDER, local_routing
+from hfmpc.services import launch
+from hfmpc.services.stack import ROUTER_PREFIX, SERVICE_ORDER, local_routing
 
 pytestmark = pytest.mark.process
 

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from common.image_map import image_goal_rectangles, image_obstacle_boxes, pixel_rectangles
+from hfmpc.common.image_map import image_goal_rectangles, image_obstacle_boxes, pixel_rectangles
 
 
 def _coverage(rects: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

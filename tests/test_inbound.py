@@ -1,4 +1,4 @@
-"""The inbound gate (common.inbound) and the pose gate (common.pose_gate): every hostile value of the safety
+"""The inbound gate (hfmpc.common.inbound) and the pose gate (hfmpc.common.pose_gate): every hostile value of the safety
 envelope is refused with its reason counted, and nothing refused latches the stream behind it."""
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from common.inbound import EnvelopeConfig, InboundGate, check_time, check_values
-from common.messages import MAX_PAYLOAD_BYTES, Goal, Pose, Setpoint, Trajectory, encode
-from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
-from common.runtime import Counters
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate, check_time, check_values
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Goal, Pose, Setpoint, Trajectory, encode
+from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
+from hfmpc.common.runtime import Counters
 
 NOW_NS = 1_800_000_000_000_000_000
 WS_MIN, WS_MAX = (-2.0, -2.0, 0.0), (2.0, 2.0, 2.0)

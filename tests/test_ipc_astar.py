@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.grid import build_domain
-from common.scene import load_scene
-from services.field.dijkstra import solve_dijkstra
-from services.planner.ipc.astar import astar_route, astar_voxels
+from hfmpc.common.errors import InputError
+from hfmpc.common.grid import build_domain
+from hfmpc.common.scene import load_scene
+from hfmpc.common.dijkstra import solve_dijkstra
+from hfmpc.services.planner.ipc.astar import astar_route, astar_voxels
 
 H = 0.25
 SCENES = Path(__file__).resolve().parents[1] / "scenes"

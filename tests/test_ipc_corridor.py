@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.geometry import box_distances
-from common.scene import load_scene
-from services.planner.ipc.config import IpcConfig
-from services.planner.ipc.corridor import build_corridors
-from services.planner.ipc.episode import plan_corridors
-from services.planner.ipc.simplify import segments_clear, shortcut, split_long
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.common.scene import load_scene
+from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.ipc.corridor import build_corridors
+from hfmpc.services.planner.ipc.episode import plan_corridors
+from hfmpc.services.planner.ipc.simplify import segments_clear, shortcut, split_long
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 WS_MIN, WS_MAX = np.zeros(3), np.array([6.0, 4.0, 3.0])

@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.metrics import episode_metrics
-from common.scene import load_scene
-from common.trajectory import Trajectory
-from services import cli_sim
-from services.field.build import build_field
-from services.planner.episode import run_episode
-from services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
+from hfmpc.common.errors import InputError
+from hfmpc.common.metrics import episode_metrics
+from hfmpc.common.scene import load_scene
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services import cli_sim
+from hfmpc.services.field.build import build_field
+from hfmpc.services.planner.episode import run_episode
+from hfmpc.services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 STRUCTURED_SAMPLE = (0, 21, 49)         # by index: spread over zone A in y and z
@@ -119,7 +119,7 @@ def test_run_ipc_episode_rejects_bad_input(structured):
 
 
 def _maze_first_solve(config: "IpcConfig"):
-    from services.planner.ipc.episode import IpcController, plan_corridors
+    from hfmpc.services.planner.ipc.episode import IpcController, plan_corridors
     scene = load_scene(SCENES / "maze.toml")
     start = np.asarray(scene.starts[0], dtype=np.float64)
     controller = IpcController(plan_corridors(scene, start, config), config, IpcEpisodeConfig().limits)
@@ -129,7 +129,7 @@ def _maze_first_solve(config: "IpcConfig"):
 def test_from_rest_the_reference_ramps_up_and_the_first_solve_is_feasible():
     """Maze start 0: the path turns 1.24 m from the start. A reference at cruise from the first instant put the
     last stages in the next corridor, out of reach from rest (OSQP: primal infeasible, no plan at all)."""
-    from services.planner.ipc.config import IpcConfig
+    from hfmpc.services.planner.ipc.config import IpcConfig
     config = IpcConfig()
     controller, (solution, assignment) = _maze_first_solve(config)
     assert solution.ok, solution.status
@@ -140,7 +140,7 @@ def test_from_rest_the_reference_ramps_up_and_the_first_solve_is_feasible():
 
 
 def test_a_solve_that_cannot_reach_its_next_corridor_stays_in_the_current_one():
-    from services.planner.ipc.config import IpcConfig
+    from hfmpc.services.planner.ipc.config import IpcConfig
     unramped = IpcConfig(reference_ramp_mps2=1e9)           # the reference runs at cruise from rest
     controller, (solution, assignment) = _maze_first_solve(unramped)
     intended = controller.reference.segment_of(controller.reference.ahead(0.0, 15, 0.1)[1:])

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from common.dynamics import rollout, stage_control_points, step
-from common.errors import InputError
-from common.limits import VehicleLimits
-from common.scene import load_scene
-from services.planner.ipc import mpc as mpc_module
-from services.planner.ipc.config import IpcConfig
-from services.planner.ipc.episode import IpcController, plan_corridors
+from hfmpc.common.dynamics import rollout, stage_control_points, step
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.scene import load_scene
+from hfmpc.services.planner.ipc import mpc as mpc_module
+from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.ipc.episode import IpcController, plan_corridors
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 LIMITS = VehicleLimits()

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from common.geometry import box_distances
-from services.planner.ipc.simplify import (prune_collinear, route_polyline, segment_box_closest, segments_clear,
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.services.planner.ipc.simplify import (prune_collinear, route_polyline, segment_box_closest, segments_clear,
                                            shortcut, split_long)
 
 WS_MIN, WS_MAX = np.zeros(3), np.array([6.0, 4.0, 3.0])

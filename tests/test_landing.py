@@ -1,4 +1,4 @@
-"""Certified landings (services.validator.landing): the descent column's exact clearance against a dense-sampling
+"""Certified landings (hfmpc.common.landing): the descent column's exact clearance against a dense-sampling
 reference, the rest-to-rest leg against its closed form, and the landing search above a low box, in a corner, and
 with no way down."""
 from __future__ import annotations
@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.geometry import box_distances, column_distances
-from common.limits import VehicleLimits
-from services.validator.landing import LandingConfig, certify_landing, column_clearance, leg_trajectory
-from services.validator.validate import LANDING_COLUMN, ValidatorGeometry, validate
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances, column_distances
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.landing import LandingConfig, certify_landing, column_clearance, leg_trajectory
+from hfmpc.common.validate import LANDING_COLUMN, ValidatorGeometry, validate
 
 R = 0.15
 LOW_BOX_LO, LOW_BOX_HI = np.array([0.3, 0.3, 0.0]), np.array([0.7, 0.7, 0.4])

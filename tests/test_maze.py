@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import maze
-from common.grid import build_domain
-from common.scene import load_scene
+from hfmpc.common import maze
+from hfmpc.common.grid import build_domain
+from hfmpc.common.scene import load_scene
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 SHIPPED_SEED = 7

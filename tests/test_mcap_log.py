@@ -1,4 +1,4 @@
-"""common.mcap_log on files written here with the bare `mcap` Writer (not the recorder): decoding per channel,
+"""hfmpc.common.mcap_log on files written here with the bare `mcap` Writer (not the recorder): decoding per channel,
 file order, truncation at any byte, damage and bad paths, rates, and the pose/plan array views."""
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from common import messages as m
-from common.errors import InputError
-from common.mcap_log import (LoggedMessage, accepted_plans, channels, is_complete, merge_logs, messages_on, poses,
+from hfmpc.common import messages as m
+from hfmpc.common.errors import InputError
+from hfmpc.common.mcap_log import (LoggedMessage, accepted_plans, channels, is_complete, merge_logs, messages_on, poses,
                              read_messages, read_raw_messages, schema_name, topic_rates, viz_topic)
 from test_recorder import T0_NS, plan, pose
 

@@ -9,12 +9,12 @@ import scipy.integrate
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from common.geometry import clearance
-from common.metrics import (CLEARANCE_TOL_M, SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m,
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import clearance
+from hfmpc.common.metrics import (CLEARANCE_TOL_M, SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m,
                             path_length_m, rms_jerk_mps3, success_time_s)
-from common.scene import Goal, Scene, Vehicle
-from common.trajectory import Trajectory
+from hfmpc.common.scene import Goal, Scene, Vehicle
+from hfmpc.common.trajectory import Trajectory
 
 WS_MIN, WS_MAX = np.array([-10.0, -10.0, 0.0]), np.array([20.0, 10.0, 5.0])
 NO_BOXES = np.zeros((0, 3))

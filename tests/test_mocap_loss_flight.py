@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.scene import load_scene
+from hfmpc.common.scene import load_scene
 from fault_rig import MOCAP_LAST, REPO, SETPOINT_GAP_MAX_S, FlightOver, Recording, fly
-from services import launch
-from services.validator.landing import column_clearance
-from services.validator.validate import ValidatorGeometry
+from hfmpc.services import launch
+from hfmpc.common.landing import column_clearance
+from hfmpc.common.validate import ValidatorGeometry
 
 BLACKOUT_START_S, BLACKOUT_S = 4.5, 2.0
 LOSS_S = 0.25 + 1.0             # FlightConfig: stale after pose_timeout_s, lost mocap_loss_land_s later

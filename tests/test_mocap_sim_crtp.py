@@ -15,8 +15,8 @@ from cflib.utils.encoding import decompress_quaternion as cflib_decompress
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from services.mocap_sim import crtp
+from hfmpc.common.errors import InputError
+from hfmpc.services.mocap_sim import crtp
 
 
 class PacketTap:

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
+from hfmpc.common.errors import InputError
+from hfmpc.services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
                                      NotifySetpointStop, PositionSetpoint, StopSetpoint, UnsupportedPacket)
-from services.mocap_sim.firmware import Firmware, FirmwareTimings, HighLevelPlan, smooth_step7
+from hfmpc.services.mocap_sim.firmware import Firmware, FirmwareTimings, HighLevelPlan, smooth_step7
 
 HOVER = np.array([1.0, 2.0, 1.5])
 

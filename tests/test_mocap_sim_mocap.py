@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from services.mocap_sim.mocap import MocapConfig, MotionCapture
-from services.mocap_sim.simulator import SimConfig, Simulator, TruthSample
+from hfmpc.common.errors import InputError
+from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.simulator import SimConfig, Simulator, TruthSample
 
 TRUTH = TruthSample(1.0, np.array([1.0, 2.0, 0.5]), np.array([0.3, 0.0, -0.1]),
                     np.array([0.0, 0.0, math.sin(0.2), math.cos(0.2)]))

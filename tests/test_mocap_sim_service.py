@@ -13,13 +13,13 @@ from cflib.crazyflie.commander import Commander
 from cflib.crazyflie.high_level_commander import HighLevelCommander
 from cflib.crtp.udpdriver import UdpDriver
 
-from common import runtime as rt
-from common.errors import InputError
-from services.mocap_sim.crtp import FullStateSetpoint, HighLevelTakeoff, decode_datagram
-from services.mocap_sim.mocap import MocapConfig, MotionCapture
-from services.mocap_sim.service import VehicleSim
-from services.mocap_sim.simulator import Simulator
-from services.mocap_sim.udp import DatagramReceiver, parse_host_port
+from hfmpc.common import runtime as rt
+from hfmpc.common.errors import InputError
+from hfmpc.services.mocap_sim.crtp import FullStateSetpoint, HighLevelTakeoff, decode_datagram
+from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.service import VehicleSim
+from hfmpc.services.mocap_sim.simulator import Simulator
+from hfmpc.services.mocap_sim.udp import DatagramReceiver, parse_host_port
 
 WALL0_NS = 1_700_000_000_000_000_000
 HOVER = np.array([1.0, 1.0, 1.0])

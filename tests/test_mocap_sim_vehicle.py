@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import InputError
-from services.mocap_sim.firmware import ControlTarget
-from services.mocap_sim.vehicle import ControllerGains, Quadrotor, VehicleParams
+from hfmpc.common.errors import InputError
+from hfmpc.services.mocap_sim.firmware import ControlTarget
+from hfmpc.services.mocap_sim.vehicle import ControllerGains, Quadrotor, VehicleParams
 
 G = 9.81
 DT = 0.001

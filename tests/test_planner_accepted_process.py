@@ -16,11 +16,11 @@ import time
 import numpy as np
 import pytest
 
-from common.messages import Pose, Trajectory, decode, encode
-from common.reference import plan_state_at
-from common.runtime import Counters
-from services.validator.node import ValidatorNode
-from services.validator.validate import ValidatorGeometry
+from hfmpc.common.messages import Pose, Trajectory, decode, encode
+from hfmpc.common.reference import plan_state_at
+from hfmpc.common.runtime import Counters
+from hfmpc.services.validator.node import ValidatorNode
+from hfmpc.common.validate import ValidatorGeometry
 from test_planner_validator_process import ARENA, FIELD_ID, VEHICLE, Rig, field_file, wait_for  # noqa: F401
 
 pytestmark = pytest.mark.process

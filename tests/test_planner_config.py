@@ -1,8 +1,8 @@
 """PlannerConfig: paper Table I and docs/methods.md defaults; bad values name their field."""
 import pytest
 
-from common.errors import InputError
-from services.planner.config import PlannerConfig
+from hfmpc.common.errors import InputError
+from hfmpc.services.planner.config import PlannerConfig
 
 
 def test_defaults_are_table_one_and_spec():

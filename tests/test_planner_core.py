@@ -1,4 +1,4 @@
-"""The planner core: initial state, nominal shift, obstacle half-spaces (against common.geometry and a sampled
+"""The planner core: initial state, nominal shift, obstacle half-spaces (against hfmpc.common.geometry and a sampled
 reference), input validation, a property test of every solved plan in continuous time, and closed loops of
 plan → commit 2 stages with analytic direction fields (free space, walls, goal)."""
 import numpy as np
@@ -6,15 +6,15 @@ import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from common.dynamics import rollout, stage_control_points, step
-from common.errors import InputError
-from common.geometry import box_distances, supporting_halfspace
-from common.limits import VehicleLimits
-from common.scene import Goal, Scene, Vehicle
-from services.planner.config import PlannerConfig
-from services.planner.core import (PlannerCore, box_support, hull_box_separation, select_initial_state,
+from hfmpc.common.dynamics import rollout, stage_control_points, step
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances, supporting_halfspace
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.scene import Goal, Scene, Vehicle
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.core import (PlannerCore, box_support, hull_box_separation, select_initial_state,
                                    shifted_jerks, stage_halfspaces)
-from services.planner.polytope import inscribed_ball_polytope
+from hfmpc.services.planner.polytope import inscribed_ball_polytope
 
 LIMITS = VehicleLimits()
 R = 0.15                                            # inflation of the test scenes (0.10 body + 0.05 margin)

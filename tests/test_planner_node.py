@@ -11,19 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import dynamics
-from common.errors import InputError
-from common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
-from common.reference import plan_tail
-from common.runtime import Counters
-from common.scene import load_scene
-from services.field.build import build_field
-from services.field.client import FieldQueryError, FieldTimeout
-from services.planner.config import PlannerConfig
-from services.planner.episode import run_episode
-from services.planner.node import PlannerNode, PlannerNodeConfig, plan_digest
-from services.validator.node import ValidatorNode
-from services.validator.validate import ValidatorGeometry, validate
+from hfmpc.common import dynamics
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
+from hfmpc.common.reference import plan_tail
+from hfmpc.common.runtime import Counters
+from hfmpc.common.scene import load_scene
+from hfmpc.services.field.build import build_field
+from hfmpc.common.field_client import FieldQueryError, FieldTimeout
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.episode import run_episode
+from hfmpc.services.planner.node import PlannerNode, PlannerNodeConfig, plan_digest
+from hfmpc.services.validator.node import ValidatorNode
+from hfmpc.common.validate import ValidatorGeometry, validate
 
 ARENA = Path(__file__).resolve().parents[1] / "scenes" / "arena.toml"
 T_START_NS = 1_700_000_000_000_000_000

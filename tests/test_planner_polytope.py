@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
-from common.errors import InputError
-from services.planner.polytope import inscribed_ball_polytope, polytope_vertices
+from hfmpc.common.errors import InputError
+from hfmpc.services.planner.polytope import inscribed_ball_polytope, polytope_vertices
 
 
 @pytest.mark.parametrize("radius", [1.4, 2.5, 6.0, 1e-3])

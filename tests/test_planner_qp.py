@@ -6,12 +6,12 @@ import numpy as np
 import osqp
 import pytest
 
-from common.dynamics import rollout, stage_control_points
-from common.errors import InputError
-from common.limits import VehicleLimits
-from services.planner.config import PlannerConfig
-from services.planner.polytope import inscribed_ball_polytope
-from services.planner.qp import (HfMpcQp, QpInputs, goal_distances, objective_reference, speed_targets,
+from hfmpc.common.dynamics import rollout, stage_control_points
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.polytope import inscribed_ball_polytope
+from hfmpc.services.planner.qp import (HfMpcQp, QpInputs, goal_distances, objective_reference, speed_targets,
                                  terminal_position_weight)
 
 N, K = 12, PlannerConfig().obstacle_slots

@@ -1,4 +1,4 @@
-"""The planner and validator as real processes (`python -m services.planner`, `python -m services.validator`) with
+"""The planner and validator as real processes (`python -m hfmpc.services.planner`, `python -m hfmpc.services.validator`) with
 the field service, on loopback Zenoh (scouting off, explicit ports, a full mesh of explicit connections), flying
 `scenes/arena.toml` with a fake vehicle in the test that follows the accepted plans exactly and publishes its pose
 at 100 Hz. Mid-flight the validator is killed (-9): no plan is accepted any more, the planner keeps cycling and
@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.errors import InputError
-from common.messages import Goal, Pose, Status, Trajectory, Verdict, decode, encode
-from common.reference import plan_state_at
-from common.runtime import RateLoop
-from common.scene import load_scene
-from common.trajectory import Trajectory as Segments
-from services.field.build import build_field
-from services.field.fieldfile import save_field
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Goal, Pose, Status, Trajectory, Verdict, decode, encode
+from hfmpc.common.reference import plan_state_at
+from hfmpc.common.runtime import RateLoop
+from hfmpc.common.scene import load_scene
+from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import save_field
 from loopback import free_endpoint
 
 pytestmark = pytest.mark.process
@@ -52,7 +52,7 @@ def wait_for(predicate, timeout_s: float, what: str, processes=()) -> None:
 
 class FakeVehicle:
     """Perfect tracking of the accepted plans, as the streamer buffers them: each plan from its t0 on, its braking
-    tail after its horizon and then the tail's end at rest (`common.reference.plan_state_at`), the start at rest
+    tail after its horizon and then the tail's end at rest (`hfmpc.common.reference.plan_state_at`), the start at rest
     before any plan. Publishes Pose at 100 Hz."""
 
     def __init__(self, session: zenoh.Session, start_m: np.ndarray):

@@ -8,14 +8,14 @@ import numpy as np
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from common.geometry import clearance
-from common.grid import build_domain
-from common.limits import VehicleLimits
-from common.scene import load_scene
-from services.field.build import build_field
-from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore
-from services.validator.validate import ValidatorConfig, ValidatorGeometry, validate
+from hfmpc.common.geometry import clearance
+from hfmpc.common.grid import build_domain
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.scene import load_scene
+from hfmpc.services.field.build import build_field
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.core import PlannerCore
+from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
 
 SCENE = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "structured3d.toml")
 FIELD = build_field(SCENE, "harmonic")

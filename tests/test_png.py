@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from common import png
-from common.errors import InputError
+from hfmpc.common import png
+from hfmpc.common.errors import InputError
 
 SHAPES = {"L": (), "LA": (2,), "RGB": (3,), "RGBA": (4,)}
 CHANNELS = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}

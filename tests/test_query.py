@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 from reference_fields import (corridor_log_h, linear_harmonic_h, reference_dijkstra_directions,
                               reference_harmonic_directions)
-from services.field.dijkstra import solve_dijkstra
-from services.field.harmonic import solve_harmonic
-from services.field.query import dijkstra_directions, harmonic_directions
+from hfmpc.common.dijkstra import solve_dijkstra
+from hfmpc.services.field.harmonic import solve_harmonic
+from hfmpc.services.field.query import dijkstra_directions, harmonic_directions
 
 ORIGIN = np.array([-1.0, 0.5, 2.0])
 H = 0.25                # a power of two, so node coordinates and (p - origin) / h are exact

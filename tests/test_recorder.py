@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from common import messages as m
-from common.errors import InputError
-from common.mcap_log import channels, is_complete, read_messages, topic_rates
-from common.scene import load_scene
-from services.recorder import foxglove_schemas as fx
-from services.recorder.recorder import MAX_KEYED_COUNTERS, McapRecorder
+from hfmpc.common import messages as m
+from hfmpc.common.errors import InputError
+from hfmpc.common.mcap_log import channels, is_complete, read_messages, topic_rates
+from hfmpc.common.scene import load_scene
+from hfmpc.common import foxglove_schemas as fx
+from hfmpc.services.recorder.recorder import MAX_KEYED_COUNTERS, McapRecorder
 from scene_texts import UNIT_SCENE
 
 T0_NS = 1_700_000_000_000_000_000   # a wall-clock epoch for the synthetic flights

@@ -9,13 +9,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common import messages as m
-from common.errors import InputError
-from common.mcap_log import channels, read_messages
-from common.scene import load_scene
-from services.recorder import foxglove_schemas as fx
-from services.recorder import viz
-from services.recorder.recorder import McapRecorder
+from hfmpc.common import messages as m
+from hfmpc.common.errors import InputError
+from hfmpc.common.mcap_log import channels, read_messages
+from hfmpc.common.scene import load_scene
+from hfmpc.common import foxglove_schemas as fx
+from hfmpc.common import viz_scene as viz
+from hfmpc.services.recorder.recorder import McapRecorder
 from scene_texts import UNIT_SCENE as SCENE
 from test_recorder import T0_NS, flight_schedule, plan, pose
 

@@ -1,4 +1,4 @@
-"""`python -m services.recorder` as a real process on loopback Zenoh (scouting off, a fresh port): traffic the
+"""`python -m hfmpc.services.recorder` as a real process on loopback Zenoh (scouting off, a fresh port): traffic the
 test publishes comes back from the file at its rates; SIGTERM finishes the file, kill -9 loses ≤ 1 s."""
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import messages as m
-from common.mcap_log import channels, is_complete, read_messages, topic_rates
-from common.runtime import RateLoop
+from hfmpc.common import messages as m
+from hfmpc.common.mcap_log import channels, is_complete, read_messages, topic_rates
+from hfmpc.common.runtime import RateLoop
 from scene_texts import UNIT_SCENE as SCENE
 from test_recorder import goal, plan, pose, setpoint, status, verdict
 from loopback import free_endpoint, listening_session
@@ -37,7 +37,7 @@ class RecorderProcess:
             "hfmpc/cf1/recorder/status",
             lambda s: self.statuses.append(m.decode(s.payload.to_bytes(), m.Status)))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.recorder", "--out", str(out), "--connect", endpoint,
+            [sys.executable, "-m", "hfmpc.services.recorder", "--out", str(out), "--connect", endpoint,
              "--log-level", "warning", *(["--scene", str(scene)] if scene else [])],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -184,7 +184,7 @@ def test_bad_flags_exit_2_with_one_line(tmp_path, scene_file):
     for argv, fragment in ((["--out", str(tmp_path / "no-dir" / "x.mcap")], "no-dir"),
                            (["--out", str(tmp_path / "x.mcap"), "--scene", str(bad_scene)], "schema"),
                            (["--out", str(tmp_path / "x.mcap"), "--chunk-kib", "0"], "chunk_size")):
-        proc = subprocess.run([sys.executable, "-m", "services.recorder", *argv], cwd=REPO, capture_output=True,
+        proc = subprocess.run([sys.executable, "-m", "hfmpc.services.recorder", *argv], cwd=REPO, capture_output=True,
                               text=True, timeout=60)
         assert proc.returncode == 2, proc.stderr
         lines = proc.stderr.strip().splitlines()

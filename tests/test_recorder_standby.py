@@ -1,4 +1,4 @@
-"""The recorder's intake (services.recorder.__main__.Intake) without a network: a standby keeps the last
+"""The recorder's intake (hfmpc.services.recorder.__main__.Intake) without a network: a standby keeps the last
 seconds of what it receives, hands them to the writer first and in order once it records, then everything live;
 floods are screened before anything is kept."""
 from __future__ import annotations
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import messages as m
-from common import runtime as rt
-from services.recorder.__main__ import Intake
+from hfmpc.common import messages as m
+from hfmpc.common import runtime as rt
+from hfmpc.services.recorder.__main__ import Intake
 
 
 class Payload:
@@ -54,7 +54,7 @@ def pose_payload(seq: int) -> bytes:
 
 def test_a_standby_keeps_only_the_last_seconds_and_hands_them_over_first(monkeypatch):
     clock = {"ns": 0}
-    monkeypatch.setattr("services.recorder.__main__.time.time_ns", lambda: clock["ns"])
+    monkeypatch.setattr("hfmpc.services.recorder.__main__.time.time_ns", lambda: clock["ns"])
     intake = Intake(context(), keep_s=5.0)
     for k in range(20):                      # one a second: the first 14 are older than 5 s at the last
         clock["ns"] = k * 10 ** 9

@@ -1,4 +1,4 @@
-"""The executing reference (`common.reference`): `plan_state_at` against the closed-form polynomials, the braking
+"""The executing reference (`hfmpc.common.reference`): `plan_state_at` against the closed-form polynomials, the braking
 tail and then the hold at rest after the horizon, and exactness at stage boundaries; `ReferenceHistory` following each plan until the next
 starts, holding, and forgetting old plans."""
 from __future__ import annotations
@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import dynamics
-from common.braking import braking_tail
-from common.errors import InputError
-from common.messages import Trajectory
-from common.reference import ReferenceHistory, plan_state_at
+from hfmpc.common import dynamics
+from hfmpc.common.braking import braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Trajectory
+from hfmpc.common.reference import ReferenceHistory, plan_state_at
 
 EPOCH_NS = 1_700_000_000_000_000_000
 DT_S = 0.05

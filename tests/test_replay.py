@@ -15,7 +15,7 @@ bounded; the tolerance stays 1e-9. The candidate itself naming the pose (seq) an
 would make this search unnecessary.
 
 Test data `tests/data/arena_short.mcap` is a short real flight of the whole stack, recorded with
-    python -m services.launch --timeout 3 --log DIR        (arena; the mission is cut short on purpose)
+    python -m hfmpc.services.launch --timeout 3 --log DIR        (arena; the mission is cut short on purpose)
 and `tests/data/arena_short.json` holds the fingerprint of the harmonic field it flew with; the test rebuilds that
 field from `scenes/arena.toml` and refuses to replay against a different one.
 """
@@ -32,23 +32,23 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from common.mcap_log import read_messages
-from common.messages import Pose, Status, Trajectory, Verdict
-from common.runtime import Counters
-from common.scene import Scene, load_scene
-from common.topics import render, status_key
-from services.field.build import build_field
-from services.field.fieldfile import Field
-from services.field.client import FieldTimeout
-from services.planner.config import PlannerConfig
-from services.planner.node import PlannerNode, PlannerNodeConfig
+from hfmpc.common.mcap_log import read_messages
+from hfmpc.common.messages import Pose, Status, Trajectory, Verdict
+from hfmpc.common.runtime import Counters
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.topics import render, status_key
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import Field
+from hfmpc.common.field_client import FieldTimeout
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.node import PlannerNode, PlannerNodeConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 ARENA = ROOT / "scenes" / "arena.toml"
 DATA = Path(__file__).resolve().parent / "data"
 SHORT_MCAP = DATA / "arena_short.mcap"
 SHORT_META = DATA / "arena_short.json"
-FIELD_ID = "main"                   # services.stack.FIELD_ID: the id the planner process was started with
+FIELD_ID = "main"                   # hfmpc.services.stack.FIELD_ID: the id the planner process was started with
 EXACT = 1e-9
 # Publish → receive on loopback Zenoh: median 0.1–0.2 ms, p99 ≤ 0.5 ms idle; a few ms on a loaded machine.
 DELIVERY_BOUND_NS = 5_000_000

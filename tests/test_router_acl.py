@@ -9,7 +9,7 @@ import time
 import pytest
 import zenoh
 
-from common.topics import alive_key, field_info_key, render, status_key
+from hfmpc.common.topics import alive_key, field_info_key, render, status_key
 from router_rig import SETTLE_S, Inbox, open_client, open_router, wait_for
 from loopback import free_endpoint
 

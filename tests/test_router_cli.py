@@ -1,4 +1,4 @@
-"""`hfmpc router` / `python -m services.router`: bad input is one InputError naming the flag; a real router
+"""`hfmpc router` / `python -m hfmpc.services.router`: bad input is one InputError naming the flag; a real router
 process listens (ready file), lets a client of a role in, and exits 0 on SIGTERM."""
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import sys
 import pytest
 import zenoh
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 from loopback import free_endpoint
 from router_rig import DEPLOY, REPO, open_client, wait_for
-from services.router.cli import add_arguments, run
-from services.router.router import DICTIONARY_KEY, router_config
+from hfmpc.services.router.cli import add_arguments, run
+from hfmpc.services.router.router import DICTIONARY_KEY, router_config
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -51,7 +51,7 @@ def test_the_dictionary_is_found_next_to_the_profile_and_can_be_replaced(tmp_pat
 def test_router_process_serves_clients_and_stops_cleanly_on_sigterm(tmp_path):
     at = free_endpoint()
     ready = tmp_path / "ready"
-    proc = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", at, "--ready-file", str(ready)],
+    proc = subprocess.Popen([sys.executable, "-m", "hfmpc.services.router", "--listen", at, "--ready-file", str(ready)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         assert wait_for(lambda: ready.exists() or proc.poll() is not None, 30.0), "the router never got ready"

@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.errors import InputError
-from common.topics import SERVICES, TOPICS, render
-from services.router import roles
-from services.router.profiles import USERS, main, profiles, read_credentials
-from services.router.roles import ALL_KEYS, ROLES, Role, check_roles, client_items, key_of, link_items
+from hfmpc.common.errors import InputError
+from hfmpc.common.topics import SERVICES, TOPICS, render
+from hfmpc.services.router import roles
+from hfmpc.services.router.profiles import USERS, main, profiles, read_credentials
+from hfmpc.services.router.roles import ALL_KEYS, ROLES, Role, check_roles, client_items, key_of, link_items
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -96,7 +96,7 @@ def test_check_roles_refuses_a_table_that_drifted(monkeypatch):
 
 def test_the_shipped_profiles_are_what_the_generator_makes():
     for path, text in profiles(DEPLOY / "test-credentials.txt", DEPLOY).items():
-        assert path.read_text() == text, f"{path} is out of date: python -m services.router.profiles"
+        assert path.read_text() == text, f"{path} is out of date: python -m hfmpc.services.router.profiles"
 
 
 def test_credentials_files_are_checked(tmp_path):

@@ -1,4 +1,4 @@
-"""services.stack with `routing`: command lines of services, spares and routers through routers, and the checks
+"""hfmpc.services.stack with `routing`: command lines of services, spares and routers through routers, and the checks
 on where services run (no processes started)."""
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ from dataclasses import replace
 
 import pytest
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 from fault_rig import arena_config
-from services.stack import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, local_routing, router_command,
+from hfmpc.services.stack import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, local_routing, router_command,
                             service_command, spare_command)
 
 
@@ -49,7 +49,7 @@ def test_a_host_prefix_wraps_its_services_and_its_router(tmp_path):
     config = arena_config(tmp_path, routing=replace(local, hosts=(host,)))
     assert service_command(config, "field")[:4] == ["ip", "netns", "exec", "ground"]
     router = router_command(config, host)
-    assert router[:4] == ["ip", "netns", "exec", "ground"] and "services.router" in router
+    assert router[:4] == ["ip", "netns", "exec", "ground"] and "hfmpc.services.router" in router
     assert router[router.index("--connect") + 1] == "tcp/10.0.0.1:7447"
     assert router[router.index("--ready-file") + 1] == str(tmp_path / f"{ROUTER_PREFIX}local.ready")
 
@@ -74,6 +74,6 @@ def test_a_reachable_local_router_listens_on_every_interface_and_its_services_us
 
 
 def test_router_port_needs_the_router_profile(capsys):
-    from services.launch import main
+    from hfmpc.services.launch import main
     assert main(["--router-port", "7447"]) == 2
     assert "--router-port" in capsys.readouterr().err

@@ -17,10 +17,10 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import runtime as rt
-from common.errors import InputError
-from common.inbound import EnvelopeConfig, InboundGate
-from common.messages import Goal, Status, decode, encode, wall_clock_ns
+from hfmpc.common import runtime as rt
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.messages import Goal, Status, decode, encode, wall_clock_ns
 from loopback import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -494,7 +494,7 @@ def test_rate_loop_refuses_bad_spin(spin_s):
 REALTIME_PROBE = """
 import logging, os, sys
 logging.basicConfig(stream=sys.stderr, format="%(message)s")
-from common.runtime import apply_realtime
+from hfmpc.common.runtime import apply_realtime
 applied = apply_realtime(sys.argv[1], int(sys.argv[2]), logging.getLogger("probe"))
 print(applied, os.sched_getscheduler(0) == os.SCHED_FIFO, os.sched_getparam(0).sched_priority,
       os.getpriority(os.PRIO_PROCESS, 0))

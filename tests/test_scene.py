@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.errors import InputError
-from common.grid import build_domain
-from common.png import write_png
-from common.scene import load_scene
+from hfmpc.common.errors import InputError
+from hfmpc.common.grid import build_domain
+from hfmpc.common.png import write_png
+from hfmpc.common.scene import load_scene
 from scene_texts import UNIT_SCENE
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"

@@ -1,4 +1,4 @@
-"""The main job's supervisor (services.supervisor through launch.run_flight): one arena flight in which every
+"""The main job's supervisor (hfmpc.services.supervisor through launch.run_flight): one arena flight in which every
 restartable service is killed with SIGKILL in turn, from outside the stack (as a crash would: the Stack does not
 know it was on purpose). Each is restarted from its warm spare, the mission completes, and the summary counts the
 restarts. Asserted from the merged log of the recorder's segments and the summary."""
@@ -10,10 +10,10 @@ import signal
 import numpy as np
 import pytest
 
-from common.mcap_log import is_complete, read_messages
-from common.messages import wall_clock_ns
+from hfmpc.common.mcap_log import is_complete, read_messages
+from hfmpc.common.messages import wall_clock_ns
 from fault_rig import SETPOINT_GAP_MAX_S, Fault, Recording, assert_flight_succeeded, fly
-from services.supervisor import RestartPolicy
+from hfmpc.services.supervisor import RestartPolicy
 
 # The recorder first (the rest of the flight lands in its second segment), the streamer last but one: its restart
 # is the one the vehicle feels (the firmware's watchdog gives 0.5 s).

@@ -1,12 +1,12 @@
-"""services.supervisor on a stand-in for the Stack (no processes): restart order, backoff, budget, spares, and
+"""hfmpc.services.supervisor on a stand-in for the Stack (no processes): restart order, backoff, budget, spares, and
 what it refuses to restart."""
 from __future__ import annotations
 
 import pytest
 
-from common.errors import InputError
-from common.runtime import EXIT_LANDED
-from services.supervisor import RestartPolicy, Supervisor
+from hfmpc.common.errors import InputError
+from hfmpc.common.runtime import EXIT_LANDED
+from hfmpc.services.supervisor import RestartPolicy, Supervisor
 
 
 class FakeProc:
@@ -15,7 +15,7 @@ class FakeProc:
 
 
 class FakeStack:
-    """What the supervisor uses of services.stack.Stack: exits, restart, spares."""
+    """What the supervisor uses of hfmpc.services.stack.Stack: exits, restart, spares."""
 
     def __init__(self, names):
         self.procs = {name: FakeProc(i) for i, name in enumerate(names)}

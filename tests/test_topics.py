@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from common import messages as m
-from common import topics as t
-from common.errors import InputError
+from hfmpc.common import messages as m
+from hfmpc.common import topics as t
+from hfmpc.common.errors import InputError
 
 DOCUMENTED_KEYS = {   # docs/architecture.md, literally, with <v> = cf1, <service> = planner, <f> = maze
     "pose": ("hfmpc/cf1/mocap/pose", m.Pose),

@@ -8,9 +8,9 @@ import scipy.optimize
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import dynamics
-from common.errors import InputError
-from common.trajectory import NPZ_KEYS, Trajectory, polynomial_max, polynomial_roots
+from hfmpc.common import dynamics
+from hfmpc.common.errors import InputError
+from hfmpc.common.trajectory import NPZ_KEYS, Trajectory, polynomial_max, polynomial_roots
 
 
 def random_plan(seed: int, n: int = 12, dt: float | np.ndarray = 0.05, t0: float = 3.0) -> Trajectory:

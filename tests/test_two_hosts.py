@@ -19,12 +19,12 @@ import time
 import numpy as np
 import pytest
 
-from common.messages import Status, decode, wall_clock_ns
-from common.topics import status_key
+from hfmpc.common.messages import Status, decode, wall_clock_ns
+from hfmpc.common.topics import status_key
 from fault_rig import (HORIZON_S, HOVER_SETTLE_S, HOVER_TOLERANCE_M, SETPOINT_GAP_MAX_S, Fault, Recording,
                         assert_flight_succeeded, fly)
 from router_rig import DEPLOY, REPO
-from services.stack import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
+from hfmpc.services.stack import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
 
 pytestmark = pytest.mark.process
 
@@ -86,7 +86,7 @@ def two_host_routing() -> Routing:
 
 
 class VehicleRecorder:
-    """The vehicle side's black-box recorder: `services.recorder` in the vehicle namespace, a client of the
+    """The vehicle side's black-box recorder: `hfmpc.services.recorder` in the vehicle namespace, a client of the
     vehicle router with the recorder role."""
 
     def __init__(self, stack, out):
@@ -94,7 +94,7 @@ class VehicleRecorder:
         log = open(stack.config.log_dir / "blackbox.log", "ab")
         try:
             self.proc = subprocess.Popen(
-                [*_in(VEHICLE_NS), sys.executable, "-m", "services.recorder", "--vehicle", WITNESS_VEHICLE,
+                [*_in(VEHICLE_NS), sys.executable, "-m", "hfmpc.services.recorder", "--vehicle", WITNESS_VEHICLE,
                  "--out", str(out), "--scene", str(stack.config.scene_path),
                  "--config", str(DEPLOY / "clients" / "recorder.json5"), "--connect", f"tcp/127.0.0.1:{PORT}"],
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO)

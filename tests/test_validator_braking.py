@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from common.braking import braking_tail
-from common.errors import InputError
-from common.geometry import box_distances
-from common.limits import VehicleLimits
-from common.messages import Trajectory as PlanMessage
-from common.trajectory import Trajectory
-from services.crazyflie.buffer import TrajectoryBuffer
-from services.validator.validate import CHECKS, ValidatorConfig, ValidatorGeometry, validate
+from hfmpc.common.braking import braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.messages import Trajectory as PlanMessage
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.crazyflie.buffer import TrajectoryBuffer
+from hfmpc.common.validate import CHECKS, ValidatorConfig, ValidatorGeometry, validate
 
 R = 0.15
 WS_MIN, WS_MAX = np.array([0.0, -3.0, 0.0]), np.array([12.0, 3.0, 3.0])

@@ -1,5 +1,5 @@
 """ValidatorNode: the validator process's state machine (explicit clock, no Zenoh), checking continuity against
-its own executing reference (`common.reference.plan_state_at`, tested in test_reference.py)."""
+its own executing reference (`hfmpc.common.reference.plan_state_at`, tested in test_reference.py)."""
 from __future__ import annotations
 
 import logging
@@ -10,12 +10,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.messages import Pose, Status, Trajectory, Verdict, decode, encode
-from common.runtime import Counters
-from common.scene import load_scene
-from common.reference import plan_state_at, plan_tail
-from services.validator.node import OUT_OF_ORDER, PLAN_ID_REUSED, ValidatorNode, readable_plan_id
-from services.validator.validate import ValidatorGeometry
+from hfmpc.common.messages import Pose, Status, Trajectory, Verdict, decode, encode
+from hfmpc.common.runtime import Counters
+from hfmpc.common.scene import load_scene
+from hfmpc.common.reference import plan_state_at, plan_tail
+from hfmpc.services.validator.node import OUT_OF_ORDER, PLAN_ID_REUSED, ValidatorNode, readable_plan_id
+from hfmpc.common.validate import ValidatorGeometry
 from test_reference import analytic_state, gentle_jerks
 
 ARENA = Path(__file__).resolve().parents[1] / "scenes" / "arena.toml"
@@ -234,7 +234,7 @@ def test_same_inputs_give_the_same_verdicts(geometry):
 def test_a_continuity_refusal_repeats_the_accepted_record(node):
     """The process answers a candidate that continues another reference than the validator's by saying again
     which plan it holds, so that a planner that missed that record (a link back after a stall) learns it."""
-    from services.validator.__main__ import _answer
+    from hfmpc.services.validator.__main__ import _answer
 
     class Recording:
         def __init__(self):

@@ -1,4 +1,4 @@
-"""The live view's payloads (services.viz.payloads) and state (services.viz.live): shapes, frames, units, schemas,
+"""The live view's payloads (hfmpc.services.viz.payloads) and state (hfmpc.services.viz.live): shapes, frames, units, schemas,
 the arrow geometry against an independent rotation, the slice grid, and which outputs are latched."""
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from common import messages as m
-from common.errors import InputError
-from common.scene import load_scene
-from services.recorder import foxglove_schemas as fx
-from services.recorder import viz
-from services.viz import payloads
-from services.viz.live import LiveView, Problem
+from hfmpc.common import messages as m
+from hfmpc.common.errors import InputError
+from hfmpc.common.scene import load_scene
+from hfmpc.common import foxglove_schemas as fx
+from hfmpc.common import viz_scene as viz
+from hfmpc.services.viz import payloads
+from hfmpc.services.viz.live import LiveView, Problem
 from scene_texts import UNIT_SCENE
 from test_recorder_foxglove import schema_errors
 

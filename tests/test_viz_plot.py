@@ -1,4 +1,4 @@
-"""`hfmpc plot` (services.viz.plot / plot_cli): the geometry and the jerk estimate against analytic cases, the
+"""`hfmpc plot` (hfmpc.services.viz.plot / plot_cli): the geometry and the jerk estimate against analytic cases, the
 scene found from what the recorder stored (and refused when its hash differs), clear errors for missing, cut-short
 or incomplete logs, and readable PNGs of non-trivial content from the shipped flight log."""
 from __future__ import annotations
@@ -12,13 +12,13 @@ import pytest
 from matplotlib import image as mpimg
 from matplotlib.colors import to_rgb
 
-from common import messages as m
-from common.errors import InputError
-from common.geometry import box_distances
-from common.scene import load_scene
-from common.topics import render
-from services.recorder.recorder import McapRecorder
-from services.viz import plot, plot_cli
+from hfmpc.common import messages as m
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import render
+from hfmpc.services.recorder.recorder import McapRecorder
+from hfmpc.services.viz import plot, plot_cli
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_MCAP = REPO / "tests" / "data" / "arena_short.mcap"

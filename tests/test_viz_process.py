@@ -1,4 +1,4 @@
-"""`python -m services.viz` as a real process: real Zenoh on loopback (explicit endpoints, scouting off), a real
+"""`python -m hfmpc.services.viz` as a real process: real Zenoh on loopback (explicit endpoints, scouting off), a real
 field service, and a real WebSocket client speaking the Foxglove protocol (`foxglove.sdk.v1`, the name foxglove-sdk
 0.30 gives the `foxglove.websocket.v1` protocol): what the test publishes on the real keys comes back as decoded
 Foxglove JSON payloads; the slice arrows come from the field service; malformed input is counted; SIGTERM and
@@ -21,15 +21,15 @@ import websockets
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from common import messages as m
-from common.scene import load_scene
-from common.topics import render
+from hfmpc.common import messages as m
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import render
 from loopback import free_endpoint, listening_session
-from services.field.build import build_field
-from services.field.fieldfile import load_field, save_field
-from services.recorder import viz
-from services.viz.__main__ import main as viz_main
-from services.viz.server import SUBPROTOCOL
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import load_field, save_field
+from hfmpc.common import viz_scene as viz
+from hfmpc.services.viz.__main__ import main as viz_main
+from hfmpc.services.viz.server import SUBPROTOCOL
 
 REPO = Path(__file__).resolve().parents[1]
 ARENA = REPO / "scenes" / "arena.toml"
@@ -152,9 +152,9 @@ def test_published_traffic_reaches_a_foxglove_client(processes, field_file):
     try:
         # The topology is exactly the flags (no gossip): the viz dials the field it queries as well as the test.
         field_endpoint = free_endpoint()
-        processes.start("services.field", "--connect", endpoint, "--listen", field_endpoint,
+        processes.start("hfmpc.services.field", "--connect", endpoint, "--listen", field_endpoint,
                         "--field", f"main={field_file}", "--log-level", "warning")
-        proc = processes.start("services.viz", "--connect", endpoint, "--connect", field_endpoint,
+        proc = processes.start("hfmpc.services.viz", "--connect", endpoint, "--connect", field_endpoint,
                                "--host", "127.0.0.1", "--port", "0",
                                "--scene", str(ARENA), "--slice-period", "0.2", "--log-level", "warning")
         port = serving_port(proc)
@@ -219,7 +219,7 @@ def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(processes):
     endpoint = free_endpoint()
     session = listening_session(endpoint)
     try:
-        proc = processes.start("services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
+        proc = processes.start("hfmpc.services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
                                "--log-level", "warning", "--replay")
         port = serving_port(proc)
         streams = ("vehicle", "setpoint", "candidate", "planned_path", "executed_path", "status")
@@ -249,7 +249,7 @@ def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(processes):
 
 @pytest.mark.process
 def test_sigint_exits_0_without_any_peer(processes):
-    proc = processes.start("services.viz", "--connect", free_endpoint(), "--host", "127.0.0.1", "--port", "0",
+    proc = processes.start("hfmpc.services.viz", "--connect", free_endpoint(), "--host", "127.0.0.1", "--port", "0",
                            "--log-level", "warning")
     serving_port(proc)
     proc.send_signal(signal.SIGINT)

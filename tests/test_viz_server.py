@@ -10,10 +10,10 @@ import struct
 import pytest
 import websockets
 
-from common.errors import InputError
-from services.viz import payloads
-from services.viz.live import Output, Problem
-from services.viz.server import SUBPROTOCOL, VizServer
+from hfmpc.common.errors import InputError
+from hfmpc.services.viz import payloads
+from hfmpc.services.viz.live import Output, Problem
+from hfmpc.services.viz.server import SUBPROTOCOL, VizServer
 
 OP_MESSAGE_DATA = 1
 

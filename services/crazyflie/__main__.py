@@ -1,4 +1,4 @@
-"""`python -m services.crazyflie --backend {sim,radio} --start X,Y,Z [--uri URI] [...] [shared flags]`: the 100 Hz
+"""`python -m hfmpc.services.crazyflie --backend {sim,radio} --start X,Y,Z [--uri URI] [...] [shared flags]`: the 100 Hz
 setpoint streamer. Subscribes `hfmpc/<v>/validator/accepted` (plans) and `hfmpc/<v>/mocap/pose`, streams
 full-state setpoints to the vehicle and publishes them on `hfmpc/<v>/crazyflie/setpoint`; Status on
 `hfmpc/<v>/crazyflie/status` at 1 Hz and on change. SIGINT/SIGTERM: land along a certified landing (or hold and say why), then exit 0. A landing of its own (mocap lost):
@@ -21,18 +21,18 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from common.errors import InputError
-from common.flags import parse_xyz
-from common.inbound import EnvelopeConfig
-from common.messages import Pose, Trajectory, encode, wall_clock_ns
-from common.pose_gate import PoseGateConfig
-from common.runtime import (EXIT_LANDED, Inbox, admit, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
+from hfmpc.common.errors import InputError
+from hfmpc.common.flags import parse_xyz
+from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.messages import Pose, Trajectory, encode, wall_clock_ns
+from hfmpc.common.pose_gate import PoseGateConfig
+from hfmpc.common.runtime import (EXIT_LANDED, Inbox, admit, RateLoop, ServiceContext, add_realtime_flag, guarded, service_flags,
                             service_session)
-from common.scene import Scene, load_scene
-from services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
-from services.crazyflie.buffer import BufferConfig, warm_up
-from services.crazyflie.streamer import FlightConfig, Streamer
-from services.validator.validate import ValidatorGeometry
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.services.crazyflie.backends import BACKENDS, DEFAULT_URIS, LinkError, check_uri, make_backend
+from hfmpc.services.crazyflie.buffer import BufferConfig, warm_up
+from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
+from hfmpc.common.validate import ValidatorGeometry
 
 RATE_HZ = 100.0
 STATUS_PERIOD_S = 1.0
@@ -45,7 +45,7 @@ SWITCH_INTERVAL_S = 0.0005
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.crazyflie", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.crazyflie", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--backend", choices=BACKENDS, required=True)
     parser.add_argument("--scene", required=True, metavar="PATH",

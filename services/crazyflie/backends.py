@@ -30,9 +30,9 @@ from cflib.crazyflie.log import LogConfig
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.crtp.udpdriver import UdpDriver
 
-from common.errors import InputError
-from common.messages import Pose, Setpoint
-from services.crazyflie.setpoints import full_state_arguments
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Pose, Setpoint
+from hfmpc.services.crazyflie.setpoints import full_state_arguments
 
 BACKENDS = ("sim", "radio")
 DEFAULT_URIS = {"sim": "udp://127.0.0.1:19850", "radio": "radio://0/80/2M/E7E7E7E7E7"}

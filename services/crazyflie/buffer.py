@@ -1,6 +1,6 @@
 """The streamer's validated trajectory buffer: the reference the vehicle follows, as constant-jerk segments in
 seconds since the buffer's epoch (a wall-clock instant), then the braking tail of the last plan's end state
-(`common.braking`), then the tail's end position at rest.
+(`hfmpc.common.braking`), then the tail's end position at rest.
 
 Semantics (docs/architecture.md):
 - An accepted plan replaces the buffered future from its start time t0 on; what lies before t0 is kept.
@@ -20,7 +20,7 @@ Semantics (docs/architecture.md):
 - Sample modes: "track" on a plan, "brake" on the braking tail, "hold" at rest (before the first plan, in a gap,
   after the tail), "land" on a certified landing leg (`fly_leg`, from the hold).
 
-This is the executing-reference rule of `common.reference` (which the planner and the validator use), kept here
+This is the executing-reference rule of `hfmpc.common.reference` (which the planner and the validator use), kept here
 as the stitched segments actually streamed rather than as the list of plans: samples come at 100 Hz in buffer
 seconds and name their plan and mode, the hold before the first plan is `reset_hold`'s position (not the first
 plan's start), and a restart in flight forgets every plan. The braking tail is computed once, when a plan is
@@ -33,14 +33,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common import dynamics
-from common.braking import BrakingConfig, BrakingTail, braking_tail
-from common.errors import InputError
-from common.messages import Trajectory as TrajectoryMessage
-from common.reference import at_rest
-from common.trajectory import Trajectory
-from services.crazyflie.flatness import GRAVITY_MPS2
-from services.validator.validate import ValidatorGeometry, validate
+from hfmpc.common import dynamics
+from hfmpc.common.braking import BrakingConfig, BrakingTail, braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Trajectory as TrajectoryMessage
+from hfmpc.common.reference import at_rest
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.flatness import GRAVITY_MPS2
+from hfmpc.common.validate import ValidatorGeometry, validate
 
 REJECT_REASONS = ("stale", "future", "out_of_order", "out_of_range", "discontinuous")
 MODES = ("track", "brake", "hold", "land")  # ReferenceSample.mode, per buffered segment as an index into this
@@ -188,7 +188,7 @@ class TrajectoryBuffer:
     def offer(self, plan: TrajectoryMessage, now_s: float) -> Decision:
         """Accept `plan` into the buffer, or say why not. `now_s`: buffer time of the decision."""
         if not isinstance(plan, TrajectoryMessage):
-            raise InputError("plan", type(plan).__name__, "must be a common.messages.Trajectory")
+            raise InputError("plan", type(plan).__name__, "must be a hfmpc.common.messages.Trajectory")
         t0 = self.seconds(plan.t0_ns)
         incoming = Trajectory.from_plan(plan.x0, t0, plan.dt_s, plan.jerk_mps3)
         if t0 < now_s - self.config.staleness_limit_s or incoming.end_s <= now_s:
@@ -249,7 +249,7 @@ class TrajectoryBuffer:
         """Forget the buffer and fly, from `t_s` on, the rest-to-rest `leg` (its own times start at 0) from the
         hold, then hold where it ends. The leg must start at the hold position: the reference is at rest there."""
         if not isinstance(leg, Trajectory):
-            raise InputError("leg", type(leg).__name__, "must be a common.trajectory.Trajectory")
+            raise InputError("leg", type(leg).__name__, "must be a hfmpc.common.trajectory.Trajectory")
         start, end = leg.x0[0], leg.end_state()
         if (start[:3] != self._hold_state[:3]).any() or np.abs(start[3:]).max() > 0.0:
             raise InputError("leg", np.round(start, 6).tolist(), f"must start at rest at the hold "

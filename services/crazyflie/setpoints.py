@@ -13,10 +13,10 @@ import math
 
 import numpy as np
 
-from common.errors import InputError
-from common.messages import Setpoint
-from services.crazyflie.buffer import PACKABLE_LIMIT, ReferenceSample
-from services.crazyflie.flatness import attitude_and_rates, body_frame, quaternion_from_matrix, thrust_vector
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Setpoint
+from hfmpc.services.crazyflie.buffer import PACKABLE_LIMIT, ReferenceSample
+from hfmpc.common.flatness import attitude_and_rates, body_frame, quaternion_from_matrix, thrust_vector
 
 _HALF_UNIT = 0.0005             # half of the packet's 1/1000 resolution
 

@@ -4,7 +4,7 @@ one full-state setpoint per tick, and the health its Status reports.
 Phases: wait_pose → [wait_estimator] → takeoff → streaming → settling → [landing_leg] → landing → done, or
 settling → holding.
 - wait_pose: the first motion-capture pose decides. On the floor below the start (within `start_xy_tolerance_m`):
-  take off, if the column from the floor to the start is certified (services.validator.landing). Already flying
+  take off, if the column from the floor to the start is certified (hfmpc.common.landing). Already flying
   (higher than `airborne_above_m`): a restarted streamer; hold the measured position and stream at once (the
   firmware's watchdog gives 0.5 s before it levels out).
 - wait_estimator: until the backend's estimator has settled (radio: Kalman variances; sim: at once).
@@ -13,7 +13,7 @@ settling → holding.
 - settling (on `request_stop`, or once the poses have been stale, older than `pose_timeout_s`, for
   `mocap_loss_land_s` more): no plan is taken any more; the
   reference flies what was certified with the last plan, its horizon and braking tail, to rest at the hold. There
-  the landing is certified (services.validator.landing): straight down if the column below the hold is clear,
+  the landing is certified (hfmpc.common.landing): straight down if the column below the hold is clear,
   else (only with fresh poses: a blind vehicle does not fly sideways) a certified leg to a clear column first.
 - landing_leg: the leg streamed as setpoints (mode "land").
 - landing: hand control back (notify-setpoint-stop), the high-level land straight down the certified column, then
@@ -35,15 +35,15 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import InputError
-from common.messages import Pose, Setpoint, Trajectory
-from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
-from common.inbound import PACKET_LIMIT_M
-from services.validator.landing import LandingConfig, certify_landing, column_clearance
-from services.validator.validate import ValidatorGeometry, validate
-from services.crazyflie.backends import Backend
-from services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
-from services.crazyflie.setpoints import make_setpoint
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Pose, Setpoint, Trajectory
+from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
+from hfmpc.common.inbound import PACKET_LIMIT_M
+from hfmpc.common.landing import LandingConfig, certify_landing, column_clearance
+from hfmpc.common.validate import ValidatorGeometry, validate
+from hfmpc.services.crazyflie.backends import Backend
+from hfmpc.services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
+from hfmpc.services.crazyflie.setpoints import make_setpoint
 
 PHASES = ("wait_pose", "wait_estimator", "takeoff", "streaming", "settling", "landing_leg", "landing", "holding",
           "done")
@@ -208,7 +208,7 @@ class Streamer:
 
     def on_pose(self, pose: Pose, now_s: float) -> None:
         """Keep the pose as the latest and forward it to the vehicle (its estimator) at once, if the pose gate
-        takes it (common.pose_gate: a teleport, a replay or a pose outside the workspace is counted, not used)."""
+        takes it (hfmpc.common.pose_gate: a teleport, a replay or a pose outside the workspace is counted, not used)."""
         refusal = self._pose_gate.judge(pose)
         if refusal:
             self._counters.increment(f"poses_refused_{refusal}")

@@ -12,20 +12,19 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 
-from common.errors import InputError
-from common.scene import load_scene
-from services.experiments import figures
-from services.experiments.flight import read_flight_logs, run_flights, summarise_flights
-from services.experiments.jobs import (METHODS, ExperimentConfig, config_fingerprint, ensure_field,
+from hfmpc.common.errors import InputError
+from hfmpc.common.resources import shipped_scene
+from hfmpc.common.scene import load_scene
+from hfmpc.services.experiments import figures
+from hfmpc.services.experiments.flight import read_flight_logs, run_flights, summarise_flights
+from hfmpc.services.experiments.jobs import (METHODS, ExperimentConfig, config_fingerprint, ensure_field,
                                        make_jobs, run_jobs)
-from services.experiments.maze import summarise_maze
-from services.experiments.report import build_report
-from services.experiments.structured import summarise_structured
-from services.field.fieldfile import load_field
+from hfmpc.services.experiments.maze import summarise_maze
+from hfmpc.services.experiments.report import build_report
+from hfmpc.services.experiments.structured import summarise_structured
+from hfmpc.services.field.fieldfile import load_field
 
-ROOT = Path(__file__).resolve().parents[2]
-SCENES = {"structured": ROOT / "scenes" / "structured3d.toml", "maze": ROOT / "scenes" / "maze.toml",
-          "flight": ROOT / "scenes" / "arena.toml"}
+SCENES = {"structured": shipped_scene("structured3d"), "maze": shipped_scene("maze"), "flight": shipped_scene("arena")}
 COMMANDS = {"structured": ("structured",), "maze": ("maze",), "flight": ("flight",),
             "all": ("structured", "maze", "flight")}
 VERSIONED = ("numpy", "scipy", "numba", "osqp", "eclipse-zenoh", "matplotlib", "mcap", "msgpack")

@@ -9,9 +9,9 @@ import argparse
 from datetime import datetime, timezone
 from pathlib import Path
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
+from hfmpc.common.resources import runs_dir
 
-ROOT = Path(__file__).resolve().parents[2]
 SUITES = ("structured", "maze", "flight", "all")
 METHODS = ("hf", "dijkstra", "ipc")
 
@@ -38,9 +38,9 @@ def parse_methods(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.scene import load_scene
-    from services.experiments.bench import SCENES, BenchOptions, run_bench
-    from services.experiments.lists import parse_index_list
+    from hfmpc.common.scene import load_scene
+    from hfmpc.services.experiments.bench import SCENES, BenchOptions, run_bench
+    from hfmpc.services.experiments.lists import parse_index_list
 
     if args.workers < 1:
         raise InputError("--workers", args.workers, "must be >= 1")
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         maze_starts = tuple(parse_index_list(args.maze_starts, field="--maze-starts",
                                              count=len(load_scene(SCENES["maze"]).starts)))
     out_dir = Path(args.out) if args.out else \
-        ROOT / "runs" / f"bench-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}"
+        runs_dir() / f"bench-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}"
     results = run_bench(BenchOptions(command=args.suite, out_dir=out_dir, workers=args.workers, starts=starts,
                                      maze_starts=maze_starts, methods=methods, flights=args.flights,
                                      flight_logs=tuple(args.flight_logs)))

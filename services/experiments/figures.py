@@ -17,10 +17,10 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
-from common.scene import Scene  # noqa: E402
-from common.trajectory import Trajectory  # noqa: E402
-from services.experiments.jobs import load_trajectory  # noqa: E402
-from services.experiments.structured import METHOD_LABELS, METRIC_LABELS, METRICS  # noqa: E402
+from hfmpc.common.scene import Scene  # noqa: E402
+from hfmpc.common.trajectory import Trajectory  # noqa: E402
+from hfmpc.services.experiments.jobs import load_trajectory  # noqa: E402
+from hfmpc.services.experiments.structured import METHOD_LABELS, METRIC_LABELS, METRICS  # noqa: E402
 
 COLORS = {"hf": "tab:blue", "dijkstra": "tab:orange", "ipc": "tab:green"}
 SAMPLE_STEP_S = 0.05
@@ -182,8 +182,8 @@ def maze_figures(out_dir: Path, scene: Scene, summary: dict) -> dict[str, str]:
 
 
 def flight_figures(out_dir: Path, scene: Scene, folders: list[Path]) -> dict[str, str]:
-    from common.mcap_log import accepted_plans, poses
-    from common.reference import ReferenceHistory
+    from hfmpc.common.mcap_log import accepted_plans, poses
+    from hfmpc.common.reference import ReferenceHistory
 
     if not folders:
         return {"flight": "skipped: no flight"}

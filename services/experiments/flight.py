@@ -1,6 +1,6 @@
-"""Flight table (paper §IV-D): distributed runs of the stack on the arena (services.launch), or existing run folders.
+"""Flight table (paper §IV-D): distributed runs of the stack on the arena (hfmpc.services.launch), or existing run folders.
 
-A run folder holds flight.mcap and summary.json (services.flight_summary, plus the launcher's exit codes). Runs made
+A run folder holds flight.mcap and summary.json (hfmpc.services.flight_summary, plus the launcher's exit codes). Runs made
 here are OUT/flights/<k>/ and resumable: a folder whose summary records the same inputs (scene content hash,
 method, field) is reused.
 """
@@ -12,10 +12,10 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.errors import InputError
-from common.scene import Scene
-from services.experiments.jobs import ensure_field
-from services.experiments.stats import quartiles
+from hfmpc.common.errors import InputError
+from hfmpc.common.scene import Scene
+from hfmpc.services.experiments.jobs import ensure_field
+from hfmpc.services.experiments.stats import quartiles
 
 FLIGHT_METHOD = "hf"
 # The paper's representative run (section IV-D); tracking and clearance in m here.
@@ -50,8 +50,8 @@ def run_flights(out_dir: Path, scene: Scene, count: int) -> list[FlightRecord]:
         raise InputError("--flights", count, "must be an integer >= 0")
     if count == 0:
         return []
-    from services.launch import run_flight          # Zenoh: only when flights are actually flown
-    from services.stack import StackConfig
+    from hfmpc.services.launch import run_flight          # Zenoh: only when flights are actually flown
+    from hfmpc.services.stack import StackConfig
 
     field_path = ensure_field(out_dir, scene, FLIGHT_METHOD)
     inputs = _inputs(scene, field_path)
@@ -78,7 +78,7 @@ def run_flights(out_dir: Path, scene: Scene, count: int) -> list[FlightRecord]:
 def read_flight_logs(folders: list[str], scene: Scene) -> list[FlightRecord]:
     """Existing run folders (deploy/run_all.sh --log DIR): their summary.json, else a summary computed from the
     MCAP; each must be a flight of `scene`."""
-    from services.flight_summary import flight_summary
+    from hfmpc.services.flight_summary import flight_summary
 
     records = []
     for name in folders:

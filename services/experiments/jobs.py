@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from common.errors import InputError
-from common.scene import Scene, load_scene
-from common.trajectory import Trajectory
-from services.field.build import build_field
-from services.field.fieldfile import Field, load_field, save_field
-from services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
-from services.planner.episode import EpisodeConfig, run_episode
+from hfmpc.common.errors import InputError
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import Field, load_field, save_field
+from hfmpc.services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
+from hfmpc.services.planner.episode import EpisodeConfig, run_episode
 
 METHODS = ("hf", "dijkstra", "ipc")
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}

@@ -1,7 +1,7 @@
 """Index lists of the command line: `0,3,7`, `0-9`, or a mix such as `0-2,5`."""
 from __future__ import annotations
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 
 def parse_index_list(text: str, *, field: str, count: int) -> list[int]:

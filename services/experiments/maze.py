@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.grid import VoxelGrid
-from common.scene import Scene
-from services.experiments.jobs import EpisodeRecord
-from services.experiments.structured import METRICS, method_summary
-from services.field.fieldfile import Field
-from services.planner.config import PlannerConfig
+from hfmpc.common.grid import VoxelGrid
+from hfmpc.common.scene import Scene
+from hfmpc.services.experiments.jobs import EpisodeRecord
+from hfmpc.services.experiments.structured import METRICS, method_summary
+from hfmpc.services.field.fieldfile import Field
+from hfmpc.services.planner.config import PlannerConfig
 
 PAPER_MAZE = {"starts": 10, "route_m": {"min": 28.4, "max": 92.8}, "horizons": {"min": 50, "max": 163},
               "horizon_m": 0.57, "hf_successes": 10}

@@ -6,7 +6,7 @@ import math
 import os
 from pathlib import Path
 
-from services.experiments.structured import METHOD_LABELS, METRIC_LABELS, METRICS
+from hfmpc.services.experiments.structured import METHOD_LABELS, METRIC_LABELS, METRICS
 
 # The sense of "better" per metric, for ranking methods by their medians.
 LOWER_IS_BETTER = {"path_length_m": True, "min_clearance_m": False, "rms_jerk": True}

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 
 def _finite_values(name: str, values: Sequence[float] | np.ndarray) -> np.ndarray:

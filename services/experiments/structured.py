@@ -3,9 +3,9 @@ from __future__ import annotations
 
 from collections import Counter
 
-from common.scene import Scene
-from services.experiments.jobs import EpisodeRecord
-from services.experiments.stats import paired_differences, quartiles
+from hfmpc.common.scene import Scene
+from hfmpc.services.experiments.jobs import EpisodeRecord
+from hfmpc.services.experiments.stats import paired_differences, quartiles
 
 METRICS = ("path_length_m", "min_clearance_m", "rms_jerk")
 METRIC_LABELS = {"path_length_m": "path length [m]", "min_clearance_m": "min. clearance [m]",

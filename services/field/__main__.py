@@ -1,4 +1,4 @@
-"""`python -m services.field --field ID=PATH [--field ID=PATH ...] [shared flags]`: the field service process.
+"""`python -m hfmpc.services.field --field ID=PATH [--field ID=PATH ...] [shared flags]`: the field service process.
 
 Serves `hfmpc/field/<ID>/query` (DirectionQuery → DirectionReply) and `hfmpc/field/<ID>/info` (→ FieldInfo) for
 every loaded field, holds the liveliness token `hfmpc/<v>/field/alive`, publishes Status at 1 Hz, and exits 0
@@ -9,17 +9,17 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.errors import InputError
-from common.runtime import QueryWorker, RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
-from common.topics import field_info_key, field_query_key
-from services.field.fieldfile import Field
-from services.field.service import FieldServer, load_fields, warm_up
+from hfmpc.common.errors import InputError
+from hfmpc.common.runtime import QueryWorker, RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from hfmpc.common.topics import field_info_key, field_query_key
+from hfmpc.services.field.fieldfile import Field
+from hfmpc.services.field.service import FieldServer, load_fields, warm_up
 
 STATUS_PERIOD_S = 1.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.field", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.field", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--field", action="append", required=True, metavar="ID=PATH",
                         help="serve the field file PATH as field ID (repeatable)")

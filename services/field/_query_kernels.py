@@ -1,4 +1,4 @@
-"""Numba kernels of the direction queries (private: use `services.field.query`), one loop over K points.
+"""Numba kernels of the direction queries (private: use `hfmpc.services.field.query`), one loop over K points.
 
 A point p lies in the cell of voxel-centre nodes base .. base+1 with base = floor((p − origin)/h − ½) and local
 coordinates t ∈ [0, 1)³; nodes outside the array are treated as unsafe.

@@ -4,12 +4,12 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-from common.errors import InputError
-from common.grid import build_domain
-from common.scene import Scene
-from services.field.dijkstra import solve_dijkstra
-from services.field.fieldfile import Field
-from services.field.harmonic import solve_harmonic
+from hfmpc.common.errors import InputError
+from hfmpc.common.grid import build_domain
+from hfmpc.common.scene import Scene
+from hfmpc.common.dijkstra import solve_dijkstra
+from hfmpc.services.field.fieldfile import Field
+from hfmpc.services.field.harmonic import solve_harmonic
 
 METHODS = ("harmonic", "dijkstra")
 PROGRESS_INTERVAL_S = 0.5

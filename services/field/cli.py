@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import InputError
-from common.scene import load_scene
-from services.field.build import build_field
-from services.field.fieldfile import load_field, save_field
+from hfmpc.common.errors import InputError
+from hfmpc.common.scene import load_scene
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import load_field, save_field
 
 
 def run_build(args: argparse.Namespace) -> int:

@@ -17,9 +17,10 @@ from typing import Mapping
 
 import numpy as np
 
-from common.errors import InputError
-from services.field import _query_kernels as kernels
-from services.field.query import check_direction_field, check_grid, check_log_field, check_points, describe
+from hfmpc.common.errors import InputError
+from hfmpc.services.field import _query_kernels as kernels
+from hfmpc.common.errors import describe
+from hfmpc.services.field.query import check_direction_field, check_grid, check_log_field, check_points
 
 FIELD_SCHEMA = 1
 ARRAYS = {"harmonic": ("u",), "dijkstra": ("direction", "cost")}

@@ -40,8 +40,8 @@ from typing import Callable
 
 import numpy as np
 
-from common.errors import InputError
-from services.field import _harmonic_kernels as kernels
+from hfmpc.common.errors import InputError
+from hfmpc.services.field import _harmonic_kernels as kernels
 
 SOLVERS = ("fast", "reference")
 

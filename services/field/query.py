@@ -15,8 +15,9 @@ import math
 
 import numpy as np
 
-from common.errors import InputError
-from services.field import _query_kernels as kernels
+from hfmpc.common.errors import InputError, describe
+from hfmpc.common.grid import check_spacing
+from hfmpc.services.field import _query_kernels as kernels
 
 UNIT_TOLERANCE = 1e-9
 
@@ -27,14 +28,6 @@ def check_grid(origin: np.ndarray, h: float) -> tuple[np.ndarray, float]:
     if o.dtype.kind not in "fiu" or o.shape != (3,) or not np.isfinite(o).all():
         raise InputError("origin", origin, "must be 3 finite numbers")
     return np.ascontiguousarray(o, dtype=np.float64), check_spacing(h)
-
-
-def check_spacing(h: float) -> float:
-    """Validated grid spacing h in m: a finite real number > 0."""
-    if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, float, np.integer, np.floating)) \
-            or not (math.isfinite(h) and h > 0):
-        raise InputError("h", h, "grid spacing must be a finite number > 0")
-    return float(h)
 
 
 def check_log_field(u: np.ndarray) -> np.ndarray:
@@ -100,10 +93,3 @@ def _as_array(value: object, field: str) -> np.ndarray:
         return np.asarray(value)
     except (TypeError, ValueError) as exc:              # ragged nesting, for instance
         raise InputError(field, value, f"not an array ({exc})") from None
-
-
-def describe(value: object) -> object:
-    """Arrays by shape and dtype (error messages stay one line), anything else as itself."""
-    if isinstance(value, np.ndarray):
-        return f"array(shape={value.shape}, dtype={value.dtype})"
-    return value

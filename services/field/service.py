@@ -10,14 +10,14 @@ from typing import Protocol
 
 import numpy as np
 
-from common.errors import InputError
-from common.messages import DirectionQuery, DirectionReply, FieldInfo, decode, encode, wall_clock_ns
-from common.topics import field_query_key, validate_id
-from services.field.fieldfile import Field, load_field
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import DirectionQuery, DirectionReply, FieldInfo, decode, encode, wall_clock_ns
+from hfmpc.common.topics import field_query_key, validate_id
+from hfmpc.services.field.fieldfile import Field, load_field
 
 
 class EventCounter(Protocol):
-    """What the server reports to (common.runtime.Counters satisfies it)."""
+    """What the server reports to (hfmpc.common.runtime.Counters satisfies it)."""
 
     def increment(self, name: str, n: int = 1) -> int: ...
 

@@ -1,7 +1,7 @@
-"""`python -m services.mocap_sim [--udp HOST:PORT] [--initial X,Y,Z] [--hovering] [...] [shared flags]`: a simulated
+"""`python -m hfmpc.services.mocap_sim [--udp HOST:PORT] [--initial X,Y,Z] [--hovering] [...] [shared flags]`: a simulated
 Crazyflie receiving CRTP setpoints over UDP (cflib's udp:// link) and a simulated motion capture publishing its
 pose on `hfmpc/<v>/mocap/pose` at 120 Hz. Status on `hfmpc/<v>/mocap_sim/status` at 1 Hz and on change.
-`--link-log FILE.csv` records what reaches the simulated vehicle (services.mocap_sim.service.LinkEvent: external
+`--link-log FILE.csv` records what reaches the simulated vehicle (hfmpc.services.mocap_sim.service.LinkEvent: external
 poses with the frame they carry, full-state setpoints), one line each, for bench/runtime.py.
 Bad flags: one line on stderr, exit 2. SIGINT/SIGTERM: exit 0.
 """
@@ -14,21 +14,21 @@ import sys
 import time
 from typing import TextIO
 
-from common.errors import InputError
-from common.flags import parse_xyz
-from common.messages import encode, wall_clock_ns
-from common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
-from services.mocap_sim.mocap import MocapConfig, MotionCapture
-from services.mocap_sim.service import LinkEvent, VehicleSim
-from services.mocap_sim.simulator import SimConfig, Simulator
-from services.mocap_sim.udp import DatagramReceiver, parse_host_port
+from hfmpc.common.errors import InputError
+from hfmpc.common.flags import parse_xyz
+from hfmpc.common.messages import encode, wall_clock_ns
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.service import LinkEvent, VehicleSim
+from hfmpc.services.mocap_sim.simulator import SimConfig, Simulator
+from hfmpc.services.mocap_sim.udp import DatagramReceiver, parse_host_port
 
 STATUS_PERIOD_S = 1.0
 LINK_LOG_HEADER = "kind,arrival_wall_ns,pose_seq,pose_stamp_ns"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.mocap_sim", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.mocap_sim", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--udp", default="127.0.0.1:19850", metavar="HOST:PORT",
                         help="where the simulated Crazyflie listens for CRTP datagrams (default 127.0.0.1:19850)")

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 MAX_DATAGRAM_BYTES = 31             # header + CRTP_MAX_DATA_SIZE (30)
 PORT_LOCALIZATION = 6

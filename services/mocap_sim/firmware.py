@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.errors import InputError
-from services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
+from hfmpc.common.errors import InputError
+from hfmpc.services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
                                      HighLevelTakeoff, NotifySetpointStop, Packet, PositionSetpoint, StopSetpoint,
                                      UnsupportedPacket)
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from common.errors import InputError
-from common.messages import Pose
-from services.mocap_sim.simulator import TruthSample
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Pose
+from hfmpc.services.mocap_sim.simulator import TruthSample
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import InputError
-from common.messages import Pose
-from services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Pose
+from hfmpc.services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
                                      HighLevelTakeoff, NotifySetpointStop, PositionSetpoint, StopSetpoint,
                                      UnsupportedPacket)
-from services.mocap_sim.mocap import MotionCapture
-from services.mocap_sim.simulator import Simulator
+from hfmpc.services.mocap_sim.mocap import MotionCapture
+from hfmpc.services.mocap_sim.simulator import Simulator
 
 PACKET_COUNTERS = {
     FullStateSetpoint: "packets_full_state", PositionSetpoint: "packets_position", StopSetpoint: "packets_stop",
@@ -48,7 +48,7 @@ def _frame_key(position_m: np.ndarray) -> tuple[float, ...]:
 class VehicleSim:
     """Simulator + motion capture, driven by the service loop (or a test) with explicit times.
 
-    `counters` needs `increment(name)` and `malformed(source, error)` (common.runtime.Counters).
+    `counters` needs `increment(name)` and `malformed(source, error)` (hfmpc.common.runtime.Counters).
     """
 
     def __init__(self, simulator: Simulator, mocap: MotionCapture, counters, start_s: float):

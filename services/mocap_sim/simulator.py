@@ -10,11 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import InputError
-from services.crazyflie.flatness import body_frame, quaternion_from_matrix
-from services.mocap_sim.crtp import Packet, decode_datagram
-from services.mocap_sim.firmware import Firmware, FirmwareTimings
-from services.mocap_sim.vehicle import ControllerGains, Quadrotor, VehicleParams
+from hfmpc.common.errors import InputError
+from hfmpc.common.flatness import body_frame, quaternion_from_matrix
+from hfmpc.services.mocap_sim.crtp import Packet, decode_datagram
+from hfmpc.services.mocap_sim.firmware import Firmware, FirmwareTimings
+from hfmpc.services.mocap_sim.vehicle import ControllerGains, Quadrotor, VehicleParams
 
 MIN_PHYSICS_RATE_HZ = 500.0
 

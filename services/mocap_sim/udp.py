@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 _RECV_BYTES = 64            # more than any CRTP datagram (31): longer ones arrive whole and are refused by the decoder
 _POLL_S = 0.2               # how often the thread looks at the stop flag

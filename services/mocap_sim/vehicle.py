@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from common.errors import InputError
-from services.crazyflie.flatness import GRAVITY_MPS2
-from services.mocap_sim.firmware import ControlTarget
+from hfmpc.common.errors import InputError
+from hfmpc.common.flatness import GRAVITY_MPS2
+from hfmpc.services.mocap_sim.firmware import ControlTarget
 
 _E3 = np.array([0.0, 0.0, 1.0])
 _MIN_VERTICAL_MPS2 = 0.5        # a_des never asks for less than this upward (thrust cannot pull down)

@@ -1,4 +1,4 @@
-"""`python -m services.planner --scene SCENE --field-id ID [--method hf|dijkstra] [shared flags]`: the planner
+"""`python -m hfmpc.services.planner --scene SCENE --field-id ID [--method hf|dijkstra] [shared flags]`: the planner
 process (docs/architecture.md).
 
 At 10 Hz (absolute deadlines) it runs one PlannerNode cycle from the latest pose on `hfmpc/<v>/mocap/pose`, with
@@ -19,14 +19,14 @@ import time
 import numpy as np
 import zenoh
 
-from common.errors import InputError
-from common.inbound import EnvelopeConfig
-from common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
-from common.runtime import (Inbox, RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags,
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
+from hfmpc.common.runtime import (Inbox, RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags,
                             service_session)
-from common.scene import load_scene
-from services.field.client import FieldClient, FieldQueryError
-from services.planner.node import FIELD_METHOD, PlannerNode
+from hfmpc.common.scene import load_scene
+from hfmpc.common.field_client import FieldClient, FieldQueryError
+from hfmpc.services.planner.node import FIELD_METHOD, PlannerNode
 
 STATUS_PERIOD_S = 1.0
 FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
@@ -43,7 +43,7 @@ REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.planner", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.planner", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
     parser.add_argument("--field-id", required=True, metavar="ID", help="id of the served guidance field")

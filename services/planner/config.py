@@ -5,7 +5,7 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 _INTEGER_FIELDS = ("horizon_stages", "committed_stages", "obstacle_slots", "osqp_max_iter", "osqp_check_interval",
                    "screen_rounds")

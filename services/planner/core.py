@@ -15,13 +15,13 @@ from typing import Callable
 import numba
 import numpy as np
 
-from common.dynamics import stage_control_points
-from common.errors import InputError
-from common.geometry import box_distances
-from common.limits import VehicleLimits
-from common.scene import Scene
-from services.planner.config import PlannerConfig
-from services.planner.qp import (HfMpcQp, QpInputs, goal_distances, speed_targets, terminal_position_weight)
+from hfmpc.common.dynamics import stage_control_points
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.scene import Scene
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.qp import (HfMpcQp, QpInputs, goal_distances, speed_targets, terminal_position_weight)
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
 

@@ -5,7 +5,7 @@ The executed trajectory is the committed reference itself (perfect tracking, as 
 is made of the same constant-jerk stages the planner produced and the validator accepted, so every metric is
 computed exactly on what the validator certified. When a candidate is rejected (or the QP fails) the vehicle
 keeps executing the future of the last accepted plan and, once that runs out, its certified braking tail and then
-the hold where the tail ends — the streamer's behaviour (`common.braking`); planning goes on from there.
+the hold where the tail ends — the streamer's behaviour (`hfmpc.common.braking`); planning goes on from there.
 """
 from __future__ import annotations
 
@@ -16,16 +16,16 @@ from typing import Callable
 
 import numpy as np
 
-from common.braking import BrakingConfig, braking_tail
-from common.errors import InputError
-from common.limits import VehicleLimits
-from common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
-from common.passage import passages_crossed
-from common.scene import Scene
-from common.trajectory import Trajectory
-from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore, aligned_previous
-from services.validator.validate import ValidatorConfig, ValidatorGeometry, validate
+from hfmpc.common.braking import BrakingConfig, braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
+from hfmpc.common.passage import passages_crossed
+from hfmpc.common.scene import Scene
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.core import PlannerCore, aligned_previous
+from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
 

@@ -8,7 +8,7 @@ plans the horizon from t0 = T + one period rounded to that grid: where the stage
 has a full period to be made, validated and delivered, and the streamer always holds a validated future.
 
 Reference. The streamer flies each accepted plan from its t0 until the next accepted plan starts and holds a plan's
-end position at rest once its horizon is over; `common.reference.ReferenceHistory` rebuilds that reference from the
+end position at rest once its horizon is over; `hfmpc.common.reference.ReferenceHistory` rebuilds that reference from the
 accepted plans. x0 is the reference at t0 (docs/methods.md step 1) unless the latest pose deviates from the reference at its
 capture time by more than the replan threshold: then the measured state, carried forward to t0 at the measured
 velocity (x0_source = "measured"). The first plan starts at the pose, at rest. The nominal is the executing plan's
@@ -46,20 +46,20 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from common.errors import InputError
-from common.geometry import box_distances
-from common.limits import VehicleLimits
-from common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
-from common.metrics import SuccessRule, goal_dwell_end_s
-from common.pose_gate import PoseGate, PoseGateConfig
-from common.reference import ReferenceHistory, at_rest
-from common.scene import Goal as GoalRegion
-from common.scene import Scene
-from common.topics import validate_id
-from common.trajectory import Trajectory as Segments
-from services.field.client import FieldQueryError, FieldTimeout
-from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore, PlanResult, aligned_previous, select_initial_state
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
+from hfmpc.common.metrics import SuccessRule, goal_dwell_end_s
+from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
+from hfmpc.common.reference import ReferenceHistory, at_rest
+from hfmpc.common.scene import Goal as GoalRegion
+from hfmpc.common.scene import Scene
+from hfmpc.common.topics import validate_id
+from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.common.field_client import FieldQueryError, FieldTimeout
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.core import PlannerCore, PlanResult, aligned_previous, select_initial_state
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}   # planner method -> the field it is guided by
@@ -71,7 +71,7 @@ _GOAL_MATCH_TOL_M = 1e-9
 
 
 class EventCounter(Protocol):
-    """What the node reports to (common.runtime.Counters satisfies it)."""
+    """What the node reports to (hfmpc.common.runtime.Counters satisfies it)."""
 
     def increment(self, name: str, n: int = 1) -> int: ...
 
@@ -166,7 +166,7 @@ class PlannerNode:
     (answers after that), `unknown_verdicts`, `foreign_accepted` (not one of our candidates as we sent it: another
     planner's, or altered),
     `accepted_verdicts_without_plan` (its plan never came), `out_of_order_verdicts`, `failed_solves`,
-    `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `poses_refused_<why>` (common.pose_gate), `goals`,
+    `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `poses_refused_<why>` (hfmpc.common.pose_gate), `goals`,
     `goals_rejected`, `missions_completed`, `prepared_hits` / `prepared_misses` (a cycle that found a prepared
     plan took it / had other inputs), `measured_resyncs` (a measured start after candidates refused as
     discontinuous, RESYNC_AFTER_DISCONTINUOUS)."""
@@ -174,7 +174,7 @@ class PlannerNode:
     def __init__(self, scene: Scene, counters: EventCounter, *, field_id: str, method: str = "hf",
                  config: PlannerNodeConfig = PlannerNodeConfig()):
         if not isinstance(scene, Scene):
-            raise InputError("scene", type(scene).__name__, "must be a common.scene.Scene")
+            raise InputError("scene", type(scene).__name__, "must be a hfmpc.common.scene.Scene")
         if method not in FIELD_METHOD:
             raise InputError("method", method, f"must be one of {sorted(FIELD_METHOD)}")
         if not isinstance(config, PlannerNodeConfig):
@@ -229,7 +229,7 @@ class PlannerNode:
 
     def _checked_goal(self, goal: Goal, field_info: FieldInfo | None) -> GoalRegion:
         if not isinstance(goal, Goal):
-            raise InputError("goal", type(goal).__name__, "must be a common.messages.Goal")
+            raise InputError("goal", type(goal).__name__, "must be a hfmpc.common.messages.Goal")
         validate_id("goal.field_id", goal.field_id)
         center = np.array(goal.center_m)
         r = self._scene.vehicle.inflation
@@ -247,7 +247,7 @@ class PlannerNode:
         """Raise InputError (naming `field_id`) unless `field_info` is the FieldInfo of this planner's own field,
         of its method's kind and leading to its goal: what the process confirms before it plans."""
         if not isinstance(field_info, FieldInfo):
-            raise InputError("field_info", type(field_info).__name__, "must be a common.messages.FieldInfo")
+            raise InputError("field_info", type(field_info).__name__, "must be a hfmpc.common.messages.FieldInfo")
         goal = self._scene.goal
         self._check_field_info("field_id", self.field_id, field_info, np.asarray(goal.center), float(goal.radius))
 
@@ -272,7 +272,7 @@ class PlannerNode:
         return self._pose_gate.last
 
     def on_pose(self, pose: Pose) -> None:
-        """Keep the latest measurement the pose gate takes (common.pose_gate: capture times after the last one,
+        """Keep the latest measurement the pose gate takes (hfmpc.common.pose_gate: capture times after the last one,
         inside the workspace, no teleport); a refused one is counted as `poses_refused_<why>`."""
         refusal = self._pose_gate.judge(pose)
         if refusal:
@@ -282,7 +282,7 @@ class PlannerNode:
         """The validator's accepted record of one of our plans (what the streamer received): it becomes the
         executing plan from its t0 on, whatever its verdict says or whether it comes at all."""
         if not isinstance(plan, Trajectory):
-            raise InputError("plan", type(plan).__name__, "must be a common.messages.Trajectory")
+            raise InputError("plan", type(plan).__name__, "must be a hfmpc.common.messages.Trajectory")
         if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
             self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
             return
@@ -313,7 +313,7 @@ class PlannerNode:
         """Bookkeeping of the validator's answer to one of our candidates (the reference is not touched). The
         accepted plan and its verdict come on two keys, so either may be handed over first."""
         if not isinstance(verdict, Verdict):
-            raise InputError("verdict", type(verdict).__name__, "must be a common.messages.Verdict")
+            raise InputError("verdict", type(verdict).__name__, "must be a hfmpc.common.messages.Verdict")
         state = self._candidates.get(verdict.plan_id)
         if state is None or state == "verdict":
             self._counters.increment("unknown_verdicts")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 _CUBE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
 _OCTAHEDRON_NORMALS = np.array(list(itertools.product((1.0, -1.0), repeat=3))) / np.sqrt(3.0)

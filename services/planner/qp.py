@@ -22,7 +22,7 @@ of the solve (±inf: OSQP gives them ρ_min) and adds back any the solution viol
 nearly parallel rows otherwise slow ADMM several-fold through their ρAᵀA term.
 
 Statuses: "solved", and "solved_inaccurate" when the exact re-check passes, are candidates. Every candidate is
-re-checked on the exact rollout (`common.dynamics`): its control points inside the inflated workspace, on the safe
+re-checked on the exact rollout (`hfmpc.common.dynamics`): its control points inside the inflated workspace, on the safe
 side of every half-space, and — those the QP controls — inside the untightened polytopes (hence within the limit
 balls over the whole stage). An inaccurate optimum that passes is a usable, slightly suboptimal plan (the validator
 certifies it again). Anything else (infeasible, iteration cap, time limit, a failed re-check) yields no candidate.
@@ -36,11 +36,11 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from common.dynamics import discrete_matrices, rollout, stage_control_points
-from common.errors import InputError
-from common.limits import VehicleLimits
-from services.planner.config import PlannerConfig
-from services.planner.polytope import inscribed_ball_polytope
+from hfmpc.common.dynamics import discrete_matrices, rollout, stage_control_points
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.polytope import inscribed_ball_polytope
 
 _ZERO_DIRECTION_NORM = 1e-12      # a direction row at or below this norm means "no guidance"
 _UNIT_TOLERANCE = 1e-6            # |‖d‖ − 1| allowed for a guidance direction (as the wire messages)
@@ -172,7 +172,7 @@ class HfMpcQp:
             state_map[k] = a1 @ state_map[k - 1]
             state_map[k, :, k - 1] += b1
         self._state_map = state_map
-        # Control points are linear in (x, j): read their coefficients off common.dynamics on basis inputs.
+        # Control points are linear in (x, j): read their coefficients off hfmpc.common.dynamics on basis inputs.
         basis = np.zeros((4, 9))
         basis[[0, 1, 2], [0, 3, 6]] = 1.0                   # p_x, v_x, a_x
         jerk_basis = np.zeros((4, 3))

@@ -1,7 +1,7 @@
-"""`python -m services.recorder --out FILE [--scene PATH] [shared flags]`: the MCAP recorder process.
+"""`python -m hfmpc.services.recorder --out FILE [--scene PATH] [shared flags]`: the MCAP recorder process.
 
 Subscribes `hfmpc/**` and the liveliness of `hfmpc/**`; the Zenoh callbacks only stamp the receive time and
-enqueue, one writer thread owns the McapRecorder. As a spare (`standby`, run by `python -m services.stack spare`)
+enqueue, one writer thread owns the McapRecorder. As a spare (`standby`, run by `python -m hfmpc.services.stack spare`)
 it subscribes long before it records and keeps the last few seconds, so that its log segment begins before the
 death of the recorder it replaces. Publishes Status at 1 Hz (per-key counts, malformed, queue
 drops), and on SIGINT/SIGTERM drains the queue, writes the summary and exits 0. Bad flags or files: one line on
@@ -21,13 +21,13 @@ from typing import Any
 
 import zenoh
 
-from common.errors import InputError
-from common.messages import MAX_PAYLOAD_BYTES, Status, encode, wall_clock_ns
-from common.inbound import EnvelopeConfig, FloodScreen
-from common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
-from common.scene import load_scene
-from common.topics import RECORD_ALL
-from services.recorder.recorder import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_PERIOD_S, McapRecorder
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Status, encode, wall_clock_ns
+from hfmpc.common.inbound import EnvelopeConfig, FloodScreen
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import RECORD_ALL
+from hfmpc.services.recorder.recorder import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_PERIOD_S, McapRecorder
 
 STATUS_PERIOD_S = 1.0
 QUEUE_CAPACITY = 20_000         # ~1 min of the whole system's traffic: the writer only falls behind on a stall
@@ -39,7 +39,7 @@ _STOP = object()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.recorder", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.recorder", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write (replaced)")
     parser.add_argument("--scene", metavar="SCENE.toml", help="scene whose obstacles and goal to draw")

@@ -1,4 +1,4 @@
-"""McapRecorder: writes what the recorder receives into an MCAP log (layout: `common.mcap_log`). No Zenoh here.
+"""McapRecorder: writes what the recorder receives into an MCAP log (layout: `hfmpc.common.mcap_log`). No Zenoh here.
 
 Durability against kill -9 (docs/architecture.md: at most ~1 s lost). A chunk only becomes readable once it is written
 whole, and `mcap.writer.Writer` on its own closes a chunk when it outgrows `chunk_size`, then leaves the bytes in
@@ -25,15 +25,15 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from common.errors import InputError
-from common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC, RAW_ENCODING,
+from hfmpc.common.errors import InputError
+from hfmpc.common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC, RAW_ENCODING,
                              VIZ_SCENE_TOPIC, schema_name, viz_topic)
-from common.messages import Goal, Message, Pose, Trajectory, decode
-from common.inbound import EnvelopeConfig, check_values, warm_up_value_checks
-from common.scene import Scene
-from common.topics import Topic, parse
-from services.recorder import foxglove_schemas as fx
-from services.recorder import viz
+from hfmpc.common.messages import Goal, Message, Pose, Trajectory, decode
+from hfmpc.common.inbound import EnvelopeConfig, check_values, warm_up_value_checks
+from hfmpc.common.scene import Scene
+from hfmpc.common.topics import Topic, parse
+from hfmpc.common import foxglove_schemas as fx
+from hfmpc.common import viz_scene as viz
 
 DEFAULT_CHUNK_BYTES = 32 * 1024
 DEFAULT_FLUSH_PERIOD_S = 0.5

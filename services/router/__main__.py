@@ -1,15 +1,15 @@
-"""`python -m services.router [flags of hfmpc router]`: bad input → one line on stderr, exit 2."""
+"""`python -m hfmpc.services.router [flags of hfmpc router]`: bad input → one line on stderr, exit 2."""
 from __future__ import annotations
 
 import argparse
 import sys
 
-from common.errors import InputError
-from services.router.cli import add_arguments, run
+from hfmpc.common.errors import InputError
+from hfmpc.services.router.cli import add_arguments, run
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.router", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.router", description=__doc__.splitlines()[0])
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

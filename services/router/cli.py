@@ -8,7 +8,9 @@ import sys
 import threading
 from pathlib import Path
 
-DEFAULT_PROFILE = Path(__file__).resolve().parents[2] / "deploy" / "router.json5"
+from hfmpc.common.resources import deploy_dir
+
+DEFAULT_PROFILE = deploy_dir() / "router.json5"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.router.router import router_config, serve
+    from hfmpc.services.router.router import router_config, serve
 
     config = router_config(args.profile, args.listen, args.connect, args.credentials)
     print(f"router: {args.profile}, listening on {config.get_json('listen/endpoints')}", file=sys.stderr)

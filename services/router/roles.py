@@ -1,18 +1,18 @@
-"""Who may send what through the router (docs/architecture.md): one `Role` per service of `common.topics.SERVICES`, its
+"""Who may send what through the router (docs/architecture.md): one `Role` per service of `hfmpc.common.topics.SERVICES`, its
 key expressions rendered from the topic table, and the ACL items it needs as a Zenoh client.
 
 A role lists what it publishes (put), holds (liveliness tokens), serves (queryables and their replies), reads
 (subscribers), watches (liveliness subscribers) and asks (queries). Vehicle, field and (for status/alive) service
 ids become `*` chunks except the role's own service name, so a planner may put `hfmpc/<any vehicle>/planner/status`
-but never `hfmpc/<v>/validator/status`. `check_roles` ties the table to `common.topics.TOPICS`: every topic has an
+but never `hfmpc/<v>/validator/status`. `check_roles` ties the table to `hfmpc.common.topics.TOPICS`: every topic has an
 owner, every role is a known service, every key is a topic's.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.errors import InputError
-from common.topics import RECORD_ALL, SERVICES, TOPICS
+from hfmpc.common.errors import InputError
+from hfmpc.common.topics import RECORD_ALL, SERVICES, TOPICS
 
 ALL_KEYS = RECORD_ALL           # "hfmpc/**"
 # A client's declared publisher sends only after the router has told it about a matching subscriber, and a declared

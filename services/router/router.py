@@ -9,7 +9,7 @@ from pathlib import Path
 
 import zenoh
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 DICTIONARY_KEY = "transport/auth/usrpwd/dictionary_file"
 

@@ -1,4 +1,4 @@
-"""`python -m services.validator --scene SCENE [shared flags]`: the validator process (docs/methods.md and docs/architecture.md).
+"""`python -m hfmpc.services.validator --scene SCENE [shared flags]`: the validator process (docs/methods.md and docs/architecture.md).
 
 Checks every candidate on `hfmpc/<v>/planner/candidate` with ValidatorNode against the scene (loaded once),
 publishes the accepted plan on `hfmpc/<v>/validator/accepted` and then a Verdict for every candidate on
@@ -13,14 +13,14 @@ import time
 
 import zenoh
 
-from common.errors import InputError
-from common.inbound import EnvelopeConfig
-from common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
-from common.runtime import (Inbox, ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags,
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
+from hfmpc.common.runtime import (Inbox, ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags,
                             service_session)
-from common.scene import load_scene
-from services.validator.node import ValidatorNode, readable_plan_id
-from services.validator.validate import ValidatorGeometry
+from hfmpc.common.scene import load_scene
+from hfmpc.services.validator.node import ValidatorNode, readable_plan_id
+from hfmpc.common.validate import ValidatorGeometry
 
 STATUS_PERIOD_S = 1.0
 POLL_S = 0.05               # how often the loop looks at the stop flag and the status clock while idle
@@ -29,7 +29,7 @@ REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.validator", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.validator", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
     add_realtime_flag(parser, "validator")

@@ -10,7 +10,7 @@ plan is out of order (the streamer would refuse it too). `now` is the wall clock
 candidate's epoch, so `stale` compares its t0 with the present.
 
 A replan from the measured state skips continuity, so it is bounded otherwise: its start must lie within
-MEASURED_START_TOL_M of the latest pose (gated by `common.pose_gate`), carried forward to its t0; without a recent
+MEASURED_START_TOL_M of the latest pose (gated by `hfmpc.common.pose_gate`), carried forward to its t0; without a recent
 pose it is refused (`measured_start`).
 """
 from __future__ import annotations
@@ -23,11 +23,11 @@ from typing import Protocol
 import msgpack
 import numpy as np
 
-from common.errors import InputError
-from common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, Verdict, decode
-from common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
-from common.reference import plan_state_at
-from services.validator.validate import ValidatorConfig, ValidatorGeometry, validate
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, Verdict, decode
+from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
+from hfmpc.common.reference import plan_state_at
+from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
 
 OUT_OF_ORDER = "out_of_order"      # failures of the node itself, next to validate's CHECKS
 MEASURED_START = "measured_start"
@@ -41,7 +41,7 @@ _INT64_MAX = 2 ** 63 - 1
 
 
 class EventCounter(Protocol):
-    """What the node reports to (common.runtime.Counters satisfies it)."""
+    """What the node reports to (hfmpc.common.runtime.Counters satisfies it)."""
 
     def increment(self, name: str, n: int = 1) -> int: ...
 
@@ -98,7 +98,7 @@ class ValidatorNode:
     def on_candidate(self, candidate: Trajectory, now_ns: int) -> tuple[Verdict, Trajectory | None]:
         """Validate a decoded candidate received at wall time `now_ns`: (verdict, the candidate if accepted)."""
         if not isinstance(candidate, Trajectory):
-            raise InputError("candidate", type(candidate).__name__, "must be a common.messages.Trajectory")
+            raise InputError("candidate", type(candidate).__name__, "must be a hfmpc.common.messages.Trajectory")
         if isinstance(now_ns, bool) or not isinstance(now_ns, (int, np.integer)):
             raise InputError("now_ns", now_ns, "must be an integer (wall clock ns)")
         self._counters.increment("candidates")

@@ -1,4 +1,4 @@
-"""`python -m services.viz [--host H] [--port P] [--scene SCENE] [--field-id ID] [shared flags]`: the remote
+"""`python -m hfmpc.services.viz [--host H] [--port P] [--scene SCENE] [--field-id ID] [shared flags]`: the remote
 visualization subscriber.
 
 Read-only on Zenoh: subscribes the vehicle's keys (pose, candidate, verdict, accepted, setpoint, goal, every
@@ -17,16 +17,16 @@ import sys
 import time
 from typing import Any
 
-from common.errors import InputError
-from common.messages import wall_clock_ns
-from common.inbound import EnvelopeConfig
-from common.runtime import ServiceContext, service_flags, service_session
-from common.scene import load_scene
-from common.topics import SERVICES, parse, render, status_key
-from services.field.client import FieldClient, FieldQueryError, FieldTimeout
-from services.viz.live import LiveView, Problem
-from services.viz.payloads import SliceConfig
-from services.viz.server import DEFAULT_HOST, DEFAULT_PORT, VizServer
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import wall_clock_ns
+from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.runtime import ServiceContext, service_flags, service_session
+from hfmpc.common.scene import load_scene
+from hfmpc.common.topics import SERVICES, parse, render, status_key
+from hfmpc.common.field_client import FieldClient, FieldQueryError, FieldTimeout
+from hfmpc.services.viz.live import LiveView, Problem
+from hfmpc.services.viz.payloads import SliceConfig
+from hfmpc.services.viz.server import DEFAULT_HOST, DEFAULT_PORT, VizServer
 
 QUEUE_CAPACITY = 10_000         # ~40 s of the vehicle's traffic: only a stalled main loop fills it
 STATUS_PERIOD_S = 1.0
@@ -46,7 +46,7 @@ def _positive(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m services.viz", parents=[service_flags()],
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.viz", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--host", default=DEFAULT_HOST, help=f"WebSocket bind address (default {DEFAULT_HOST})")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT,

@@ -13,12 +13,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from common.errors import InputError
-from common.messages import FieldInfo, Goal, Message, Pose, Setpoint, Status, Trajectory, Verdict
-from common.scene import Scene
-from common.topics import validate_id, validate_vehicle
-from services.recorder import viz
-from services.viz import payloads
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import FieldInfo, Goal, Message, Pose, Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.scene import Scene
+from hfmpc.common.topics import validate_id, validate_vehicle
+from hfmpc.common import viz_scene as viz
+from hfmpc.services.viz import payloads
 
 PROBLEM_STATES = {"fault": "error", "degraded": "warning"}    # service state -> Foxglove problem level
 
@@ -79,7 +79,7 @@ class LiveView:
 
     def on_message(self, topic_name: str, service: str | None, msg: Message, receive_ns: int
                    ) -> list[Output | Problem]:
-        """Outputs for one decoded message of topic `topic_name` (see common.topics.TOPICS); `service` is the
+        """Outputs for one decoded message of topic `topic_name` (see hfmpc.common.topics.TOPICS); `service` is the
         key's service id for `status`."""
         handler = {"pose": self._pose, "candidate": self._candidate_plan, "verdict": self._verdict,
                    "accepted": self._accepted, "setpoint": self._setpoint, "goal": self._goal,

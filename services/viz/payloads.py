@@ -1,5 +1,5 @@
 """Foxglove channel payloads of the live view (JSON objects): the recorder's visualization pieces
-(`services.recorder.viz`) for what the log shows too, plus what only the live view shows — the current candidate
+(`hfmpc.common.viz_scene`) for what the log shows too, plus what only the live view shows — the current candidate
 coloured by its verdict, the setpoint, field directions on a horizontal slice (arrows), service status.
 
 World frame `world` (z up, m). Channel names follow the log (`viz/scene`, `viz/<v>/<stream>`), so that one
@@ -13,12 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import InputError
-from common.mcap_log import VIZ_SCENE_TOPIC, VIZ_STREAMS, viz_topic
-from common.messages import MAX_QUERY_POINTS, Setpoint, Status, Trajectory, Verdict
-from common.topics import validate_vehicle
-from services.recorder import foxglove_schemas as fx
-from services.recorder import viz
+from hfmpc.common.errors import InputError
+from hfmpc.common.mcap_log import VIZ_SCENE_TOPIC, VIZ_STREAMS, viz_topic
+from hfmpc.common.messages import MAX_QUERY_POINTS, Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.topics import validate_vehicle
+from hfmpc.common import foxglove_schemas as fx
+from hfmpc.common import viz_scene as viz
 
 STATUS_SCHEMA_NAME = "hfmpc.ServiceStatus"
 STATUS_SCHEMA: dict[str, Any] = {

@@ -27,16 +27,16 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Metadata
 from mcap.stream_reader import StreamReader
 
-from common.errors import InputError
-from common.limits import VehicleLimits
-from common.mcap_log import PlanLog, PoseLog, accepted_plans, is_complete, poses
-from common.reference import ReferenceHistory
-from common.scene import Scene, load_scene
-from common.topics import DEFAULT_VEHICLE
-from common.trajectory import Trajectory as Segments
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.mcap_log import PlanLog, PoseLog, accepted_plans, is_complete, poses
+from hfmpc.common.reference import ReferenceHistory
+from hfmpc.common.resources import scenes_dir
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.topics import DEFAULT_VEHICLE
+from hfmpc.common.trajectory import Trajectory as Segments
 
 SCENE_METADATA = "hfmpc.scene"
-SHIPPED_SCENES = Path(__file__).resolve().parents[2] / "scenes"
 FIGURES = ("top.png", "side.png", "speed_jerk.png")
 REFERENCE_SAMPLE_S = 0.01           # the planned path is drawn from exact samples this far apart
 MEASURED_JERK_STEP_S = 0.15         # measured jerk: second difference of the measured velocity this far apart (noise ∝ 1/step²)
@@ -93,7 +93,7 @@ def recorded_scene(mcap_path: str | os.PathLike, scene_path: str | os.PathLike |
     if meta is None:
         raise InputError("mcap", str(path), "the recorder stored no scene (it ran without --scene): pass --scene")
     candidates = [Path(meta["source"])] if meta.get("source") else []
-    candidates.append(SHIPPED_SCENES / f"{meta.get('name')}.toml")
+    candidates.append(scenes_dir() / f"{meta.get('name')}.toml")
     for candidate in candidates:
         if candidate.is_file():
             scene = load_scene(candidate)
@@ -105,7 +105,7 @@ def recorded_scene(mcap_path: str | os.PathLike, scene_path: str | os.PathLike |
 
 
 def reference_segments(plans: PlanLog, t_ref_ns: int) -> Segments | None:
-    """The reference the streamer flies (common.reference), from the first plan's start to the last horizon's
+    """The reference the streamer flies (hfmpc.common.reference), from the first plan's start to the last horizon's
     end, in seconds since `t_ref_ns`."""
     if len(plans) == 0:
         return None

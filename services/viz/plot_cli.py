@@ -19,8 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from common.topics import validate_vehicle
-    from services.viz.plot import load_flight, plot_flight
+    from hfmpc.common.topics import validate_vehicle
+    from hfmpc.services.viz.plot import load_flight, plot_flight
 
     log = load_flight(args.mcap, vehicle=validate_vehicle(args.vehicle), scene_path=args.scene,
                       allow_truncated=args.allow_truncated)

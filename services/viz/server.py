@@ -12,9 +12,9 @@ import foxglove
 from foxglove import Channel, Context, StatusLevel
 from foxglove.websocket import ChannelView, Client, ServerListener
 
-from common.errors import InputError
-from services.viz import payloads
-from services.viz.live import Output, Problem
+from hfmpc.common.errors import InputError
+from hfmpc.services.viz import payloads
+from hfmpc.services.viz.live import Output, Problem
 
 DEFAULT_HOST = "0.0.0.0"
 DEFAULT_PORT = 8765

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from common._indexed_heap import _place, _sift_down
-from common.errors import InputError
-from common.grid import Domain
-from services.field._dijkstra_kernels import MOVES, move_tables
+from hfmpc.common._indexed_heap import _place, _sift_down
+from hfmpc.common.errors import InputError
+from hfmpc.common.grid import Domain
+from hfmpc.common._dijkstra_kernels import MOVES, move_tables
 
 _SQRT2, _SQRT3 = math.sqrt(2.0), math.sqrt(3.0)
 
@@ -129,7 +129,7 @@ def astar_voxels(omega: np.ndarray, start: tuple[int, int, int], goal: tuple[int
 def astar_route(domain: Domain, start_m: np.ndarray, goal_m: np.ndarray) -> GridPath:
     """A* between the voxels containing two positions; each must lie in Ω (InputError naming it otherwise)."""
     if not isinstance(domain, Domain):
-        raise InputError("domain", type(domain).__name__, "must be a common.grid.Domain")
+        raise InputError("domain", type(domain).__name__, "must be a hfmpc.common.grid.Domain")
     voxels = []
     for name, point in (("start", start_m), ("goal", goal_m)):
         p = np.asarray(point, dtype=np.float64)

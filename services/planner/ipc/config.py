@@ -6,7 +6,7 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 
-from common.errors import InputError
+from hfmpc.common.errors import InputError
 
 _INTEGER_FIELDS = ("horizon_stages", "osqp_max_iter")
 _NONNEGATIVE_FIELDS = ("q_a", "q_j", "q_dj", "astar_margin_m", "los_margin_m", "corridor_shrink_m")

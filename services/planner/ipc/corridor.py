@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import InputError
-from common.geometry import checked_boxes, checked_workspace
-from services.planner.ipc.simplify import segment_box_closest
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import checked_boxes, checked_workspace
+from hfmpc.services.planner.ipc.simplify import segment_box_closest
 
 _REACH_TOL_M = 1e-9         # an inflated obstacle this close to the bounding box gets its own plane
 

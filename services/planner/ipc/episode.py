@@ -4,7 +4,7 @@ then the jerk MPC re-solved at 100 Hz until success, collision or timeout.
 Execution: each solve's first-stage jerk is applied for one solve period (10 ms), so the executed trajectory is
 made of constant-jerk segments and every metric is exact. After a failed solve the vehicle keeps flying the last
 successful solution (its stages in time order); when that runs out the episode ends with `horizon_exhausted`.
-The report has exactly the keys of `services.planner.episode.run_episode` (`rejected` is 0: IPC has no
+The report has exactly the keys of `hfmpc.services.planner.episode.run_episode` (`rejected` is 0: IPC has no
 validator in the loop). Deterministic: OSQP runs to its iteration cap, never to a wall-clock limit.
 """
 from __future__ import annotations
@@ -17,20 +17,20 @@ from typing import Callable
 
 import numpy as np
 
-from common import dynamics
-from common.errors import InputError
-from common.geometry import clearance
-from common.grid import Domain, build_domain
-from common.limits import VehicleLimits
-from common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
-from common.scene import Scene, Vehicle
-from common.trajectory import Trajectory
-from services.planner.episode import EpisodeResult, checked_start, passage_class, stats_ms
-from services.planner.ipc.astar import astar_route
-from services.planner.ipc.config import IpcConfig
-from services.planner.ipc.corridor import Corridor, build_corridors
-from services.planner.ipc.mpc import IpcMpc, MpcSolution
-from services.planner.ipc.simplify import route_polyline, shortcut, split_long
+from hfmpc.common import dynamics
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import clearance
+from hfmpc.common.grid import Domain, build_domain
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
+from hfmpc.common.scene import Scene, Vehicle
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.planner.episode import EpisodeResult, checked_start, passage_class, stats_ms
+from hfmpc.services.planner.ipc.astar import astar_route
+from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.ipc.corridor import Corridor, build_corridors
+from hfmpc.services.planner.ipc.mpc import IpcMpc, MpcSolution
+from hfmpc.services.planner.ipc.simplify import route_polyline, shortcut, split_long
 
 
 @dataclass(frozen=True)
@@ -187,7 +187,7 @@ def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None 
                     progress: Callable[[float], None] | None = None) -> EpisodeResult:
     """Fly Adapted IPC from `start` (at rest) to the scene's goal; the report has run_episode's keys."""
     if not isinstance(scene, Scene):
-        raise InputError("scene", type(scene).__name__, "must be a common.scene.Scene")
+        raise InputError("scene", type(scene).__name__, "must be a hfmpc.common.scene.Scene")
     if not isinstance(config, IpcEpisodeConfig):
         raise InputError("config", type(config).__name__, "must be an IpcEpisodeConfig")
     start = checked_start(start)

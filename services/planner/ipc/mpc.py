@@ -1,7 +1,7 @@
 """The Adapted IPC backend: a linear jerk MPC that tracks path reference points inside Safe Flight Corridors.
 
 Condensed over the jerks j_0..j_{N−1} (3N variables laid out stage-major, axis-minor): every state is the exact
-free response of x0 plus a linear map of the jerks (`common.dynamics`), so what OSQP returns is what the vehicle
+free response of x0 plus a linear map of the jerks (`hfmpc.common.dynamics`), so what OSQP returns is what the vehicle
 flies. The cost is constant in the jerks (P fixed); each solve changes q (x0 and the references), the bounds and,
 only when the stage → corridor assignment changes, A's values — all in place on a pattern fixed at construction.
 
@@ -23,12 +23,12 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from common.dynamics import discrete_matrices, rollout, stage_control_points
-from common.errors import InputError
-from common.limits import VehicleLimits
-from services.planner.ipc.config import IpcConfig
-from services.planner.ipc.corridor import Corridor
-from services.planner.polytope import inscribed_ball_polytope
+from hfmpc.common.dynamics import discrete_matrices, rollout, stage_control_points
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.ipc.corridor import Corridor
+from hfmpc.services.planner.polytope import inscribed_ball_polytope
 
 _ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _RECHECK_TOL = 1e-9

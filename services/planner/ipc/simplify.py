@@ -13,8 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
-from common.errors import InputError
-from common.geometry import checked_boxes, checked_workspace
+from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import checked_boxes, checked_workspace
 
 
 @njit(cache=True)

@@ -1,0 +1,504 @@
+"""What every service process shares: its command-line flags, the Zenoh configuration, the service session (Zenoh
+session + liveliness token + SIGINT/SIGTERM → stop event + a close that always happens), a drift-free rate loop,
+counters for dropped input, and the hand-off of Zenoh samples and queries to worker code.
+
+Rule for all services: a Zenoh callback never blocks and never calls back into Zenoh (a documented deadlock risk);
+it hands its sample or query over (a Zenoh channel, or `QueryWorker`) and returns.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import itertools
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import zenoh
+
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
+from hfmpc.common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
+
+LEASE_MS = 1000     # a stalled peer is detected after ~lease (docs/architecture.md); Zenoh's own default is 10 s
+# A link closed by the lease (a stalled peer) or by a peer's death is re-established by the side that connects,
+# retrying at this period. Zenoh's default backs off 1 s → 4 s: where only one side connects (a client of a router,
+# a peer on another host that cannot connect back) a restarted peer carried data again only 0.45-1.2 s after it
+# was up (up to 4 s after a longer outage); with 100 ms, 11-100 ms (bench/runtime.py --reconnect). In the local
+# full mesh both sides connect and the restarted one connects at once: there it was fast either way.
+RETRY_PERIOD_MS = 100
+MAX_ZENOH_MESSAGE_BYTES = MAX_PAYLOAD_BYTES + 65536     # a payload plus the key and Zenoh's own headers
+LOG_LEVELS = ("debug", "info", "warning", "error")
+REALTIME_MODES = ("fifo", "nice", "off")
+# SCHED_FIFO priority of each service whose latency matters (the others run as ordinary processes): the streamer's
+# 100 Hz tick is what the vehicle feels; mocap_sim stands for the vehicle and its motion capture; field, planner and
+# validator make up the planning cycle (a few ms of CPU per 100 ms: its latency is what counts). The recorder comes
+# last: below every other real-time service, so writing never delays them, and above the ordinary processes, so
+# that on a loaded host it is not starved by the real-time ones and falls behind by seconds (a killed recorder then
+# loses those seconds). The viz is an ordinary process: drawing is best effort.
+FIFO_PRIORITIES = {"crazyflie": 50, "mocap_sim": 30, "field": 20, "planner": 20, "validator": 20, "recorder": 10}
+# Applied where the --config file leaves Zenoh's built-in default in place (json5 values).
+_RUNTIME_DEFAULTS = {
+    "mode": '"peer"',
+    "transport/link/tx/lease": str(LEASE_MS),
+    "connect/retry": json.dumps({"period_init_ms": RETRY_PERIOD_MS, "period_max_ms": RETRY_PERIOD_MS,
+                                 "period_increase_factor": 1.0}),
+    # Zenoh drops a bigger message at the receiving link (measured: the link stays up, later messages arrive);
+    # the inbound gate refuses what is bigger than a payload may be.
+    "transport/link/rx/max_message_size": str(MAX_ZENOH_MESSAGE_BYTES),
+}
+
+M = TypeVar("M", bound=Message)
+
+
+# A service's exit codes: 0 done, 1 a link or session that cannot be opened, 2 bad flags; and the streamer's
+# EXIT_LANDED: it landed the vehicle without being asked (motion capture lost), so the mission is over and a
+# supervisor must not restart it.
+EXIT_LANDED = 3
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Flags and configuration
+
+def _vehicle_arg(text: str) -> str:
+    try:
+        return validate_vehicle(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def service_flags() -> argparse.ArgumentParser:
+    """Parent parser with the flags every service takes: `argparse.ArgumentParser(parents=[service_flags()])`."""
+    parent = argparse.ArgumentParser(add_help=False)
+    group = parent.add_argument_group("shared service flags")
+    group.add_argument("--vehicle", default=DEFAULT_VEHICLE, type=_vehicle_arg, help="vehicle id (default cf1)")
+    group.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                       help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                       help="Zenoh endpoint to listen on (repeatable)")
+    group.add_argument("--config", metavar="FILE.json5", help="Zenoh json5 config; the flags above override it")
+    group.add_argument("--log-level", default="info", choices=LOG_LEVELS)
+    return parent
+
+
+def default_scheduling(service: str) -> str:
+    return "fifo" if service in FIFO_PRIORITIES else "off"
+
+
+def add_realtime_flag(parser: argparse.ArgumentParser, service: str) -> None:
+    """`--realtime {fifo,nice,off}` of `service`; `service_session` applies it (see `apply_realtime`) before Zenoh
+    starts its threads, so that they inherit it. Its default is `default_scheduling(service)`. A session opened
+    without the flag (a test, a tool) leaves the scheduling alone."""
+    default = default_scheduling(validate_service(service))
+    parser.add_argument("--realtime", choices=REALTIME_MODES, default=default,
+                        help=f"scheduling of this process: SCHED_FIFO, a raised nice level, or normal "
+                             f"(default {default}); falls back (one log line) where not permitted")
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    """Zenoh config: the --config file (or Zenoh's defaults), then the runtime defaults, then the flags.
+
+    Runtime defaults (peer mode, 1 s lease, reconnect every 100 ms) replace Zenoh's built-in values only where the
+    file does not set them.
+    Explicit --connect/--listen endpoints replace the file's and switch scouting off, multicast and gossip (whose
+    autoconnect would dial peers the flags leave to the other side): the topology is then exactly what the flags
+    say.
+    """
+    if args.config:
+        try:
+            config = zenoh.Config.from_file(args.config)
+        except zenoh.ZError as exc:
+            raise InputError("--config", args.config, f"not a usable Zenoh config: {_first_line(exc)}") from None
+    else:
+        config = zenoh.Config()
+    builtin = zenoh.Config()
+    for key, value in _RUNTIME_DEFAULTS.items():
+        if config.get_json(key) == builtin.get_json(key):
+            config.insert_json5(key, value)
+    for flag, key, endpoints in (("--connect", "connect/endpoints", args.connect),
+                                 ("--listen", "listen/endpoints", args.listen)):
+        if endpoints:
+            try:
+                config.insert_json5(key, json.dumps(list(endpoints)))
+            except zenoh.ZError as exc:
+                raise InputError(flag, endpoints, _first_line(exc)) from None
+    if args.connect or args.listen:
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", "false")
+    return config
+
+
+NICE_LEVEL = -10    # the fallback when SCHED_FIFO is not permitted
+
+
+def apply_realtime(mode: str, fifo_priority: int, log: logging.Logger) -> str:
+    """Schedule the calling thread (and the threads it starts from now on) as `mode` asks; returns what was
+    applied: "fifo", "nice" or "off". Not permitted: fall back fifo → nice → off, saying so in one log line.
+
+    Why: on a loaded 2-core host an ordinary thread that wakes for a deadline or a message waits behind the other
+    processes' time slices (milliseconds); a SCHED_FIFO thread preempts them at once. Every such thread of ours
+    sleeps most of the time (the streamer spins at most ~1 ms of each 10 ms period), and the kernel's RT throttling
+    (sched_rt_runtime_us) bounds the rest.
+    """
+    if mode not in REALTIME_MODES:
+        raise InputError("--realtime", mode, f"must be one of {', '.join(REALTIME_MODES)}")
+    lowest, highest = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if isinstance(fifo_priority, bool) or not isinstance(fifo_priority, int) or not lowest <= fifo_priority <= highest:
+        raise InputError("fifo_priority", fifo_priority, "must be an integer in the SCHED_FIFO priority range")
+    refused = []
+    if mode == "fifo":
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            return "fifo"
+        except OSError as exc:
+            refused.append(f"SCHED_FIFO {fifo_priority} ({exc.strerror or exc})")
+    if mode in ("fifo", "nice"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, NICE_LEVEL)
+            if refused:
+                log.warning("real-time scheduling: %s not permitted; running at nice %d", refused[0], NICE_LEVEL)
+            return "nice"
+        except OSError as exc:
+            refused.append(f"nice {NICE_LEVEL} ({exc.strerror or exc})")
+        log.warning("real-time scheduling: %s not permitted; running at normal priority", " nor ".join(refused))
+    return "off"
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def configure_logging(service: str, level: str) -> logging.Logger:
+    if level not in LOG_LEVELS:
+        raise InputError("--log-level", level, f"must be one of {', '.join(LOG_LEVELS)}")
+    logging.basicConfig(stream=sys.stderr, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    log = logging.getLogger(f"hfmpc.{service}")
+    log.setLevel(level.upper())
+    return log
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Counters and decoding of received payloads
+
+class Counters:
+    """Thread-safe event counters (published in Status); bad input is counted and logged, rate-limited."""
+
+    LOG_FIRST = 5           # log the first few malformed messages in full ...
+    LOG_EVERY = 1000        # ... then every n-th, so that a flood cannot flood the log
+
+    def __init__(self, log: logging.Logger):
+        self._log = log
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+
+    def increment(self, name: str, n: int = 1) -> int:
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + n
+            return self._counts[name]
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._counts.get(name, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    def malformed(self, key: str, error: InputError) -> int:
+        """Count one dropped malformed message received on `key`; returns the running total."""
+        total = self.increment("malformed")
+        if total <= self.LOG_FIRST or total % self.LOG_EVERY == 0:
+            self._log.warning("dropped malformed message #%d on %s: %s", total, key, error)
+        return total
+
+
+def admit(gate: InboundGate, sample: Any, expected_type: type[M], now_ns: int | None = None) -> M | None:
+    """The message of a Zenoh sample through `gate`: its size is read before the payload is copied."""
+    payload = sample.payload
+    return gate.admit(str(sample.key_expr), len(payload), payload.to_bytes, expected_type, now_ns)
+
+
+def admit_latest(gate: InboundGate, subscriber: Any, expected_type: type[M]) -> M | None:
+    """The newest sample waiting in a keep-latest channel subscriber (`zenoh.handlers.RingChannel(1)`), through
+    `gate`; None when none is waiting or it is refused. For a fast stream of which only the newest matters at a
+    slower pace (poses at a 10 Hz planner): Zenoh keeps it without waking Python for every sample."""
+    sample = subscriber.try_recv()
+    return None if sample is None else admit(gate, sample, expected_type)
+
+
+def guarded(counters: Counters, log: logging.Logger, what: str, handler: Callable[..., None]
+            ) -> Callable[..., None]:
+    """`handler` such that an exception it raises is counted (`internal_errors`) and logged, never propagated:
+    one message must not end a Zenoh callback thread or a service loop."""
+    def run(*args: Any) -> None:
+        try:
+            handler(*args)
+        except Exception:
+            total = counters.increment("internal_errors")
+            if total <= Counters.LOG_FIRST or total % Counters.LOG_EVERY == 0:
+                log.exception("%s failed (internal error #%d)", what, total)
+    return run
+
+
+class Inbox:
+    """Admitted messages handed from Zenoh callbacks to a service loop: bounded, and full it keeps the newest
+    (the oldest is dropped and counted as `dropped_<name>`), so that a flood can delay nothing by more than the
+    inbox's length and the latest real message is never the one lost. The callback only gates and appends."""
+
+    def __init__(self, ctx: ServiceContext, name: str, capacity: int):
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise InputError("capacity", capacity, "must be an integer >= 1")
+        self._ctx, self._name = ctx, name
+        self._items: collections.deque = collections.deque()
+        self._capacity = capacity
+        self._ready = threading.Condition()
+        ctx.counters.increment(f"dropped_{name}", 0)
+
+    def callback(self, expected_type: type[M]) -> Callable[[Any], None]:
+        """A subscriber callback that admits samples of `expected_type` through the context's gate."""
+        def on_sample(sample: Any) -> None:
+            message = admit(self._ctx.gate, sample, expected_type)
+            if message is not None:
+                self.put(message)
+        return guarded(self._ctx.counters, self._ctx.log, f"receiving on {self._name}", on_sample)
+
+    def put(self, item: Any) -> None:
+        with self._ready:
+            if len(self._items) >= self._capacity:
+                self._items.popleft()
+                self._ctx.counters.increment(f"dropped_{self._name}")
+            self._items.append(item)
+            self._ready.notify()
+
+    def get(self, timeout_s: float = 0.0) -> Any | None:
+        """The oldest waiting item, waiting up to `timeout_s` for one; None when none came."""
+        with self._ready:
+            if not self._items and timeout_s > 0:
+                self._ready.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+    def take_all(self) -> list:
+        with self._ready:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The service session
+
+@dataclass
+class ServiceContext:
+    service: str
+    vehicle: str
+    session: zenoh.Session
+    stop: threading.Event            # set by SIGINT/SIGTERM; every loop of the service watches it
+    counters: Counters
+    log: logging.Logger
+    scheduling: str = "off"          # what apply_realtime could apply: fifo, nice or off
+    gate: InboundGate | None = None  # every inbound message passes it (hfmpc.common.inbound)
+    _status_seq: Iterator[int] = field(default_factory=itertools.count)
+    _alive_token: Any = None
+
+    def key(self, topic: str, **ids: str) -> str:
+        """Key of `topic`, with this service's vehicle (and service name, for status/alive) filled in."""
+        placeholders = TOPICS[topic].placeholders if topic in TOPICS else ()
+        if "vehicle" in placeholders:
+            ids.setdefault("vehicle", self.vehicle)
+        if "service" in placeholders:
+            ids.setdefault("service", self.service)
+        return render(topic, **ids)
+
+    def declare_alive(self) -> None:
+        """Declare `hfmpc/<v>/<service>/alive` (once; it lasts until the session closes)."""
+        if self._alive_token is None:
+            self._alive_token = self.session.liveliness().declare_token(self.key("alive"))
+
+    def publish_status(self, state: str, fault: str = "") -> Status:
+        status = Status(stamp_ns=wall_clock_ns(), seq=next(self._status_seq), service=self.service, state=state,
+                        counters=self.counters.snapshot(), fault=fault[:2000])
+        self.session.put(self.key("status"), encode(status))
+        return status
+
+
+@contextmanager
+def service_session(service: str, args: argparse.Namespace, *, alive: bool = True,
+                    envelope: EnvelopeConfig | None = None) -> Iterator[ServiceContext]:
+    """Open the Zenoh session of `service`, declare `hfmpc/<v>/<service>/alive`, route SIGINT/SIGTERM to `stop`.
+
+    With `alive=False` the token waits for `ctx.declare_alive()`: a service whose peers take the token to mean
+    "ready" (the field service: its queryables) declares it once its own declarations are made.
+    The session is closed on every way out (a process with declared callbacks hangs at exit otherwise), and the
+    previous signal handlers are restored. Signal handlers can only be installed from the main thread; from any
+    other thread the caller sets `stop` itself. `args.realtime` (`add_realtime_flag`), when there, is applied
+    before the session opens. `envelope` configures `ctx.gate` (default: no workspace known, packet bounds only).
+    """
+    validate_service(service)
+    vehicle = validate_vehicle(args.vehicle)
+    log = configure_logging(service, args.log_level)
+    config = zenoh_config(args)
+    scheduling = apply_realtime(getattr(args, "realtime", "off"), FIFO_PRIORITIES.get(service, 1), log)
+    stop = threading.Event()
+    previous = _route_signals_to(stop) if threading.current_thread() is threading.main_thread() else {}
+    try:
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            raise InputError("zenoh", {"connect": args.connect, "listen": args.listen}, _first_line(exc)) from None
+        try:
+            counters = Counters(log)
+            gate = InboundGate(envelope or EnvelopeConfig(), counters, log)
+            if envelope is not None:    # a service that judges plans: before it is alive, not in its first callback
+                gate.warm_up()
+            ctx = ServiceContext(service, vehicle, session, stop, counters, log, scheduling, gate)
+            if alive:
+                ctx.declare_alive()
+            yield ctx
+        finally:
+            session.close()     # undeclares the token and everything else the service declared
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _route_signals_to(stop: threading.Event) -> dict[int, Any]:
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, lambda _signum, _frame: stop.set())
+    return previous
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Rate loop
+
+class RateLoop:
+    """Periodic deadlines start + k·period on a monotonic clock: no drift, overruns skip slots and are counted.
+
+    `wait()` sleeps until the next deadline and returns True, or returns False as soon as `stop` is set. When the
+    work since the last deadline overran one or more later deadlines, those slots are skipped (counted in
+    `missed`) and the loop waits for the first future slot, so the schedule never shifts.
+
+    With `spin_s` > 0 the wait is hybrid: it sleeps until `spin_s` before the deadline (a timed sleep wakes up to a
+    few hundred µs late, more on a loaded host), then spins on the clock, yielding the GIL and the CPU on every turn
+    (`spin`, time.sleep(0) by default), so that the deadline is met to within microseconds. `late_s` is how late
+    the last deadline was met.
+    """
+
+    def __init__(self, period_s: float, *, stop: threading.Event | None = None,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] | None = None,
+                 spin_s: float = 0.0, spin: Callable[[], None] = lambda: time.sleep(0)):
+        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+            raise InputError("period_s", period_s, "must be a finite number > 0")
+        if isinstance(spin_s, bool) or not isinstance(spin_s, (int, float)) or not 0.0 <= spin_s < period_s:
+            raise InputError("spin_s", spin_s, f"must be a number in [0, period_s = {period_s})")
+        self.period_s = float(period_s)
+        self.spin_s = float(spin_s)
+        self.missed = 0             # deadlines passed while the work was still running
+        self.ticks = 0              # deadlines reached
+        self.late_s = 0.0           # how late the last deadline was met
+        self._stop = stop or threading.Event()
+        self._clock = clock
+        self._sleep = sleep or self._stop.wait
+        self._spin = spin
+        self._start_s = clock()
+        self._k = 0                 # index of the deadline last reached (0 = the start)
+
+    def deadline_s(self, k: int) -> float:
+        return self._start_s + k * self.period_s
+
+    def schedule(self, now_s: float) -> float:
+        """Advance to the next deadline after the current one that is still in the future at `now_s`; count
+        the skipped ones. Returns that deadline."""
+        k = self._k + 1
+        if now_s > self.deadline_s(k):
+            first_future = max(k + 1, math.floor((now_s - self._start_s) / self.period_s) + 1)
+            # The division rounds: step to the exact first slot whose deadline is still ahead of now_s.
+            while self.deadline_s(first_future) <= now_s:
+                first_future += 1
+            while first_future - 1 > k and self.deadline_s(first_future - 1) > now_s:
+                first_future -= 1
+            self.missed += first_future - k
+            k = first_future
+        self._k = k
+        return self.deadline_s(k)
+
+    def wait(self) -> bool:
+        deadline = self.schedule(self._clock())
+        while not self._stop.is_set():
+            remaining = deadline - self._clock()
+            if remaining <= 0:
+                self.ticks += 1
+                self.late_s = -remaining
+                return True
+            if remaining > self.spin_s:
+                self._sleep(remaining - self.spin_s)
+            else:
+                self._spin()
+        return False
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Queries answered off the Zenoh callback thread
+
+_STOP = object()
+
+
+class QueryWorker:
+    """Answers Zenoh queries on one worker thread: the queryable callback only enqueues (never blocks, never
+    replies), the worker computes, replies and finalises the query.
+
+    Usage: `session.declare_queryable(key, worker.callback(key, answer))` with `answer(payload) -> reply bytes`.
+    A full queue drops the query (counted as `queries_dropped`): the querier sees no reply instead of a stalled
+    Zenoh thread. `close()` answers what is queued and stops the thread; call it before closing the session.
+    """
+
+    def __init__(self, counters: Counters, log: logging.Logger, capacity: int = 64):
+        self._counters = counters
+        self._log = log
+        self._queue: queue.Queue = queue.Queue(capacity)
+        self._thread = threading.Thread(target=self._run, name="query-worker", daemon=True)
+        self._thread.start()
+
+    def callback(self, reply_key: str, answer: Callable[[bytes], bytes]) -> Callable[[Any], None]:
+        def on_query(query: Any) -> None:
+            try:
+                self._queue.put_nowait((reply_key, answer, query))
+            except queue.Full:
+                self._counters.increment("queries_dropped")
+                query.drop()    # releases the query at once (no network wait): the querier's get ends
+        return on_query
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self._queue.put(_STOP, timeout=timeout_s)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not _STOP:
+            reply_key, answer, query = item
+            with query:     # finalises the query however this block is left
+                payload = b"" if query.payload is None else query.payload.to_bytes()
+                try:
+                    reply = answer(payload)
+                except Exception as exc:  # a bug in `answer`: keep serving the others, but say so loudly
+                    self._counters.increment("internal_errors")
+                    self._log.exception("query on %s failed", reply_key)
+                    query.reply_err(f"internal error: {type(exc).__name__}: {exc}".encode())
+                    continue
+                try:
+                    query.reply(reply_key, reply)
+                except zenoh.ZError as exc:     # e.g. the querier went away
+                    self._counters.increment("reply_failures")
+                    self._log.warning("reply on %s failed: %s", reply_key, exc)
+                    continue
+                self._counters.increment("replies")

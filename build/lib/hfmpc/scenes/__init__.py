@@ -1,0 +1,1 @@
+"""Shipped scenes, as package data (`hfmpc.common.resources.shipped_scene`)."""

@@ -1,0 +1,162 @@
+"""`summary.json` of a distributed flight, computed from its MCAP log alone (docs/architecture.md).
+
+Everything comes from what the recorder wrote, so the summary can be recomputed from `flight.mcap` by anyone:
+- reference: the accepted plans (validator/accepted), each from its t0 until the next one starts, past its horizon
+  its braking tail and then rest (hfmpc.common.reference.ReferenceHistory: the rule the streamer flies);
+- tracking error: |measured position − reference position at the pose's capture time| over the streamed span;
+- minimum planned clearance: exact body clearance of that reference (hfmpc.common.metrics.min_clearance_m);
+- success: the reference completes the goal dwell (hfmpc.common.metrics) and the last measured pose lies in the goal ball,
+  with no measured pose of the planned span inside an obstacle or outside the workspace (body clearance ≥ 0);
+- landing: after the planned span, the final pose, whether it is on the floor, the landing counters of the
+  streamer, and the closest any pose of the way down came to a box (body radius subtracted; below 0 is a
+  collision and no success): a vehicle that comes down onto a box shows here;
+- QP solve times from the candidates' solve_ms; rejected updates from the verdicts; missed deadlines from the
+  last Status counters of the planner and the streamer.
+
+Every recorded message is read through the inbound gate (`hfmpc.common.inbound`) at its receive time, as the services
+read it, and the reference is built from the accepted plans the streamer flew (a setpoint names its plan; a log
+without setpoints: every accepted plan), so a hostile message in the log is counted under `refused_in_log`, never
+used or a traceback. Poses pass the pose gate too (`hfmpc.common.pose_gate`), as every consumer reads them: a hostile
+teleport in the log must not read as a collision. A real crash that throws the vehicle further than the gate
+allows shows as `pose_teleport` (and the tracking error of the poses after it) under `refused_in_log`.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+
+import numpy as np
+
+from hfmpc.common.geometry import box_distances, clearance
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.mcap_log import PoseLog, accepted_plans, messages_on, poses
+from hfmpc.common.messages import Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
+from hfmpc.common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
+from hfmpc.common.reference import ReferenceHistory, plan_tail
+from hfmpc.common.scene import Scene
+from hfmpc.common.topics import render, status_key
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    if len(values) == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)),
+            "max": float(np.max(values))}
+
+
+class _Tally:
+    def __init__(self):
+        self.counts: collections.Counter = collections.Counter()
+
+    def increment(self, name: str, n: int = 1) -> int:
+        self.counts[name] += n
+        return self.counts[name]
+
+
+def _last_counters(path, vehicle: str, service: str, gate: InboundGate) -> dict[str, int]:
+    rows = [m for _t, m in messages_on(path, status_key(vehicle, service), Status, gate) if m.service == service]
+    return dict(rows[-1].counters) if rows else {}
+
+
+def _gated_poses(pose_log: PoseLog, scene: Scene, tally: _Tally) -> PoseLog:
+    """The poses the pose gate takes, in file order; the refused ones counted as `pose_<why>`."""
+    gate = PoseGate(PoseGateConfig.for_scene(scene))
+    keep = np.zeros(len(pose_log), dtype=bool)
+    for i, pose in enumerate(pose_log.messages):
+        refusal = gate.judge(pose)
+        keep[i] = not refusal
+        if refusal:
+            tally.increment(f"pose_{refusal}")
+    return pose_log.subset(keep)
+
+
+def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
+    tally = _Tally()
+    gate = InboundGate(EnvelopeConfig.for_scene(scene), tally, logging.getLogger("hfmpc.flight_summary"))
+    flown = {m.plan_id for _t, m in messages_on(path, render("setpoint", vehicle=vehicle), Setpoint, gate)}
+    plans = accepted_plans(path, vehicle, gate)
+    if flown:
+        plans = plans.subset(np.array([pid in flown for pid in plans.plan_id], dtype=bool))
+    pose_log = _gated_poses(poses(path, vehicle, gate), scene, tally)
+    candidates = [m for _t, m in messages_on(path, render("candidate", vehicle=vehicle), Trajectory, gate)]
+    verdicts = [m for _t, m in messages_on(path, render("verdict", vehicle=vehicle), Verdict, gate)]
+    planner_counters = _last_counters(path, vehicle, "planner", gate)
+    streamer_counters = _last_counters(path, vehicle, "crazyflie", gate)
+    summary: dict = {
+        "scene": scene.name,
+        "vehicle": vehicle,
+        "accepted_plans": len(plans),
+        "candidates": len(candidates),
+        "rejected_updates": int(sum(not v.accepted for v in verdicts)),
+        "qp_ms": _stats(np.array([c.solve_ms for c in candidates])),
+        "missed_deadlines": {"planner": int(planner_counters.get("missed_deadlines", 0)),
+                             "crazyflie": int(streamer_counters.get("missed_deadlines", 0))},
+        "missions_completed": int(planner_counters.get("missions_completed", 0)),
+        "poses": len(pose_log),
+        "refused_in_log": {name: n for name, n in sorted(tally.counts.items())
+                           if n and not name.startswith("received_")},
+    }
+    if len(plans) == 0 or len(pose_log) == 0:
+        summary.update(success=False, reason="no accepted plan or no pose was recorded")
+        return summary
+
+    reference = ReferenceHistory(keep_s=1e9)
+    for plan in sorted(plans.messages, key=lambda p: p.t0_ns):
+        reference.accept(plan)
+    epoch_ns = int(plans.messages[0].epoch_ns)
+    t_first = int(min(p.t0_ns for p in plans.messages))
+    # The span ends where the last plan's braking tail comes to rest: a mission may end by braking into the goal.
+    t_last = int(max(p.t0_ns + round((p.stages * p.dt_s + plan_tail(p).duration_s) * 1e9) for p in plans.messages))
+    ref_traj = reference.segments(t_first, t_last, epoch_ns)
+
+    streamed = (pose_log.capture_ns >= t_first) & (pose_log.capture_ns <= t_last)
+    measured = pose_log.position_m[streamed]
+    expected = np.array([reference.state_at(int(t))[0:3] for t in pose_log.capture_ns[streamed]]).reshape(-1, 3)
+    error = np.linalg.norm(measured - expected, axis=1)
+    body = scene.vehicle.body_radius
+    # Take-off and landing (high-level commander, near the floor) are outside the planned span and not judged here.
+    measured_clearance = clearance(measured, scene.obstacles_lo, scene.obstacles_hi,
+                                   scene.workspace_min, scene.workspace_max) - body
+    dwell_end = goal_dwell_end_s(ref_traj, goal_center=scene.goal.center, goal_radius_m=scene.goal.radius)
+    last_in_goal = bool(np.linalg.norm(pose_log.position_m[streamed][-1] - scene.goal.center) <= scene.goal.radius) \
+        if streamed.any() else False
+    min_measured = float(measured_clearance.min()) if len(measured) else float("nan")
+    collision = bool(len(measured) and min_measured < 0.0)
+    flown = ref_traj if dwell_end is None else ref_traj.truncate(dwell_end)
+    landing = _landing(pose_log, t_last, scene, streamer_counters)
+    summary.update({
+        "success": bool(dwell_end is not None and last_in_goal and not collision and not landing["collision"]),
+        "collision": collision,
+        "duration_s": float(flown.duration_s),
+        "planned_path_length_m": float(path_length_m(flown)),
+        "min_planned_clearance_m": float(min_clearance_m(
+            ref_traj, obstacles_lo=scene.obstacles_lo, obstacles_hi=scene.obstacles_hi,
+            workspace_min=scene.workspace_min, workspace_max=scene.workspace_max, body_radius_m=body)),
+        "min_measured_clearance_m": min_measured,
+        "tracking_error_m": {"rms": float(np.sqrt(np.mean(error ** 2))) if len(error) else None,
+                             "max": float(error.max()) if len(error) else None, "poses": int(len(error))},
+        "landing": landing,
+    })
+    return summary
+
+
+LANDING_COUNTERS = ("landings_column", "landings_leg", "landing_holds", "mocap_losses")
+_ON_FLOOR_M = 0.02
+
+
+def _landing(pose_log: PoseLog, t_last_ns: int, scene: Scene, streamer: dict[str, int]) -> dict:
+    """After the planned span: where the vehicle ended, whether it is on the floor, and whether any pose of the
+    way down came closer to a box than the body radius (the floor and walls do not count: the vehicle lands)."""
+    after = pose_log.capture_ns > t_last_ns
+    out: dict = {name: int(streamer.get(name, 0)) for name in LANDING_COUNTERS}
+    final = pose_log.position_m[-1]
+    floor_z = float(scene.workspace_min[2])
+    out.update(final_position_m=[round(float(v), 4) for v in final],
+               on_floor=bool(final[2] - floor_z < _ON_FLOOR_M), collision=False, min_box_clearance_m=None)
+    way_down = pose_log.position_m[after]
+    if len(way_down) and len(scene.obstacles_lo):
+        distance = box_distances(way_down, scene.obstacles_lo, scene.obstacles_hi).min(axis=-1)
+        low = float((distance - scene.vehicle.body_radius).min())
+        out.update(min_box_clearance_m=low, collision=bool(low < 0.0))
+    return out

@@ -1,0 +1,351 @@
+"""`python -m hfmpc.services.launch` (behind `deploy/run_all.sh`): start every service of the stack as its own process on
+this machine, fly the scene's start → goal in real time, write `<log>/flight.mcap` and `<log>/summary.json`, and exit
+0 on success. Ctrl-C (or any failure) stops all children cleanly.
+
+The launcher itself only supervises: a Zenoh session of role `operator` watches liveliness tokens and Status
+messages to sequence the start-up and to see the mission end; everything flight-related happens in the services.
+`run_flight` takes an optional fault script (the process-level fault-injection tests): it runs on its own thread
+from the moment every service is up, kills, stalls and restarts processes through the Stack, and the flight waits
+for it to finish before the stack is stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from datetime import datetime, timezone
+from pathlib import Path
+
+import zenoh
+
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.mcap_log import merge_logs
+from hfmpc.common.messages import Status
+from hfmpc.common.resources import fields_dir, runs_dir, shipped_scene
+from hfmpc.common.runtime import Counters, admit, guarded, zenoh_config
+from hfmpc.common.scene import load_scene
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.fieldfile import load_field, save_field
+from hfmpc.services.flight_summary import flight_summary
+from hfmpc.services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
+from hfmpc.services.supervisor import RestartPolicy, Supervisor
+
+START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
+TAKEOFF_TIMEOUT_S = 30.0    # streamer: first mocap pose, estimator, high-level take-off to the start
+SETTLE_S = 1.0              # hover in the goal after the planner reports the mission complete
+# How often the supervisor looks at the services (it also wakes at once when one of them exits).
+SUPERVISION_POLL_S = 0.005
+SCRIPT_JOIN_TIMEOUT_S = 60.0    # a fault script still running this long after the mission ended has hung
+
+
+class Monitor:
+    """Latest Status per service and the set of live services, from a Zenoh session (no work in callbacks). Status
+    messages pass the inbound gate, and one whose `service` is not the one its key names is refused
+    (`status_service_mismatch`): a service speaks only for itself."""
+
+    def __init__(self, session: zenoh.Session, vehicle: str):
+        self.session = session      # fault scripts declare their own (non-blocking) subscribers on it
+        self._lock = threading.Lock()
+        self.status: dict[str, Status] = {}
+        self.alive: set[str] = set()
+        log = logging.getLogger("hfmpc.launch")
+        self.counters = Counters(log)
+        self._gate = InboundGate(EnvelopeConfig(), self.counters, log)
+        self._subs = [
+            session.declare_subscriber(f"hfmpc/{vehicle}/*/status",
+                                       guarded(self.counters, log, "reading a status", self._on_status)),
+            session.liveliness().declare_subscriber(f"hfmpc/{vehicle}/*/alive", self._on_alive, history=True),
+        ]
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        status = admit(self._gate, sample, Status)
+        if status is None:
+            return
+        if status.service != str(sample.key_expr).split("/")[2]:
+            self.counters.increment("status_service_mismatch")
+            return
+        with self._lock:
+            self.status[status.service] = status
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        service = str(sample.key_expr).split("/")[2]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(service)
+            else:
+                self.alive.discard(service)
+
+    def is_alive(self, service: str) -> bool:
+        with self._lock:
+            return service in self.alive
+
+    def state(self, service: str) -> str | None:
+        with self._lock:
+            status = self.status.get(service)
+            return status.state if status else None
+
+    def counter(self, service: str, name: str) -> int:
+        with self._lock:
+            status = self.status.get(service)
+            return int(status.counters.get(name, 0)) if status else 0
+
+
+def _ensure_field(scene_path: Path, method: str, field_path: Path | None) -> Path:
+    scene = load_scene(scene_path)
+    want = {"hf": "harmonic", "dijkstra": "dijkstra"}[method]
+    path = field_path or fields_dir() / f"{scene.name}.{want}.npz"
+    if path.exists():
+        field = load_field(path)
+        if field.meta.get("scene_hash") == scene.content_hash and field.method == want:
+            return path
+        print(f"launch: {path} is stale for {scene_path}; rebuilding", file=sys.stderr)
+    print(f"launch: building the {want} field of {scene.name} into {path}", file=sys.stderr)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_field(path, build_field(scene, want))
+    return path
+
+
+class FaultScript:
+    """A fault script on its own thread: `script(stack, monitor, flight_over)`; `flight_over` is set when the flight
+    ends early (failure, timeout, interrupt), and the script should then return. Its exception ends the flight."""
+
+    def __init__(self, script: Callable[[Stack, Monitor, threading.Event], None], stack: Stack,
+                 monitor: Monitor):
+        self.flight_over = threading.Event()
+        self.error = ""
+        self._thread = threading.Thread(target=self._run, args=(script, stack, monitor), name="fault-script",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self, script, stack: Stack, monitor: Monitor) -> None:
+        try:
+            script(stack, monitor, self.flight_over)
+        except BaseException as exc:    # reported as the flight's failure, with where it happened
+            self.error = f"fault script failed: {exc!r}\n{traceback.format_exc()}"
+
+    @property
+    def failed(self) -> bool:
+        return bool(self.error)
+
+    def finish(self, timeout_s: float) -> str:
+        """Wait for the script; '' when it ended cleanly, else why not."""
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            return f"the fault script did not finish within {timeout_s:.0f} s"
+        return self.error
+
+
+def monitor_args(config: StackConfig) -> argparse.Namespace:
+    """The launcher's own Zenoh flags: in the mesh, a peer every service connects to; through routers, a client
+    of role operator (it watches everything and may send goals)."""
+    if config.routing is None:
+        return argparse.Namespace(vehicle=config.vehicle, connect=[], listen=[endpoint(config.monitor_port)],
+                                  config=None, log_level="warning")
+    return argparse.Namespace(vehicle=config.vehicle, connect=[config.routing.monitor_endpoint], listen=[],
+                              config=str(config.routing.clients_dir / "operator.json5"), log_level="warning")
+
+
+def _start_routers(stack: Stack, stop: threading.Event) -> str:
+    """Start the routers of a routed stack, each until it listens; '' when all are up (or in the mesh)."""
+    for host in stack.config.routing.hosts if stack.config.routing is not None else ():
+        name = host.router_name
+        stack.start(name)
+        print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
+        ready = router_ready_path(stack.config.log_dir, host)
+        if not wait_until(lambda: ready.exists() or not stack.alive(name) or stop.is_set(), START_TIMEOUT_S):
+            return f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
+        if not stack.alive(name):
+            return f"{name} exited with code {stack.procs[name].returncode} at start-up"
+    return ""
+
+
+def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
+               fault_script: Callable[[Stack, Monitor, threading.Event], None] | None = None,
+               before_planner: Callable[[Stack, Monitor], None] | None = None,
+               supervise: RestartPolicy | None = None) -> tuple[bool, dict]:
+    """Start the stack, wait for the mission to end (or timeout/failure/stop), stop the stack, summarise.
+
+    With `supervise`, dead services are restarted during the flight (hfmpc.services.supervisor; warm spares are
+    prepared before the planner starts) and the summary counts the restarts; a mission that completes despite
+    them is a success. Without it any unexpected exit ends the flight as a failure.
+
+    `before_planner(stack, monitor)` runs once the streamer holds its start, before the planner is started: what a
+    fault script needs ready mid-flight (a spare process, a witness) is prepared there, not during the flight.
+
+    With `fault_script`, it runs from the moment every service is up (see FaultScript); the stack is stopped only
+    after it has finished. Processes it killed on purpose (`Stack.killed`) are neither a failure while the flight
+    runs nor an unclean exit at its end.
+    """
+    stack = Stack(config)
+    launched_s = time.monotonic()
+    supervisor = Supervisor(stack, supervise, say=lambda text: print(f"launch: {text}", file=sys.stderr)) \
+        if supervise is not None else None
+    failure, session = _start_routers(stack, stop), None
+    if not failure:
+        try:
+            session = zenoh.open(zenoh_config(monitor_args(config)))
+        except zenoh.ZError as exc:
+            failure = f"the launcher's Zenoh session did not open: {str(exc).splitlines()[0]}"
+    if session is None:
+        codes = stack.stop_all()
+    else:
+        with session:
+            monitor = Monitor(session, config.vehicle)
+            script: FaultScript | None = None
+            mission_done = False
+            try:
+                for name in config.order:
+                    # (A custom order that starts the vehicle side after the planner opts out of this wait.)
+                    if name == "planner" and {"crazyflie", "mocap_sim"} <= set(stack.procs) and not wait_until(
+                            lambda: monitor.state("crazyflie") not in (None, "starting") or stop.is_set()
+                            or not stack.alive("crazyflie"), TAKEOFF_TIMEOUT_S):
+                        # Plans are only flown once the streamer streams (after its take-off to the start); a
+                        # planner started earlier would build on plans the streamer refuses.
+                        failure = f"the streamer did not finish its take-off within {TAKEOFF_TIMEOUT_S:.0f} s"
+                        break
+                    if name == "planner" and before_planner is not None:
+                        before_planner(stack, monitor)
+                    if name == "planner" and supervisor is not None:
+                        supervisor.prepare_spares()
+                    stack.start(name)
+                    print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
+                    if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
+                                      START_TIMEOUT_S):
+                        failure = f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
+                    elif not stack.alive(name):
+                        failure = f"{name} exited with code {stack.procs[name].returncode} at start-up"
+                    if failure or stop.is_set():
+                        break
+                if not failure and not stop.is_set():
+                    t_start = time.monotonic()
+                    if fault_script is not None:
+                        script = FaultScript(fault_script, stack, monitor)
+                    lost = _supervision(stack, supervisor)
+                    done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
+                                      or bool(lost()) or stop.is_set()
+                                      or (script is not None and script.failed), timeout_s,
+                                      poll_s=0.1 if supervisor is None else SUPERVISION_POLL_S,
+                                      sleep=time.sleep if supervisor is None else stack.sleep_until_an_exit)
+                    if lost():
+                        failure = lost()
+                    elif script is not None and script.failed:
+                        failure = script.error
+                    elif not done:
+                        failure = f"the mission did not complete within {timeout_s:.0f} s"
+                    else:
+                        print(f"launch: mission complete after {time.monotonic() - t_start:.1f} s",
+                              file=sys.stderr)
+                        mission_done = True
+                        time.sleep(SETTLE_S)
+            except RuntimeError as exc:     # a spare that would not start: the stack is stopped, and said why
+                failure = str(exc)
+            finally:
+                if supervisor is not None:
+                    supervisor.close()
+                if script is not None:
+                    if not mission_done:        # a script may still act after the mission, not after a failure
+                        script.flight_over.set()
+                    failure = failure or script.finish(SCRIPT_JOIN_TIMEOUT_S)
+                    script.flight_over.set()
+                codes = {}
+                if "crazyflie" in stack.procs:
+                    codes["crazyflie"] = stack.stop("crazyflie", timeout_s=15.0)     # lands the vehicle first
+                codes.update(stack.stop_all())
+    if stop.is_set() and not failure:
+        failure = "interrupted"
+    bad_exit = {n: c for n, c in codes.items() if c not in (0, None) and n not in stack.killed}
+    segments: list[Path] = []
+    try:
+        segments = _merge_segments(stack)
+        summary = flight_summary(config.log_dir / "flight.mcap", config.scene, config.vehicle)
+    except Exception as exc:    # a log that cannot be merged or read is reported, never a traceback instead of a summary
+        summary = {"success": False, "reason": f"the flight log could not be summarised: {exc!r}"}
+    summary["exit_codes"] = codes
+    if supervisor is not None:
+        summary.update(supervisor.summary(launched_s))
+    if len(segments) > 1:
+        summary["log_segments"] = [p.name for p in segments]
+    if stack.killed:
+        summary["killed_on_purpose"] = sorted(stack.killed)
+    if failure:
+        summary["failure"] = failure
+    if bad_exit:
+        summary.setdefault("failure", f"unclean exits: {bad_exit}")
+    ok = bool(summary.get("success")) and not failure and not bad_exit
+    return ok, summary
+
+
+def _supervision(stack: Stack, supervisor: Supervisor | None) -> Callable[[], str]:
+    """What ends the flight early because a process is gone: with a supervisor, only what it cannot restart."""
+    if supervisor is not None:
+        return supervisor.poll
+    return lambda: f"processes exited during the flight: {stack.unexpected_exits()}" \
+        if stack.unexpected_exits() else ""
+
+
+def _merge_segments(stack: Stack) -> list[Path]:
+    """With restarted recorders the log is in segments (Stack.log_segments): flight.mcap becomes flight.0.mcap
+    and flight.mcap the merge of them all, so that the summary and every reader see one flight."""
+    segments = [p for p in stack.log_segments() if p.exists()]
+    if len(segments) < 2:
+        return segments
+    first = segments[0].with_name("flight.0.mcap")
+    segments[0].replace(first)
+    segments[0] = first
+    merge_logs(segments, stack.config.log_dir / "flight.mcap")
+    return segments
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="run_all.sh", description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", default=str(shipped_scene("arena")))
+    parser.add_argument("--log", help="output folder (default runs/<UTC time>)")
+    parser.add_argument("--timeout", type=float, help="mission timeout in s (default: the scene's episode timeout)")
+    parser.add_argument("--backend", choices=["sim", "radio"], default="sim")
+    parser.add_argument("--method", choices=["hf", "dijkstra"], default="hf")
+    parser.add_argument("--field", help="field file (default fields/<scene>.<method>.npz, built if missing)")
+    parser.add_argument("--vehicle", default="cf1")
+    parser.add_argument("--profile", choices=["mesh", "router"], default="mesh",
+                        help="mesh: loopback peers (default); router: every service a client of one router with "
+                             "usrpwd + ACL (deploy/router.json5, deploy/clients/)")
+    parser.add_argument("--router-port", type=int, metavar="PORT",
+                        help="with --profile router: the router listens on every interface at PORT (e.g. 7447), "
+                             "so that a viz on another machine can connect (default: a free loopback port)")
+    args = parser.parse_args(argv)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        scene_path = Path(args.scene).resolve()
+        scene = load_scene(scene_path)
+        field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        log_dir = Path(args.log or runs_dir() / stamp).resolve()
+        timeout_s = args.timeout if args.timeout is not None else scene.timeout_s
+        if not timeout_s > 0:
+            raise InputError("--timeout", args.timeout, "must be > 0")
+        if args.router_port is not None and (args.profile != "router" or not 0 < args.router_port < 65536):
+            raise InputError("--router-port", args.router_port, "needs --profile router and a port in 1..65535")
+    except InputError as exc:
+        print(f"run_all: error: {exc}", file=sys.stderr)
+        return 2
+    config = StackConfig(scene_path=scene_path, scene=scene, field_path=field_path, log_dir=log_dir,
+                         method=args.method, backend=args.backend, vehicle=args.vehicle,
+                         routing=local_routing(args.router_port, reachable=args.router_port is not None)
+                         if args.profile == "router" else None)
+    ok, summary = run_flight(config, timeout_s, stop, supervise=RestartPolicy())
+    (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    print(f"run_all: {'success' if ok else 'FAILED'}; log in {log_dir}", file=sys.stderr)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

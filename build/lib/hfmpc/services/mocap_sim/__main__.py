@@ -1,0 +1,149 @@
+"""`python -m hfmpc.services.mocap_sim [--udp HOST:PORT] [--initial X,Y,Z] [--hovering] [...] [shared flags]`: a simulated
+Crazyflie receiving CRTP setpoints over UDP (cflib's udp:// link) and a simulated motion capture publishing its
+pose on `hfmpc/<v>/mocap/pose` at 120 Hz. Status on `hfmpc/<v>/mocap_sim/status` at 1 Hz and on change.
+`--link-log FILE.csv` records what reaches the simulated vehicle (hfmpc.services.mocap_sim.service.LinkEvent: external
+poses with the frame they carry, full-state setpoints), one line each, for bench/runtime.py.
+Bad flags: one line on stderr, exit 2. SIGINT/SIGTERM: exit 0.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import sys
+import time
+from typing import TextIO
+
+from hfmpc.common.errors import InputError
+from hfmpc.common.flags import parse_xyz
+from hfmpc.common.messages import encode, wall_clock_ns
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.service import LinkEvent, VehicleSim
+from hfmpc.services.mocap_sim.simulator import SimConfig, Simulator
+from hfmpc.services.mocap_sim.udp import DatagramReceiver, parse_host_port
+
+STATUS_PERIOD_S = 1.0
+LINK_LOG_HEADER = "kind,arrival_wall_ns,pose_seq,pose_stamp_ns"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.mocap_sim", parents=[service_flags()],
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--udp", default="127.0.0.1:19850", metavar="HOST:PORT",
+                        help="where the simulated Crazyflie listens for CRTP datagrams (default 127.0.0.1:19850)")
+    parser.add_argument("--initial", default="0,0,0", metavar="X,Y,Z",
+                        help="initial position, m (default 0,0,0: on the floor, motors off)")
+    parser.add_argument("--hovering", action="store_true",
+                        help="start airborne, holding --initial as after a high-level takeoff")
+    parser.add_argument("--physics-rate", type=float, default=SimConfig.physics_rate_hz, metavar="HZ")
+    parser.add_argument("--mocap-rate", type=float, default=MocapConfig.rate_hz, metavar="HZ")
+    parser.add_argument("--position-noise", type=float, default=MocapConfig.position_noise_m, metavar="M",
+                        help="standard deviation per axis")
+    parser.add_argument("--orientation-noise", type=float, default=MocapConfig.orientation_noise_rad,
+                        metavar="RAD")
+    parser.add_argument("--velocity-noise", type=float, default=MocapConfig.velocity_noise_mps, metavar="MPS")
+    parser.add_argument("--latency-ms", type=float, default=MocapConfig.latency_s * 1e3,
+                        help="capture to publication")
+    parser.add_argument("--dropout", type=float, default=MocapConfig.dropout_probability, metavar="P",
+                        help="probability that a frame is lost")
+    parser.add_argument("--blackout", action="append", default=[], metavar="START:DURATION",
+                        help="no frames for DURATION s from START s after start-up (repeatable)")
+    parser.add_argument("--seed", type=int, default=MocapConfig.seed)
+    parser.add_argument("--link-log", metavar="FILE.csv", help="record what reaches the simulated vehicle")
+    add_realtime_flag(parser, "mocap_sim")
+    return parser
+
+
+def parse_blackout(text: str) -> tuple[float, float]:
+    start, sep, duration = text.partition(":")
+    try:
+        window = (float(start), float(duration))
+    except ValueError:
+        raise InputError("--blackout", text, "expected START:DURATION in seconds") from None
+    if not sep:
+        raise InputError("--blackout", text, "expected START:DURATION in seconds")
+    return window
+
+
+def configs(args: argparse.Namespace) -> tuple[SimConfig, MocapConfig]:
+    sim = SimConfig(physics_rate_hz=args.physics_rate)
+    mocap = MocapConfig(rate_hz=args.mocap_rate, position_noise_m=args.position_noise,
+                        orientation_noise_rad=args.orientation_noise, velocity_noise_mps=args.velocity_noise,
+                        latency_s=args.latency_ms / 1e3, dropout_probability=args.dropout,
+                        blackouts=tuple(parse_blackout(b) for b in args.blackout), seed=args.seed)
+    if mocap.latency_s >= sim.history_s:
+        raise InputError("--latency-ms", args.latency_ms, f"must be below the {sim.history_s * 1e3:.0f} ms history")
+    return sim, mocap
+
+
+def write_link_events(out: TextIO, events: list[LinkEvent]) -> None:
+    out.writelines(f"{e.kind},{e.arrival_wall_ns},{e.pose_seq},{e.pose_stamp_ns}\n" for e in events)
+
+
+def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, period_s: float,
+          link_log: TextIO | None = None) -> None:
+    publisher = ctx.session.declare_publisher(ctx.key("pose"))
+    try:
+        loop = RateLoop(period_s, stop=ctx.stop)
+        last_status_s, last_health, reported_missed, reported_overflow = -math.inf, None, 0, 0
+        while loop.wait():
+            datagrams = receiver.drain()
+            now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
+            pose = vsim.tick(now_s, now_wall_ns, datagrams)
+            if pose is not None:
+                publisher.put(encode(pose))
+            events = vsim.take_link_events()
+            if link_log is not None:
+                write_link_events(link_log, events)
+            if loop.missed > reported_missed:
+                ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
+                reported_missed = loop.missed
+            if receiver.overflowed > reported_overflow:
+                ctx.counters.increment("datagrams_overflowed", receiver.overflowed - reported_overflow)
+                reported_overflow = receiver.overflowed
+            health = vsim.health()
+            if health != last_health or now_s - last_status_s >= STATUS_PERIOD_S:
+                if health != last_health and health[1]:
+                    ctx.log.warning("%s", health[1])
+                ctx.publish_status(*health)
+                last_status_s, last_health = now_s, health
+        ctx.publish_status("stopping")
+    finally:
+        publisher.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        sim_config, mocap_config = configs(args)
+        initial = parse_xyz("--initial", args.initial)
+        host, port = parse_host_port("--udp", args.udp)
+        start_s = time.monotonic()
+        simulator = Simulator(initial, start_s, hovering=args.hovering, config=sim_config)
+        simulator.advance_to(start_s + sim_config.step_s)   # compiles (or loads) the physics kernel before serving
+        with contextlib.ExitStack() as closing:
+            link_log = None
+            if args.link_log:
+                try:
+                    link_log = closing.enter_context(open(args.link_log, "w", encoding="ascii"))
+                except OSError as exc:
+                    raise InputError("--link-log", args.link_log, exc.strerror or str(exc)) from None
+                link_log.write(LINK_LOG_HEADER + "\n")
+            with service_session("mocap_sim", args, alive=False) as ctx:
+                # after the session applied --realtime: the receiver's thread stamps arrivals, it inherits it
+                receiver = DatagramReceiver(host, port)
+                closing.callback(receiver.close)
+                ctx.declare_alive()     # only now: alive means the vehicle's link is open
+                vsim = VehicleSim(simulator, MotionCapture(mocap_config), ctx.counters, start_s)
+                ctx.log.info("simulated Crazyflie on udp://%s:%d at %s%s", host, port, initial.tolist(),
+                             " (hovering)" if args.hovering else "")
+                serve(ctx, vsim, receiver, mocap_config.period_s, link_log)
+    except InputError as exc:
+        print(f"mocap_sim: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

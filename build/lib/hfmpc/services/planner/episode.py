@@ -1,0 +1,214 @@
+"""One in-process episode (docs/reference.md): plan → validate → commit two stages, at the 10 Hz cycle, until the vehicle
+succeeds, collides or times out.
+
+The executed trajectory is the committed reference itself (perfect tracking, as in the paper's simulations): it
+is made of the same constant-jerk stages the planner produced and the validator accepted, so every metric is
+computed exactly on what the validator certified. When a candidate is rejected (or the QP fails) the vehicle
+keeps executing the future of the last accepted plan and, once that runs out, its certified braking tail and then
+the hold where the tail ends — the streamer's behaviour (`hfmpc.common.braking`); planning goes on from there.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from hfmpc.common.braking import BrakingConfig, braking_tail
+from hfmpc.common.errors import InputError
+from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
+from hfmpc.common.passage import passages_crossed
+from hfmpc.common.scene import Scene
+from hfmpc.common.trajectory import Trajectory
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.core import PlannerCore, aligned_previous
+from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
+
+DirectionsFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    # Offline episodes are deterministic: OSQP's wall-clock limit (a real-time guard of the planner process) would
+    # make outcomes depend on machine load; the iteration cap bounds every solve the same way.
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(osqp_time_limit_s=1.0))
+    limits: VehicleLimits = field(default_factory=VehicleLimits)
+    # The paper's validator: the experiments reproduce its method. The braking-tail certificate (a runtime safety
+    # addition of ours, on in the validator process) would reject Dijkstra-MPC's corner-cutting candidates and so
+    # change the matched comparison; `ValidatorConfig(braking_tail=True)` runs episodes with it.
+    validator: ValidatorConfig = field(default_factory=lambda: ValidatorConfig(braking_tail=False))
+    success: SuccessRule = field(default_factory=SuccessRule)
+    timeout_s: float | None = None          # None: the scene's own timeout
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    report: dict                # the docs/reference.md `--json` object
+    trajectory: Trajectory      # executed, constant-jerk segments (the `--traj` arrays)
+    cycle_log: dict             # per cycle: qp_ms, cycle_ms, iterations, accepted (numpy arrays, for benchmarks)
+
+
+@dataclass
+class _Executing:
+    """The validated plan being executed: its jerks and how many of its stages are already committed."""
+    jerks: np.ndarray
+    used: int = 0
+
+    def future(self) -> np.ndarray:
+        return self.jerks[self.used:]
+
+
+def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *, method: str,
+                start_index: int | None = None, config: EpisodeConfig = EpisodeConfig(),
+                progress: Callable[[float], None] | None = None) -> EpisodeResult:
+    """Fly from `start` (at rest) to the scene's goal with the given direction provider."""
+    start = checked_start(start)
+    pc = config.planner
+    timeout_s = scene.timeout_s if config.timeout_s is None else float(config.timeout_s)
+    n, dt, commit = pc.horizon_stages, pc.dt_s, pc.committed_stages
+    cycle_s = commit * dt
+    core = PlannerCore(pc, config.limits, scene)
+    geometry = ValidatorGeometry.from_scene(scene)
+    clearance_geometry = dict(obstacles_lo=scene.obstacles_lo, obstacles_hi=scene.obstacles_hi,
+                              workspace_min=scene.workspace_min, workspace_max=scene.workspace_max,
+                              body_radius_m=scene.vehicle.body_radius)
+
+    x = np.concatenate([start, np.zeros(6)])
+    t = 0.0
+    executing: _Executing | None = None
+    applied_jerk = np.zeros(3)
+    segments: list[Trajectory] = []
+    qp_ms: list[float] = []
+    cycle_ms: list[float] = []
+    iterations: list[int] = []
+    accepted: list[bool] = []
+    rejected = failed_solves = cycles = fallback_cycles = 0
+    fallback: Trajectory | None = None
+    outcome = "timeout"
+    max_cycles = int(math.ceil(timeout_s / cycle_s))
+
+    while cycles < max_cycles:
+        cycles += 1
+        tic = time.perf_counter()
+        # The nominal is the executing plan's future aligned so that the core's shift by `commit` lands on x.
+        # An executing plan used up exactly to its end leaves no future to shift: plan from a cold nominal.
+        future = None if executing is None else executing.future()
+        prev = None if future is None or len(future) == 0 else aligned_previous(future, n, commit)
+        result = core.plan(x, prev, applied_jerk, directions_fn)
+        qp_ms.append(result.update_solve_ms)
+        iterations.append(result.iterations)
+        verdict = None
+        if result.ok:
+            verdict = validate((x, t, dt, result.jerks), geometry, reference_state_at_t0=x, now_s=t,
+                               config=config.validator)
+            if verdict.accepted:
+                executing = _Executing(np.array(result.jerks))
+                fallback = _fallback(Trajectory.from_plan(x, t, dt, result.jerks), BrakingConfig(config.limits))
+            else:
+                rejected += 1
+        else:
+            failed_solves += 1
+        cycle_ms.append(1e3 * (time.perf_counter() - tic))
+        accepted.append(verdict is not None and verdict.accepted)
+
+        if executing is None:
+            outcome = "no_plan"
+            break
+        if len(executing.future()) >= commit:
+            stage_jerks = executing.future()[:commit]
+            executing.used += commit
+            piece = Trajectory.from_plan(x, t, dt, stage_jerks)
+        else:       # the streamer's fallback: the last plan's braking tail, then the hold where it ends
+            piece = fallback.slice(t, t + cycle_s)
+            fallback_cycles += 1
+        segments.append(piece)
+        x, t = piece.end_state(), piece.end_s
+        applied_jerk = piece.jerk[-1]
+        if progress is not None:
+            progress(t)
+        if min_clearance_m(piece, **clearance_geometry) < 0.0:
+            outcome = "collision"
+            break
+        if _dwell_possible(x, scene) and _succeeded(segments, scene, config.success):
+            outcome = "success"
+            break
+
+    if not segments:
+        raise InputError("start", start.tolist(), f"no plan could be made from it ({outcome})")
+    traj = Trajectory.concatenate(segments)
+    metrics = episode_metrics(traj, scene, config.success)
+    covered = traj if metrics["success_time_s"] is None else traj.truncate(metrics["success_time_s"])
+    report = {
+        "scene": scene.name,
+        "method": method,
+        "start_index": start_index,
+        "start": start.tolist(),
+        "goal": np.asarray(scene.goal.center).tolist(),
+        "success": bool(metrics["success"]),
+        "collision": bool(metrics["collision"]),
+        "timeout": outcome == "timeout",
+        "outcome": outcome if not metrics["success"] else "success",
+        "duration_s": float(metrics["duration_s"]),
+        "path_length_m": float(metrics["path_length_m"]),
+        "min_clearance_m": float(metrics["min_clearance_m"]),
+        "rms_jerk": float(metrics["rms_jerk"]),
+        "cycles": cycles,
+        "rejected": rejected,
+        "failed_solves": failed_solves,
+        "fallback_cycles": fallback_cycles,
+        "qp_ms": stats_ms(qp_ms),
+        "cycle_ms": stats_ms(cycle_ms),
+        "qp_iterations": {"median": float(np.median(iterations)), "max": int(max(iterations))},
+        "passage": passage_class(covered, scene),
+    }
+    log = {"qp_ms": np.array(qp_ms), "cycle_ms": np.array(cycle_ms), "iterations": np.array(iterations),
+           "accepted": np.array(accepted)}
+    return EpisodeResult(report, traj, log)
+
+
+def _fallback(plan: Trajectory, braking: BrakingConfig) -> Trajectory:
+    """What the streamer flies after `plan`'s horizon: its braking tail, then a long hold where it ends."""
+    tail = braking_tail(plan.end_state(), braking)
+    parts = [] if tail.empty else [tail.trajectory(plan.end_s)]
+    rest = np.concatenate([tail.rest_position_m, np.zeros(6)])
+    parts.append(Trajectory(np.array([plan.end_s + tail.duration_s]), np.array([1e4]), rest[None], np.zeros((1, 3))))
+    return Trajectory.concatenate(parts)
+
+
+def _dwell_possible(x: np.ndarray, scene: Scene) -> bool:
+    return float(np.linalg.norm(x[0:3] - scene.goal.center)) <= scene.goal.radius
+
+
+def _succeeded(segments: list[Trajectory], scene: Scene, rule: SuccessRule) -> bool:
+    # Only the recent past can complete a dwell; collisions were checked stage by stage already.
+    window_s = rule.dwell_s + 0.5
+    recent = Trajectory.concatenate(segments[-int(math.ceil(window_s / segments[-1].duration_s)) - 1:])
+    return goal_dwell_end_s(recent, goal_center=scene.goal.center, goal_radius_m=scene.goal.radius,
+                            rule=rule) is not None
+
+
+def passage_class(traj: Trajectory, scene: Scene) -> str | None:
+    if not scene.passages:
+        return None
+    crossed = passages_crossed(traj, scene.passages)
+    return crossed[0] if crossed else "none"
+
+
+def stats_ms(values_ms: list[float]) -> dict[str, float]:
+    a = np.asarray(values_ms, dtype=np.float64)
+    if len(a) == 0:
+        return {"median": float("nan"), "p95": float("nan"), "max": float("nan")}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def checked_start(start: object) -> np.ndarray:
+    try:
+        p = np.array(start, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError("start", start, "must be three numbers x,y,z") from None
+    if p.shape != (3,) or not np.isfinite(p).all():
+        raise InputError("start", start, "must be three finite numbers x,y,z")
+    return p

@@ -1,0 +1,85 @@
+"""Adapted IPC baseline parameters (docs/methods.md): which come from IPC (Liu et al. 2024), which the project fixes for
+every method, and which are ours (IPC's LiDAR-map pipeline does not carry over to a known box map as is)."""
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, fields
+
+from hfmpc.common.errors import InputError
+
+_INTEGER_FIELDS = ("horizon_stages", "osqp_max_iter")
+_NONNEGATIVE_FIELDS = ("q_a", "q_j", "q_dj", "astar_margin_m", "los_margin_m", "corridor_shrink_m")
+
+
+@dataclass(frozen=True)
+class IpcConfig:
+    # IPC's backend: linear jerk MPC with a 0.10 s prediction step, N = 15, re-solved at 100 Hz.
+    dt_s: float = 0.1
+    horizon_stages: int = 15
+    rate_hz: float = 100.0
+    # docs/methods.md / shared with HF-MPC: cruise speed; the reference slows into the goal as min(v, sqrt(2 a_max d)).
+    cruise_speed_mps: float = 0.95
+    # Ours: the reference speed ramps up from the vehicle's speed along the path at most this fast (half of
+    # a_max: the jerk limit makes the full a_max unreachable at first), so the corridors a stage is assigned to
+    # stay reachable.
+    reference_ramp_mps2: float = 1.25
+    # Ours: tracking weights of the MPC (position and velocity to the path reference, acceleration, jerk and jerk
+    # change), terminal multiplier on the last stage's position and velocity terms.
+    q_p: float = 4.0
+    q_v: float = 1.0
+    q_a: float = 0.1
+    q_j: float = 0.02
+    q_dj: float = 0.2
+    terminal_factor: float = 4.0
+    # Ours: A* searches the voxels whose centres keep this much beyond the inflation from obstacles and faces
+    # (IPC plans on an inflated map too), falling back to the plain free set Ω when start or goal is not
+    # connected there; a route hugging the inflated obstacles would leave corridors a few cm wide.
+    astar_margin_m: float = 0.1
+    # Ours: a shortcut must keep this much beyond the inflation from every obstacle and workspace face (when no
+    # shortcut does, the raw A* edge is kept with the bare inflation), so paths do not graze inflated obstacles.
+    los_margin_m: float = 0.05
+    # Ours (the "shrunk for the vehicle" of docs/methods.md): corridor bounding box = the segment's bounding box grown
+    # by this, cut to the inflated workspace; obstacle planes are pushed toward the segment by up to
+    # corridor_shrink_m, never past it.
+    corridor_box_margin_m: float = 0.6
+    # Ours: path segments longer than this are cut into equal pieces before the corridors are built, so that
+    # each corridor stays local (as IPC's, built around short pieces of its path) and has few planes.
+    max_segment_m: float = 1.5
+    corridor_shrink_m: float = 0.05
+    # Ours: QP numerics. Rows are tightened by these margins plus 2·eps_abs times their sensitivity; an OSQP
+    # answer is used only if its exact rollout satisfies the untightened constraints. The iteration cap bounds
+    # every solve the same way (deterministic offline episodes: no wall-clock limit).
+    position_margin_m: float = 2e-3
+    limit_margin_fraction: float = 1e-2
+    osqp_eps_abs: float = 1e-2
+    osqp_rho: float = 0.1
+    osqp_max_iter: int = 400
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in _INTEGER_FIELDS:
+                if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                    raise InputError(f.name, value, "must be an integer >= 1")
+                object.__setattr__(self, f.name, int(value))
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise InputError(f.name, value, "must be a finite number")
+            if value < 0.0 or (value == 0.0 and f.name not in _NONNEGATIVE_FIELDS):
+                raise InputError(f.name, value, "must be >= 0" if f.name in _NONNEGATIVE_FIELDS else "must be > 0")
+            object.__setattr__(self, f.name, float(value))
+        ticks = self.dt_s * self.rate_hz
+        if abs(ticks - round(ticks)) > 1e-9 or round(ticks) < 1:
+            raise InputError("rate_hz", self.rate_hz, f"one stage (dt_s = {self.dt_s} s) must be a whole number "
+                                                       "of solve periods")
+        if self.limit_margin_fraction >= 0.5:
+            raise InputError("limit_margin_fraction", self.limit_margin_fraction, "must be < 0.5")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def ticks_per_stage(self) -> int:
+        return int(round(self.dt_s * self.rate_hz))

@@ -1,0 +1,129 @@
+"""`python -m hfmpc.services.validator --scene SCENE [shared flags]`: the validator process (docs/methods.md and docs/architecture.md).
+
+Checks every candidate on `hfmpc/<v>/planner/candidate` with ValidatorNode against the scene (loaded once),
+publishes the accepted plan on `hfmpc/<v>/validator/accepted` and then a Verdict for every candidate on
+`hfmpc/<v>/validator/verdict`. Liveliness `hfmpc/<v>/validator/alive`; Status at 1 Hz and on change. Malformed
+candidates are counted, logged and dropped. SIGINT/SIGTERM: exit 0. Bad flags or scene: one line on stderr, exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import zenoh
+
+from hfmpc.common.errors import InputError
+from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
+from hfmpc.common.runtime import (Inbox, ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags,
+                            service_session)
+from hfmpc.common.scene import load_scene
+from hfmpc.services.validator.node import ValidatorNode, readable_plan_id
+from hfmpc.common.validate import ValidatorGeometry
+
+STATUS_PERIOD_S = 1.0
+POLL_S = 0.05               # how often the loop looks at the stop flag and the status clock while idle
+INBOX_CAPACITY = 8          # candidates waiting to be checked; full, the oldest are dropped (and counted)
+REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped_candidates", "internal_errors")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.validator", parents=[service_flags()],
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
+    add_realtime_flag(parser, "validator")
+    return parser
+
+
+def _answer(ctx: ServiceContext, node: ValidatorNode, candidate: Trajectory | int, verdict_pub: zenoh.Publisher,
+            accepted_pub: zenoh.Publisher) -> None:
+    """Validate `candidate` and publish the answer; an int is the plan_id of a candidate that did not decode."""
+    if isinstance(candidate, int):
+        verdict, accepted = node.on_unreadable(candidate, wall_clock_ns()), None
+    else:
+        verdict, accepted = node.on_candidate(candidate, wall_clock_ns())
+    if accepted is not None:
+        # First: the accepted plan is the record the streamer flies and the planner continues; a validator killed
+        # before the verdict leaves both agreeing, only the bookkeeping misses the verdict.
+        accepted_pub.put(encode(accepted))
+    if verdict is not None:
+        verdict_pub.put(encode(verdict))
+        if "continuity" in verdict.failed and node.executing is not None:
+            # The planner continues another reference than the plan we hold: a peer whose link came back after a
+            # stall may have missed our accepted record of it. Say again which plan the streamer flies; a repeat of
+            # the plan they already hold changes nothing for the planner or the streamer.
+            accepted_pub.put(encode(node.executing))
+        if not verdict.accepted:
+            ctx.log.info("rejected plan %d: %s", verdict.plan_id, ", ".join(
+                f"{name} (worst {verdict.worst[name]:.4g})" if name in verdict.worst else name
+                for name in verdict.failed))
+
+
+def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
+    for name in REPORTED_COUNTERS:
+        ctx.counters.increment(name, 0)
+    inbox = Inbox(ctx, "candidates", INBOX_CAPACITY)
+
+    # Poses come at 120 Hz and a candidate needs the newest: Zenoh keeps it without waking Python for each.
+    poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
+
+    def on_candidate(sample: zenoh.Sample) -> None:     # Zenoh thread: gate, hand over, never block
+        candidate = admit(ctx.gate, sample, Trajectory)
+        if candidate is not None:
+            inbox.put(candidate)
+        elif len(sample.payload) <= MAX_PAYLOAD_BYTES:
+            payload = sample.payload.to_bytes()
+            try:
+                decode(payload, Trajectory)
+            except InputError:      # malformed: answered with a well_formed rejection when it names its plan
+                plan_id = readable_plan_id(payload)
+                if plan_id is not None:
+                    inbox.put(plan_id)
+
+    subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"),
+                                                  guarded(ctx.counters, ctx.log, "taking a candidate", on_candidate)),
+                   poses]
+    answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)
+    verdict_pub = ctx.session.declare_publisher(ctx.key("verdict"))
+    accepted_pub = ctx.session.declare_publisher(ctx.key("accepted"))
+    try:
+        ctx.declare_alive()
+        ctx.publish_status("ok")
+        next_status_s = time.monotonic() + STATUS_PERIOD_S
+        while not ctx.stop.is_set():
+            candidate = inbox.get(timeout_s=max(0.0, min(POLL_S, next_status_s - time.monotonic())))
+            if candidate is not None:
+                pose = admit_latest(ctx.gate, poses, Pose)
+                if pose is not None:
+                    node.on_pose(pose)
+                answer(ctx, node, candidate, verdict_pub, accepted_pub)
+            if time.monotonic() >= next_status_s:
+                ctx.publish_status("ok")
+                next_status_s = time.monotonic() + STATUS_PERIOD_S
+        ctx.publish_status("stopping")
+    finally:
+        accepted_pub.undeclare()
+        verdict_pub.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        scene = load_scene(args.scene)
+        with service_session("validator", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
+            node = ValidatorNode(ValidatorGeometry.from_scene(scene), ctx.counters,
+                                 candidate_key=ctx.key("candidate"))
+            node.warm_up()
+            ctx.log.info("validating candidates against %s", scene.name)
+            serve(ctx, node)
+    except InputError as exc:
+        print(f"validator: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

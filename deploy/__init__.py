@@ -1,0 +1,1 @@
+"""Deployment profiles and scripts, as package data (`hfmpc.common.resources.deploy_file`)."""
