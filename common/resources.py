@@ -30,6 +30,14 @@ def shipped_scene(name: str) -> Path:
     return path
 
 
+def scene_argument(text: str) -> Path:
+    """A scene named on a command line: a file path, or the name of a shipped scene (`arena`, `maze`, ...)."""
+    path = Path(text)
+    if path.exists() or path.suffix or len(path.parts) > 1:
+        return path
+    return shipped_scene(text)
+
+
 def deploy_dir() -> Path:
     """The folder of the deploy profiles (Zenoh configs, router profiles, client credentials for loopback tests)."""
     return _package_dir("hfmpc.deploy")

@@ -34,6 +34,7 @@ EXTENSIONS = {
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hfmpc", description=__doc__.splitlines()[0])
     top = parser.add_subparsers(dest="command", required=True)
+    top.add_parser("fly", help="the main job: a full flight of the distributed stack (flags: hfmpc fly --help)")
 
     scene = top.add_parser("scene", help="scene files").add_subparsers(dest="action", required=True)
     check = scene.add_parser("check", help="validate a scene and print its summary")
@@ -62,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["fly"]:                  # the launcher parses its own flags (deploy/run_all.sh runs it too)
+        return importlib.import_module("hfmpc.services.launch").main(argv[1:])
     args = build_parser().parse_args(argv)
     key = tuple(k for k in (args.command, getattr(args, "action", None)) if k)
     module_name, func_name = HANDLERS[key].split(":")

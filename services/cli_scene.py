@@ -14,6 +14,7 @@ import numpy as np
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import clearance
 from hfmpc.common.grid import Domain, build_domain
+from hfmpc.common.resources import scene_argument
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.dijkstra import solve_dijkstra
 
@@ -21,7 +22,7 @@ START_CLEARANCE_WARN_VOXELS = 1.0   # warn when a start is within r + this many 
 
 
 def run_check(args: argparse.Namespace) -> int:
-    scene = load_scene(args.scene)
+    scene = load_scene(scene_argument(args.scene))
     domain = build_domain(scene)
     domain.require_in_omega(scene.starts, "start")
     report = check_report(scene, domain)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.flags import parse_xyz
+from hfmpc.common.resources import scene_argument
 
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}
 METHODS = (*FIELD_METHOD, "ipc")
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from hfmpc.common.grid import build_domain
     from hfmpc.common.scene import load_scene
 
-    scene = load_scene(args.scene)
+    scene = load_scene(scene_argument(args.scene))
     if args.method not in METHODS:
         raise InputError("--method", args.method, f"must be one of {', '.join(METHODS)}")
     if args.method == "ipc" and args.field is not None:

@@ -28,7 +28,7 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.inbound import EnvelopeConfig, InboundGate
 from hfmpc.common.mcap_log import merge_logs
 from hfmpc.common.messages import Status
-from hfmpc.common.resources import fields_dir, runs_dir, shipped_scene
+from hfmpc.common.resources import fields_dir, runs_dir, scene_argument, shipped_scene
 from hfmpc.common.runtime import Counters, admit, guarded, zenoh_config
 from hfmpc.common.scene import load_scene
 from hfmpc.services.field.build import build_field
@@ -304,8 +304,8 @@ def _merge_segments(stack: Stack) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="run_all.sh", description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", default=str(shipped_scene("arena")))
+    parser = argparse.ArgumentParser(prog="hfmpc fly", description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", default=str(shipped_scene("arena")), help="scene file or shipped scene name")
     parser.add_argument("--log", help="output folder (default runs/<UTC time>)")
     parser.add_argument("--timeout", type=float, help="mission timeout in s (default: the scene's episode timeout)")
     parser.add_argument("--backend", choices=["sim", "radio"], default="sim")
@@ -323,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        scene_path = Path(args.scene).resolve()
+        scene_path = scene_argument(args.scene).resolve()
         scene = load_scene(scene_path)
         field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")

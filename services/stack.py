@@ -209,7 +209,7 @@ def _prefix(config: StackConfig, name: str) -> list[str]:
 
 def service_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
     """The full command line of one service of the stack."""
-    return [*_prefix(config, name), sys.executable, "-m", f"services.{name}", *service_args(config, name, segment)]
+    return [*_prefix(config, name), sys.executable, "-m", f"hfmpc.services.{name}", *service_args(config, name, segment)]
 
 
 def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[str]:
@@ -465,7 +465,7 @@ def _run_spare(name: str, ready_path: Path, service_argv: list[str]) -> int:
     if name not in SERVICE_ORDER:
         print(f"stack: error: unknown service {name!r}", file=sys.stderr)
         return 2
-    module = importlib.import_module(f"services.{name}.__main__")
+    module = importlib.import_module(f"hfmpc.services.{name}.__main__")
     if name in SPARE_WARM_UPS:
         warm_module, function = SPARE_WARM_UPS[name]
         getattr(importlib.import_module(warm_module), function)()

@@ -151,7 +151,7 @@ class Rig:
     def launch(self, service: str, *flags: str) -> subprocess.Popen:
         listen = free_endpoint()
         connect = sum((["--connect", e] for name, e in self.endpoints.items() if name != service), [])
-        proc = subprocess.Popen([sys.executable, "-m", f"services.{service}", *flags, "--listen", listen, *connect,
+        proc = subprocess.Popen([sys.executable, "-m", f"hfmpc.services.{service}", *flags, "--listen", listen, *connect,
                                  "--vehicle", VEHICLE, "--log-level", "warning"],
                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.endpoints[service] = listen
@@ -306,7 +306,7 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     ("validator", ["--scene", "missing.toml"], "missing.toml"),
 ])
 def test_bad_input_exits_2_with_one_line(service, flags, fragment):
-    proc = subprocess.run([sys.executable, "-m", f"services.{service}", *flags], cwd=REPO, capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", f"hfmpc.services.{service}", *flags], cwd=REPO, capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

@@ -9,13 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.resources import scene_argument
 from hfmpc.common.scene import load_scene
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import load_field, save_field
 
 
 def run_build(args: argparse.Namespace) -> int:
-    scene = load_scene(args.scene)
+    scene = load_scene(scene_argument(args.scene))
     for flag, target in (("--out", args.out), ("--json", args.json)):
         if target is not None and not Path(target).resolve().parent.is_dir():
             # fail before a long build, not after it

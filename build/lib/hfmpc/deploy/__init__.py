@@ -1,1 +1,0 @@
-"""Deployment profiles and scripts, as package data (`hfmpc.common.resources.deploy_file`)."""

@@ -1,1 +1,0 @@
-"""Shipped scenes, as package data (`hfmpc.common.resources.shipped_scene`)."""
