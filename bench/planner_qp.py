@@ -20,7 +20,7 @@ import numpy as np
 
 from hfmpc.common.dynamics import rollout
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.scene import Goal, Scene, Vehicle
+from hfmpc.common.scene import GoalRegion, Scene, Vehicle
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.core import PlannerCore
 
@@ -31,7 +31,7 @@ def scene(name, obstacles, goal, ws_max=(14.0, 3.0, 3.0)) -> Scene:
     lo = np.array([o[0] for o in obstacles], float).reshape(-1, 3)
     hi = np.array([o[1] for o in obstacles], float).reshape(-1, 3)
     return Scene(name=name, workspace_min=np.array([0.0, -3.0, 0.0]), workspace_max=np.array(ws_max, float),
-                 vehicle=Vehicle(0.10, 0.05), resolution=0.1, goal=Goal(np.array(goal, float), 0.3),
+                 vehicle=Vehicle(0.10, 0.05), resolution=0.1, goal=GoalRegion(np.array(goal, float), 0.3),
                  obstacle_names=tuple(f"box{i}" for i in range(len(lo))), obstacles_lo=lo, obstacles_hi=hi,
                  starts=np.zeros((1, 3)))
 

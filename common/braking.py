@@ -32,7 +32,7 @@ from hfmpc.common import dynamics
 from hfmpc.common._braking_kernels import _search_stage
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.trajectory import Trajectory, polynomial_max
+from hfmpc.common.trajectory import Segments, polynomial_max
 
 REST_TOL = 1e-9         # m/s and m/s²: per component, what counts as at rest
 _FIRST_CHUNK = 16       # grid values examined in the first batch: the first feasible T is usually a few steps above
@@ -89,11 +89,11 @@ class BrakingTail:
         """Where the tail comes to rest (the hold position after it)."""
         return self.states[-1, 0:3].copy()
 
-    def trajectory(self, t0_s: float) -> Trajectory:
+    def trajectory(self, t0_s: float) -> Segments:
         """The tail as constant-jerk segments starting at t0_s (needs a non-empty tail)."""
         if self.empty:
             raise InputError("tail", "empty", "an empty braking tail has no segments")
-        return Trajectory(t0_s + self.stage_s * np.arange(len(self.jerks), dtype=np.float64),
+        return Segments(t0_s + self.stage_s * np.arange(len(self.jerks), dtype=np.float64),
                           np.full(len(self.jerks), self.stage_s), self.states[:-1], self.jerks)
 
 

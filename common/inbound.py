@@ -51,7 +51,7 @@ from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Trajectory, decode,
                              wall_clock_ns)
 from hfmpc.common.topics import parse
-from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.common.trajectory import Segments
 
 PACKET_LIMIT_M = 32.767         # int16 mm: the position range of a full-state setpoint packet
 REASONS = ("flood", "oversize", "malformed", "time", "replay", "values")

@@ -27,7 +27,7 @@ import numpy as np
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.reference import at_rest
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, landing_column_clearance, validate
 
 _MAX_STAGE_S = 0.5          # a leg's phases are split into stages no longer than this (the validator's dt range)
@@ -65,7 +65,7 @@ class Landing:
     """A certified landing from rest at `start_m`: the leg (None: straight down), then the column at its end."""
     start_m: np.ndarray             # (3,) at rest here when the landing begins
     touchdown_m: np.ndarray         # (3,) on the floor, below the end of the leg
-    leg: Trajectory | None          # rest-to-rest horizontal move starting at t = 0 s
+    leg: Segments | None          # rest-to-rest horizontal move starting at t = 0 s
     column_clearance_m: float       # of the descent column, >= 0
 
     @property
@@ -86,7 +86,7 @@ def column_clearance(points_m: np.ndarray, geometry: ValidatorGeometry, floor_z_
 
 
 def leg_trajectory(start_m: np.ndarray, end_m: np.ndarray, limits: VehicleLimits, limit_fraction: float
-                   ) -> Trajectory:
+                   ) -> Segments:
     """The rest-to-rest straight move from start to end (module docstring), starting at t = 0 s."""
     a, b = _points("start_m", start_m), _points("end_m", end_m)
     if a.shape != (3,) or b.shape != (3,):
@@ -100,7 +100,7 @@ def leg_trajectory(start_m: np.ndarray, end_m: np.ndarray, limits: VehicleLimits
     per_phase = max(1, math.ceil(tau / _MAX_STAGE_S))
     jerk = distance / (2.0 * tau ** 3) * delta / distance
     signs = np.repeat([1.0, -1.0, -1.0, 1.0], per_phase)
-    return Trajectory.from_plan(at_rest(a), 0.0, tau / per_phase, signs[:, None] * jerk[None, :])
+    return Segments.from_plan(at_rest(a), 0.0, tau / per_phase, signs[:, None] * jerk[None, :])
 
 
 def certify_landing(geometry: ValidatorGeometry, start_m: np.ndarray, floor_z_m: float, *, legs: bool = True,

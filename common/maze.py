@@ -24,7 +24,7 @@ import numpy as np
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.png import write_png
-from hfmpc.common.scene import Goal, Scene, Vehicle
+from hfmpc.common.scene import GoalRegion, Scene, Vehicle
 
 
 @dataclass(frozen=True)
@@ -183,14 +183,14 @@ def maze_scene(walls: MazeWalls, layout: MazeLayout, config: MazeScene, goal_xyz
     return Scene(
         name=name, workspace_min=np.zeros(3), workspace_max=np.array([ex, ey, layout.height_m]),
         vehicle=Vehicle(config.body_radius_m, config.safety_margin_m), resolution=config.resolution_m,
-        goal=Goal(np.asarray(goal_xyz, dtype=np.float64), config.goal_radius_m),
+        goal=GoalRegion(np.asarray(goal_xyz, dtype=np.float64), config.goal_radius_m),
         obstacle_names=tuple(f"wall-{k}" for k in range(len(lo))), obstacles_lo=lo, obstacles_hi=hi,
         starts=np.asarray(starts, dtype=np.float64).reshape(-1, 3), timeout_s=config.timeout_s)
 
 
 def choose_goal_and_starts(walls: MazeWalls, layout: MazeLayout, config: MazeScene
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Goal (3,), starts (S, 3) and their grid route lengths (S,) in m.
+    """GoalRegion (3,), starts (S, 3) and their grid route lengths (S,) in m.
 
     Candidate goal cells are tried from the maze centre outward; the first whose route lengths reach every
     target within 1 m wins. Route lengths are the Dijkstra field's cost at the start voxel.

@@ -22,7 +22,7 @@ from hfmpc.common import dynamics
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_signed_distances, checked_boxes, checked_workspace, nearest_box_distance
 from hfmpc.common.scene import Scene
-from hfmpc.common.trajectory import Trajectory, polynomial_roots
+from hfmpc.common.trajectory import Segments, polynomial_roots
 
 CLEARANCE_TOL_M = 1e-6
 _PATH_REL_TOL = 1e-12
@@ -47,9 +47,9 @@ class SuccessRule:
             object.__setattr__(self, name, float(value))
 
 
-def _trajectory(traj: object) -> Trajectory:
-    if not isinstance(traj, Trajectory):
-        raise InputError("traj", type(traj).__name__, "must be a hfmpc.common.trajectory.Trajectory")
+def _trajectory(traj: object) -> Segments:
+    if not isinstance(traj, Segments):
+        raise InputError("traj", type(traj).__name__, "must be a hfmpc.common.trajectory.Segments")
     return traj
 
 
@@ -60,7 +60,7 @@ def _nonnegative(name: str, value: object) -> float:
 
 
 # --- path length --------------------------------------------------------------------------------------------------
-def path_length_m(traj: Trajectory) -> float:
+def path_length_m(traj: Segments) -> float:
     """Arc length ∫|v(t)|dt of the continuous trajectory."""
     traj = _trajectory(traj)
     q = traj.speed_squared_coefficients()
@@ -105,14 +105,14 @@ def _adaptive_speed_integral(vel: np.ndarray, seg: np.ndarray, a: np.ndarray, b:
 
 
 # --- RMS jerk -----------------------------------------------------------------------------------------------------
-def rms_jerk_mps3(traj: Trajectory) -> float:
+def rms_jerk_mps3(traj: Segments) -> float:
     """sqrt((1/T)∫|j|²dt), exact for piecewise-constant jerk."""
     traj = _trajectory(traj)
     return math.sqrt(math.fsum(np.einsum("ki,ki->k", traj.jerk, traj.jerk) * traj.dt_s) / traj.duration_s)
 
 
 # --- clearance ----------------------------------------------------------------------------------------------------
-def min_clearance_m(traj: Trajectory, *, obstacles_lo: np.ndarray, obstacles_hi: np.ndarray,
+def min_clearance_m(traj: Segments, *, obstacles_lo: np.ndarray, obstacles_hi: np.ndarray,
                     workspace_min: np.ndarray, workspace_max: np.ndarray, body_radius_m: float) -> float:
     """min over t of (distance from p(t) to the nearest raw obstacle surface or workspace face) - body radius.
 
@@ -130,11 +130,11 @@ def min_clearance_m(traj: Trajectory, *, obstacles_lo: np.ndarray, obstacles_hi:
     return best - radius
 
 
-def _segment_positions(traj: Trajectory, seg: np.ndarray, tau: np.ndarray) -> np.ndarray:
+def _segment_positions(traj: Segments, seg: np.ndarray, tau: np.ndarray) -> np.ndarray:
     return dynamics.step(traj.x0[seg], traj.jerk[seg], tau[:, None])[:, 0:3]
 
 
-def _min_box_distance(traj: Trajectory, lo: np.ndarray, hi: np.ndarray, ext_lo: np.ndarray, ext_hi: np.ndarray,
+def _min_box_distance(traj: Segments, lo: np.ndarray, hi: np.ndarray, ext_lo: np.ndarray, ext_hi: np.ndarray,
                       upper: float) -> float:
     """min(upper, min over t and boxes of the signed distance to a box), within CLEARANCE_TOL_M, attained."""
     m, n_boxes = len(traj), len(lo)
@@ -180,7 +180,7 @@ def _min_box_distance(traj: Trajectory, lo: np.ndarray, hi: np.ndarray, ext_lo: 
                      "too fast to resolve clearance to 1e-6 m in float64 time")
 
 
-def _hull_bound(traj: Trajectory, seg: np.ndarray, ta: np.ndarray, tb: np.ndarray, lo: np.ndarray,
+def _hull_bound(traj: Segments, seg: np.ndarray, ta: np.ndarray, tb: np.ndarray, lo: np.ndarray,
                 hi: np.ndarray) -> np.ndarray:
     """Lower bound of the signed distance to box i over interval i, from the bounding box of the piece's Bézier
     control points (it contains the piece). Exact when the piece runs parallel to the box's nearest face or edge,
@@ -200,7 +200,7 @@ def _pair_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nda
 
 
 # --- success ------------------------------------------------------------------------------------------------------
-def goal_dwell_end_s(traj: Trajectory, *, goal_center: np.ndarray, goal_radius_m: float,
+def goal_dwell_end_s(traj: Segments, *, goal_center: np.ndarray, goal_radius_m: float,
                      rule: SuccessRule = SuccessRule()) -> float | None:
     """First instant that ends `rule.dwell_s` of continuous stay in the goal ball at low speed and acceleration.
 
@@ -244,7 +244,7 @@ def goal_dwell_end_s(traj: Trajectory, *, goal_center: np.ndarray, goal_radius_m
     return None
 
 
-def _dwell_polynomials(traj: Trajectory, rows: np.ndarray, center: np.ndarray, radius: float,
+def _dwell_polynomials(traj: Segments, rows: np.ndarray, center: np.ndarray, radius: float,
                        rule: SuccessRule) -> list[np.ndarray]:
     """|p - c|² - R², |v|² - s², |a|² - a² per segment in `rows`, ascending coefficients."""
     pc = traj.position_coefficients()[rows]                                  # (K, 4, 3)
@@ -270,7 +270,7 @@ def _polyval(coeffs: np.ndarray, x: np.ndarray) -> np.ndarray:
     return y
 
 
-def success_time_s(traj: Trajectory, *, goal_center: np.ndarray, goal_radius_m: float, obstacles_lo: np.ndarray,
+def success_time_s(traj: Segments, *, goal_center: np.ndarray, goal_radius_m: float, obstacles_lo: np.ndarray,
                    obstacles_hi: np.ndarray, workspace_min: np.ndarray, workspace_max: np.ndarray,
                    body_radius_m: float, rule: SuccessRule = SuccessRule()) -> float | None:
     """When the episode succeeds (goal dwell completed with clearance >= 0 until then), or None."""
@@ -283,7 +283,7 @@ def success_time_s(traj: Trajectory, *, goal_center: np.ndarray, goal_radius_m: 
 
 
 # --- one episode --------------------------------------------------------------------------------------------------
-def episode_metrics(traj: Trajectory, scene: Scene, rule: SuccessRule = SuccessRule()) -> dict[str, object]:
+def episode_metrics(traj: Segments, scene: Scene, rule: SuccessRule = SuccessRule()) -> dict[str, object]:
     """The trajectory part of docs/reference.md's `--json`: success, collision, duration_s, path_length_m, min_clearance_m,
     rms_jerk, plus success_time_s (None without success).
 

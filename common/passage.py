@@ -11,10 +11,10 @@ from typing import Sequence
 import numpy as np
 
 from hfmpc.common.scene import Passage
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 
 
-def passages_crossed(traj: Trajectory, passages: Sequence[Passage], spacing_m: float = 0.01) -> list[str]:
+def passages_crossed(traj: Segments, passages: Sequence[Passage], spacing_m: float = 0.01) -> list[str]:
     """Names of the passages the trajectory enters, ordered by the time of first entry."""
     if not passages:
         return []

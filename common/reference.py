@@ -18,7 +18,7 @@ from hfmpc.common import dynamics
 from hfmpc.common.braking import BrakingTail, braking_tail
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import Trajectory
-from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.common.trajectory import Segments
 
 _BOUNDARY_TOL_S = 1e-9             # a time this close to a stage boundary is that boundary
 

@@ -36,7 +36,7 @@ class Vehicle:
 
 
 @dataclass(frozen=True, eq=False)   # arrays: compare fields explicitly
-class Goal:
+class GoalRegion:
     center: np.ndarray          # (3,) m
     radius: float               # m; the goal region is this ball
 
@@ -64,7 +64,7 @@ class Scene:
     workspace_max: np.ndarray   # (3,)
     vehicle: Vehicle
     resolution: float           # h, m
-    goal: Goal
+    goal: GoalRegion
     obstacle_names: tuple[str, ...]
     obstacles_lo: np.ndarray    # (B, 3) raw boxes, including those an image map contributes
     obstacles_hi: np.ndarray    # (B, 3)
@@ -170,7 +170,7 @@ def _obstacles(doc: dict) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
 
 
 def _goal(table: dict, ws_min: np.ndarray, ws_max: np.ndarray, names: tuple[str, ...], lo: np.ndarray,
-          hi: np.ndarray, inflation: float) -> Goal:
+          hi: np.ndarray, inflation: float) -> GoalRegion:
     _only_keys(table, ("center", "radius"), "goal")
     center = _vector(table, "center", "goal", 3)
     radius = _number(table, "radius", "goal", positive=True)
@@ -184,7 +184,7 @@ def _goal(table: dict, ws_min: np.ndarray, ws_max: np.ndarray, names: tuple[str,
             raise InputError("goal.center", _listed(center),
                              f"inside inflated obstacle '{names[k]}' (distance {distances[k]:.3f} m <= "
                              f"inflation {inflation:.3f} m)")
-    return Goal(center=_frozen(center), radius=radius)
+    return GoalRegion(center=_frozen(center), radius=radius)
 
 
 def _starts(doc: dict, ws_min: np.ndarray, ws_max: np.ndarray) -> np.ndarray:

@@ -44,7 +44,7 @@ def _finite_array(name: str, value: object, shape: tuple[int | None, ...]) -> np
 
 
 @dataclass(frozen=True, eq=False)
-class Trajectory:
+class Segments:
     t0_s: np.ndarray    # (M,) segment start times, s
     dt_s: np.ndarray    # (M,) segment durations, s, > 0
     x0: np.ndarray      # (M, 9) state [p, v, a] at each segment start
@@ -73,7 +73,7 @@ class Trajectory:
 
     # --- construction -------------------------------------------------------------------------------------------
     @classmethod
-    def from_plan(cls, x0: np.ndarray, t0_s: float, dt_s: float | np.ndarray, jerks: np.ndarray) -> Trajectory:
+    def from_plan(cls, x0: np.ndarray, t0_s: float, dt_s: float | np.ndarray, jerks: np.ndarray) -> Segments:
         """Roll a plan (start state, start time, stage length(s), jerks (N, 3)) out with the dynamics model."""
         jerks = _finite_array("jerks", jerks, (None, dynamics.INPUT_DIM))
         n = len(jerks)
@@ -96,13 +96,13 @@ class Trajectory:
         return cls(t0, dts, states[:-1], jerks)
 
     @classmethod
-    def concatenate(cls, parts: Sequence[Trajectory]) -> Trajectory:
+    def concatenate(cls, parts: Sequence[Segments]) -> Segments:
         """Join trajectories that follow each other in time (each starts where the previous one ends)."""
         if len(parts) == 0:
             raise InputError("parts", parts, "need at least one trajectory to concatenate")
         for i, part in enumerate(parts):
-            if not isinstance(part, Trajectory):
-                raise InputError(f"parts[{i}]", part, "must be a Trajectory")
+            if not isinstance(part, Segments):
+                raise InputError(f"parts[{i}]", part, "must be a Segments")
         for i in range(1, len(parts)):
             prev_end, start = parts[i - 1].end_s, parts[i].start_s
             if abs(start - prev_end) > _time_tol(start):
@@ -110,7 +110,7 @@ class Trajectory:
         return cls(np.concatenate([p.t0_s for p in parts]), np.concatenate([p.dt_s for p in parts]),
                    np.concatenate([p.x0 for p in parts]), np.concatenate([p.jerk for p in parts]))
 
-    def slice(self, t_a: float, t_b: float) -> Trajectory:
+    def slice(self, t_a: float, t_b: float) -> Segments:
         """The part on [t_a, t_b] (within [start_s, end_s]); a cut inside a segment re-evaluates its start state."""
         t_a, t_b = self._time_in_range("t_a", t_a), self._time_in_range("t_b", t_b)
         if t_b - t_a <= _time_tol(t_b):
@@ -125,9 +125,9 @@ class Trajectory:
         first = int(np.argmax(keep))
         x0 = self.x0[keep].copy()
         x0[0] = dynamics.step(self.x0[first], self.jerk[first], float(lo[first] - self.t0_s[first]))
-        return Trajectory(lo[keep], overlap[keep], x0, self.jerk[keep])
+        return Segments(lo[keep], overlap[keep], x0, self.jerk[keep])
 
-    def truncate(self, t_end_s: float) -> Trajectory:
+    def truncate(self, t_end_s: float) -> Segments:
         """The part on [start_s, t_end_s]."""
         return self.slice(self.start_s, t_end_s)
 
@@ -136,7 +136,7 @@ class Trajectory:
         return {"t0": self.t0_s.copy(), "dt": self.dt_s.copy(), "x0": self.x0.copy(), "jerk": self.jerk.copy()}
 
     @classmethod
-    def from_npz_arrays(cls, arrays: Mapping[str, object]) -> Trajectory:
+    def from_npz_arrays(cls, arrays: Mapping[str, object]) -> Segments:
         keys = set(arrays.keys())
         missing, unknown = set(NPZ_KEYS) - keys, keys - set(NPZ_KEYS)
         if missing:
@@ -259,7 +259,7 @@ def polynomial_roots(coeffs: np.ndarray, lo: float | np.ndarray, hi: float | np.
 
 
 def _segment_max(coeffs: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
-    """polynomial_max on [0, dt_s] of coefficients made from a Trajectory's own arrays: finite and dt_s > 0 by
+    """polynomial_max on [0, dt_s] of coefficients made from a Segments's own arrays: finite and dt_s > 0 by
     construction, so they skip the validation (the validator asks for these on every candidate)."""
     return _batch_max(np.ascontiguousarray(coeffs), np.zeros(len(coeffs)), np.ascontiguousarray(dt_s))
 

@@ -21,13 +21,13 @@ Every check is a certificate over the whole horizon, so a pass implies the const
                 within the limits (an end state outside the brakable set fails).
 The limit checks allow a relative tolerance, the geometric ones an absolute one (config).
 
-Verdict.worst holds, per evaluated check, the worst value: well_formed = number of problems; continuity = max
+ValidationResult.worst holds, per evaluated check, the worst value: well_formed = number of problems; continuity = max
 state mismatch; stale = now_s - t0_s (s); future = t0_s - now_s (s); jerk/acceleration/speed = the maximum norm; workspace = min margin to the
 inflated workspace (m, negative outside); obstacles = min of (distance to a raw box - r) in m: a certified lower
 bound when the check passes, the most negative witnessed value when it fails (absent when the scene has no boxes);
 braking_tail = the smaller of the tail's workspace and obstacle values, in the same sense (for an end state at rest,
 the empty tail: the end position's).
-Verdict.worst also says, with the braking tail, where a landing could start: `landing_column` is the clearance (m,
+ValidationResult.worst also says, with the braking tail, where a landing could start: `landing_column` is the clearance (m,
 >= 0: certified) of the descent column below the tail's rest position (hfmpc.common.landing). It is no
 check: a plan above a low box is a good plan, and its landing needs a leg first.
 """
@@ -46,9 +46,9 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances, checked_boxes, checked_workspace, column_distances
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.scene import Scene
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 
-LANDING_COLUMN = "landing_column"       # Verdict.worst: no check, the landing certificate (module docstring)
+LANDING_COLUMN = "landing_column"       # ValidationResult.worst: no check, the landing certificate (module docstring)
 CHECKS = ("well_formed", "continuity", "stale", "future", "jerk", "acceleration", "speed", "workspace", "obstacles",
           "braking_tail")
 
@@ -134,7 +134,7 @@ class ValidatorGeometry:
 
 
 @dataclass(frozen=True)
-class Verdict:
+class ValidationResult:
     accepted: bool
     failed: tuple[str, ...]         # names from CHECKS, in that order
     worst: dict[str, float]         # worst value per evaluated check (module docstring)
@@ -142,7 +142,7 @@ class Verdict:
 
 
 def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_at_t0: np.ndarray | None,
-             now_s: float, config: ValidatorConfig = ValidatorConfig()) -> Verdict:
+             now_s: float, config: ValidatorConfig = ValidatorConfig()) -> ValidationResult:
     """Check a candidate (x0 (9,), t0_s, dt_s, jerks (N, 3)) over its whole horizon.
 
     reference_state_at_t0 is the executing reference's state at the candidate's t0, or None when there is none to
@@ -159,9 +159,9 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
 
     problems, parsed = _parse_candidate(candidate, config)
     if parsed is None:
-        return Verdict(False, ("well_formed",), {"well_formed": float(problems)}, time.perf_counter() - start)
+        return ValidationResult(False, ("well_formed",), {"well_formed": float(problems)}, time.perf_counter() - start)
     x0, t0, dt, jerks = parsed
-    traj = Trajectory.from_plan(x0, t0, dt, jerks)
+    traj = Segments.from_plan(x0, t0, dt, jerks)
     limits, rel = config.limits, 1.0 + config.limit_rel_tol
     worst: dict[str, float] = {"well_formed": 0.0}
     failed: list[str] = []
@@ -197,7 +197,7 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
         margin, violated = _tail_geometry(tail, traj.end_s, geometry, config)
         record("braking_tail", margin, tail.within_limits and not violated)
         worst[LANDING_COLUMN] = float(landing_column_clearance(tail.rest_position_m, geometry, config.floor_z_m))
-    return Verdict(not failed, tuple(failed), worst, time.perf_counter() - start)
+    return ValidationResult(not failed, tuple(failed), worst, time.perf_counter() - start)
 
 
 def _workspace_margin(ext_lo: np.ndarray, ext_hi: np.ndarray, geometry: ValidatorGeometry) -> float:
@@ -280,7 +280,7 @@ def _parse_candidate(candidate: object, config: ValidatorConfig
     return 0, (x0, float(t0), float(dt), jerks)
 
 
-def _obstacle_check(traj: Trajectory, ext_lo: np.ndarray, ext_hi: np.ndarray, geometry: ValidatorGeometry,
+def _obstacle_check(traj: Segments, ext_lo: np.ndarray, ext_hi: np.ndarray, geometry: ValidatorGeometry,
                     tol: float, max_depth: int, max_pieces: int) -> tuple[float, bool]:
     """(worst margin, violated?) against the rounded inflated boxes; boxes far from the horizon only bound it."""
     lo, hi, r = geometry.obstacles_lo, geometry.obstacles_hi, geometry.inflation_m

@@ -136,7 +136,7 @@ def goal_entity(goal: Goal, decimals: int = VizConfig.decimals) -> dict[str, Any
 
 def planned_positions(plan: Trajectory, samples_per_stage: int) -> np.ndarray:
     """Positions along the plan, exactly sampled (the plan's own jerk rollout) at `samples_per_stage` per stage."""
-    rollout = trajectory.Trajectory.from_plan(plan.x0, 0.0, plan.dt_s, plan.jerk_mps3)
+    rollout = trajectory.Segments.from_plan(plan.x0, 0.0, plan.dt_s, plan.jerk_mps3)
     times = np.linspace(0.0, rollout.end_s, plan.stages * samples_per_stage + 1)
     positions, _velocity, _acceleration, _jerk = rollout.sample(times)
     return positions

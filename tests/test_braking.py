@@ -13,7 +13,7 @@ from hfmpc.common.braking import (REST_TOL, BrakingConfig, _first_grid_index, br
                             braking_tail_reference, limit_ratios)
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 
 LIMITS = VehicleLimits()
 CONFIG = BrakingConfig()
@@ -35,12 +35,12 @@ def in_certified_set(v: np.ndarray, a: np.ndarray, limits: VehicleLimits = LIMIT
 
 
 # --- the slow reference: every grid T, jerks from a linear solve, exact extrema from hfmpc.common.trajectory ------------
-def reference_tail_ratio(x: np.ndarray, stage_s: float, limits: VehicleLimits) -> tuple[float, Trajectory]:
+def reference_tail_ratio(x: np.ndarray, stage_s: float, limits: VehicleLimits) -> tuple[float, Segments]:
     v0, a0 = x[3:6], x[6:9]
     t = stage_s
     system = np.array([[t, t], [1.5 * t * t, 0.5 * t * t]])      # a(2T) = 0, v(2T) = 0 per axis
     j = np.linalg.solve(system, np.stack([-a0, -v0 - 2.0 * a0 * t]))
-    traj = Trajectory.from_plan(x, 0.0, t, j)
+    traj = Segments.from_plan(x, 0.0, t, j)
     ratio = max(float(traj.max_speed_mps().max()) / limits.v_max_mps,
                 float(traj.max_acceleration_mps2().max()) / limits.a_max_mps2,
                 float(traj.jerk_norm_mps3().max()) / limits.j_max_mps3)

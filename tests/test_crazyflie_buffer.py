@@ -1,7 +1,7 @@
 """The validated trajectory buffer: new plans replace the future from their start time; non-continuous, stale,
 out-of-order and unpackable plans are refused; after the horizon the braking tail (continuous, within the vehicle
 limits) and then the hold at rest (and the hold before the first plan); samples against
-`hfmpc.common.trajectory.Trajectory.sample` and `hfmpc.common.braking.braking_tail`."""
+`hfmpc.common.trajectory.Segments.sample` and `hfmpc.common.braking.braking_tail`."""
 from __future__ import annotations
 
 import json
@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from hfmpc.common.braking import BrakingConfig, braking_tail
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.messages import Trajectory as PlanMessage
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.messages import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.crazyflie.buffer import MODES, REJECT_REASONS, BufferConfig, TrajectoryBuffer
 
 EPOCH_NS = 1_700_000_000_000_000_000
@@ -30,8 +30,8 @@ def ns(t_s: float) -> int:
     return EPOCH_NS + round(t_s * 1e9)
 
 
-def plan(x0, t0_s, jerks, plan_id=1, source="reference", epoch_ns=EPOCH_NS) -> PlanMessage:
-    return PlanMessage(stamp_ns=ns(t0_s), seq=plan_id, plan_id=plan_id, epoch_ns=epoch_ns, t0_ns=ns(t0_s), dt_s=DT,
+def plan(x0, t0_s, jerks, plan_id=1, source="reference", epoch_ns=EPOCH_NS) -> Trajectory:
+    return Trajectory(stamp_ns=ns(t0_s), seq=plan_id, plan_id=plan_id, epoch_ns=epoch_ns, t0_ns=ns(t0_s), dt_s=DT,
                        x0=np.asarray(x0, float), jerk_mps3=np.asarray(jerks, float), committed_stages=2,
                        method="hf", solve_ms=0.5, x0_source=source)
 
@@ -46,8 +46,8 @@ def move_x(n=12, j=2.0) -> np.ndarray:
     return np.array([[j, 0, 0]] * q + [[-j, 0, 0]] * (2 * q) + [[j, 0, 0]] * q)
 
 
-def exact(msg: PlanMessage) -> Trajectory:
-    return Trajectory.from_plan(msg.x0, (msg.t0_ns - EPOCH_NS) * 1e-9, msg.dt_s, msg.jerk_mps3)
+def exact(msg: Trajectory) -> Segments:
+    return Segments.from_plan(msg.x0, (msg.t0_ns - EPOCH_NS) * 1e-9, msg.dt_s, msg.jerk_mps3)
 
 
 def test_before_any_plan_the_reference_holds_the_start_at_rest():
@@ -152,7 +152,7 @@ CRUISE_X0 = np.concatenate([START, [0.8, 0.3, 0.0], np.zeros(3)])
 CRUISE_JERKS = np.array([[1.0, 0.0, 0.0]] * 8 + [[-1.0, 0.0, 0.0]] * 4)
 
 
-def cruising(plan_id=1) -> PlanMessage:
+def cruising(plan_id=1) -> Trajectory:
     """A first plan flown at cruise speed (replanned from a measured state): it ends at ~0.96 m/s, accelerating."""
     return plan(CRUISE_X0, 0.0, CRUISE_JERKS, plan_id=plan_id, source="measured")
 

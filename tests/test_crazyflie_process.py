@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, decode, encode
-from hfmpc.common.trajectory import Trajectory as Reference
+from hfmpc.common.trajectory import Segments
 from loopback import listening_session
 
 REPO = Path(__file__).resolve().parents[1]
@@ -129,7 +129,7 @@ def test_simulated_vehicle_follows_a_plan_hovers_and_falls_when_the_streamer_die
                           x0=x0, jerk_mps3=straight_move(), committed_stages=2, method="hf", solve_ms=1.0,
                           x0_source="reference")
         vehicle.session.put("hfmpc/cf1/validator/accepted", encode(plan))
-        reference = Reference.from_plan(x0, seconds(t0_ns), 0.05, plan.jerk_mps3)
+        reference = Segments.from_plan(x0, seconds(t0_ns), 0.05, plan.jerk_mps3)
         end = reference.end_state()[:3]
         time.sleep(reference.end_s - time.time() + 1.3)
 

@@ -13,9 +13,9 @@ import pytest
 
 from hfmpc.common import runtime as rt
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import Trajectory as PlanMessage
+from hfmpc.common.messages import Trajectory
 from hfmpc.common.scene import load_scene
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.crazyflie.backends import SimBackend
 from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
 from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
@@ -84,8 +84,8 @@ class ClosedLoop:
     def position(self) -> np.ndarray:
         return self.vsim.simulator.vehicle.state.position_m
 
-    def plan(self, x0, t0_s: float, jerks, plan_id=1, source="reference") -> PlanMessage:
-        return PlanMessage(stamp_ns=self.wall_ns(), seq=plan_id, plan_id=plan_id, epoch_ns=WALL0_NS,
+    def plan(self, x0, t0_s: float, jerks, plan_id=1, source="reference") -> Trajectory:
+        return Trajectory(stamp_ns=self.wall_ns(), seq=plan_id, plan_id=plan_id, epoch_ns=WALL0_NS,
                            t0_ns=self.wall_ns(t0_s), dt_s=0.05, x0=np.asarray(x0, float),
                            jerk_mps3=np.asarray(jerks, float), committed_stages=2, method="hf", solve_ms=1.0,
                            x0_source=source)
@@ -123,7 +123,7 @@ def test_an_accepted_plan_is_tracked_then_the_end_is_held(hovering_at_start):
     assert loop.streamer.on_plan(msg, loop.wall_ns()).accepted
     first_setpoint = len(loop.setpoints)
     loop.run(0.2 + 1.8 + 2.0)
-    reference = Trajectory.from_plan(msg.x0, t0, 0.05, msg.jerk_mps3)
+    reference = Segments.from_plan(msg.x0, t0, 0.05, msg.jerk_mps3)
     # the setpoints are the reference sampled analytically at their own time stamps
     tracked = [s for s in loop.setpoints[first_setpoint:] if s.mode == "track"]
     assert len(tracked) == pytest.approx(180, abs=2)
@@ -236,7 +236,7 @@ def test_a_wall_clock_step_never_steps_the_setpoints(hovering_at_start, step_s):
     if large:       # the reference in the new time base: braking from the last setpoint
         sample = loop.streamer.buffer.sample(loop.streamer.buffer.seconds(loop.wall_ns(loop.now_s + step_s)))
         x0 = np.concatenate([sample.position_m, sample.velocity_mps, sample.acceleration_mps2])
-    stamped = PlanMessage(stamp_ns=loop.wall_ns(loop.now_s + step_s), seq=2, plan_id=2, epoch_ns=WALL0_NS - 10 ** 10,
+    stamped = Trajectory(stamp_ns=loop.wall_ns(loop.now_s + step_s), seq=2, plan_id=2, epoch_ns=WALL0_NS - 10 ** 10,
                           t0_ns=loop.wall_ns(loop.now_s + step_s), dt_s=0.05, x0=x0, jerk_mps3=straight_move(),
                           committed_stages=2, method="hf", solve_ms=1.0, x0_source="reference")
     decision = loop.streamer.on_plan(stamped, loop.wall_ns(loop.now_s + step_s), loop.now_s)

@@ -12,7 +12,7 @@ from hfmpc.common.braking import braking_tail
 from hfmpc.common.errors import InputError
 from hfmpc.common.metrics import episode_metrics
 from hfmpc.common.scene import load_scene
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.cli import main
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import save_field
@@ -108,7 +108,7 @@ def test_arena_cli_writes_the_json_and_traj_contract(tmp_path):
     # Anyone can recompute every metric from the --traj file alone.
     with np.load(traj_path) as arrays:
         assert set(arrays.files) == {"t0", "dt", "x0", "jerk"}
-        traj = Trajectory.from_npz_arrays(arrays)
+        traj = Segments.from_npz_arrays(arrays)
     assert traj.is_continuous(1e-9)
     again = episode_metrics(traj, load_scene(SCENES / "arena.toml"))
     for key in ("duration_s", "path_length_m", "min_clearance_m", "rms_jerk"):

@@ -87,7 +87,7 @@ def test_structured_figures_draw_the_different_and_same_passage_cases(summary, t
     import matplotlib.image
     import numpy as np
 
-    from hfmpc.common.trajectory import Trajectory
+    from hfmpc.common.trajectory import Segments
     from hfmpc.services.experiments.figures import structured_figures
     from hfmpc.services.experiments.jobs import episode_paths
 
@@ -95,7 +95,7 @@ def test_structured_figures_draw_the_different_and_same_passage_cases(summary, t
         for i in range(5):
             # Straight constant-velocity flights from the start (zero jerk), enough for the plots.
             x0 = np.concatenate([SCENE.starts[i], [1.0, 0.0, 0.0], np.zeros(3)])
-            traj = Trajectory.from_plan(x0, 0.0, 0.1, np.zeros((50, 3)))
+            traj = Segments.from_plan(x0, 0.0, 0.1, np.zeros((50, 3)))
             _, npz_path = episode_paths(tmp_path, "structured", method, i)
             npz_path.parent.mkdir(parents=True, exist_ok=True)
             np.savez(npz_path, **traj.to_npz_arrays())

@@ -10,7 +10,7 @@ import pytest
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances, workspace_face_distance
 from hfmpc.common.grid import Domain, VoxelGrid, build_domain
-from hfmpc.common.scene import Goal, Scene, Vehicle, load_scene
+from hfmpc.common.scene import GoalRegion, Scene, Vehicle, load_scene
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -19,7 +19,7 @@ def make_scene(ws_min, ws_max, lo, hi, goal, goal_radius=0.3, h=0.1, body=0.1, m
                goal_pixels=None) -> Scene:
     lo = np.array(lo, dtype=float).reshape(-1, 3)
     return Scene(name="t", workspace_min=np.array(ws_min, float), workspace_max=np.array(ws_max, float),
-                 vehicle=Vehicle(body, margin), resolution=h, goal=Goal(np.array(goal, float), goal_radius),
+                 vehicle=Vehicle(body, margin), resolution=h, goal=GoalRegion(np.array(goal, float), goal_radius),
                  obstacle_names=tuple(f"b{i}" for i in range(len(lo))), obstacles_lo=lo,
                  obstacles_hi=np.array(hi, dtype=float).reshape(-1, 3), starts=np.zeros((0, 3)),
                  goal_pixels_xy=np.zeros((0, 2, 2)) if goal_pixels is None else np.array(goal_pixels, float))

@@ -12,7 +12,7 @@ import pytest
 from hfmpc.common.errors import InputError
 from hfmpc.common.metrics import episode_metrics
 from hfmpc.common.scene import load_scene
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services import cli_sim
 from hfmpc.services.field.build import build_field
 from hfmpc.services.planner.episode import run_episode
@@ -86,7 +86,7 @@ def test_cli_writes_the_json_and_traj_contract(tmp_path):
     assert report["method"] == "ipc" and report["success"] and report["start_index"] == 0
     with np.load(traj_path) as arrays:
         assert set(arrays.files) == {"t0", "dt", "x0", "jerk"}
-        traj = Trajectory.from_npz_arrays(arrays)
+        traj = Segments.from_npz_arrays(arrays)
     again = episode_metrics(traj, load_scene(scene_path))
     for key in ("duration_s", "path_length_m", "min_clearance_m", "rms_jerk"):
         assert again[key] == pytest.approx(report[key], rel=1e-9, abs=1e-9), key

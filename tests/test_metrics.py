@@ -13,37 +13,37 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import clearance
 from hfmpc.common.metrics import (CLEARANCE_TOL_M, SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m,
                             path_length_m, rms_jerk_mps3, success_time_s)
-from hfmpc.common.scene import Goal, Scene, Vehicle
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.scene import GoalRegion, Scene, Vehicle
+from hfmpc.common.trajectory import Segments
 
 WS_MIN, WS_MAX = np.array([-10.0, -10.0, 0.0]), np.array([20.0, 10.0, 5.0])
 NO_BOXES = np.zeros((0, 3))
 
 
-def segments(*pieces: tuple[float, list[float], list[float], list[float], list[float]]) -> Trajectory:
+def segments(*pieces: tuple[float, list[float], list[float], list[float], list[float]]) -> Segments:
     """A trajectory from (dt, p, v, a, j) pieces laid end to end in time from t = 0 (states as given)."""
     dts = np.array([p[0] for p in pieces])
     t0 = np.concatenate([[0.0], np.cumsum(dts)[:-1]])
-    return Trajectory(t0, dts, np.array([p[1] + p[2] + p[3] for p in pieces]), np.array([p[4] for p in pieces]))
+    return Segments(t0, dts, np.array([p[1] + p[2] + p[3] for p in pieces]), np.array([p[4] for p in pieces]))
 
 
-def random_trajectory(seed: int, n: int = 30, dt: float = 0.05) -> Trajectory:
+def random_trajectory(seed: int, n: int = 30, dt: float = 0.05) -> Segments:
     rng = np.random.default_rng(seed)
     x0 = np.concatenate([[1.0, 0.0, 1.5], rng.normal(0, 0.8, 3), rng.normal(0, 1.0, 3)])
-    return Trajectory.from_plan(x0, 0.0, dt, rng.normal(0, 6, (n, 3)))
+    return Segments.from_plan(x0, 0.0, dt, rng.normal(0, 6, (n, 3)))
 
 
 # --- path length --------------------------------------------------------------------------------------------------
 def test_path_length_straight_line_at_constant_speed():
     v = np.array([0.6, -0.3, 0.2])
-    traj = Trajectory.from_plan(np.concatenate([[1, 2, 1], v, [0, 0, 0]]), 5.0,
+    traj = Segments.from_plan(np.concatenate([[1, 2, 1], v, [0, 0, 0]]), 5.0,
                                 np.array([0.05, 0.1, 0.02, 0.5, 0.33]), np.zeros((5, 3)))
     assert path_length_m(traj) == pytest.approx(np.linalg.norm(v) * 1.0, rel=1e-13)
 
 
 def test_path_length_constant_acceleration_from_rest():
     a = np.array([0.3, 0.4, -1.2])
-    traj = Trajectory.from_plan(np.concatenate([[0, 0, 2], [0, 0, 0], a]), 0.0, 0.05, np.zeros((40, 3)))
+    traj = Segments.from_plan(np.concatenate([[0, 0, 2], [0, 0, 0], a]), 0.0, 0.05, np.zeros((40, 3)))
     assert path_length_m(traj) == pytest.approx(np.linalg.norm(a) * 2.0 ** 2 / 2.0, rel=1e-12)
 
 
@@ -65,7 +65,7 @@ def test_path_length_near_zero_speed_against_closed_form(c):
     assert path_length_m(traj) == pytest.approx(arc(dt - t_min) + arc(t_min), rel=1e-9)
 
 
-def quad_path_length(traj: Trajectory) -> float:
+def quad_path_length(traj: Segments) -> float:
     """Slow reference: adaptive QUADPACK integration of |v| segment by segment."""
     total = 0.0
     for k in range(len(traj)):
@@ -100,12 +100,12 @@ def test_rms_jerk_by_hand():
 
 
 # --- clearance ----------------------------------------------------------------------------------------------------
-def straight_pass(y: float, z: float, speed: float = 1.0, length_s: float = 9.0) -> Trajectory:
+def straight_pass(y: float, z: float, speed: float = 1.0, length_s: float = 9.0) -> Segments:
     n = int(round(length_s / 0.05))
-    return Trajectory.from_plan(np.array([0.0, y, z, speed, 0, 0, 0, 0, 0]), 0.0, 0.05, np.zeros((n, 3)))
+    return Segments.from_plan(np.array([0.0, y, z, speed, 0, 0, 0, 0, 0]), 0.0, 0.05, np.zeros((n, 3)))
 
 
-def clearance_of(traj: Trajectory, lo, hi, body: float = 0.1) -> float:
+def clearance_of(traj: Segments, lo, hi, body: float = 0.1) -> float:
     return min_clearance_m(traj, obstacles_lo=np.array(lo, dtype=float), obstacles_hi=np.array(hi, dtype=float),
                            workspace_min=WS_MIN, workspace_max=WS_MAX, body_radius_m=body)
 
@@ -156,7 +156,7 @@ def test_clearance_rejects_bad_geometry():
 
 
 # --- success ------------------------------------------------------------------------------------------------------
-def cruise_then_brake(decel: float) -> tuple[Trajectory, np.ndarray]:
+def cruise_then_brake(decel: float) -> tuple[Segments, np.ndarray]:
     """2 s at 1 m/s along x, then constant deceleration to rest, then 2 s at rest. Returns (traj, stop point)."""
     t_brake = 1.0 / decel
     stop = np.array([2.0 + 0.5 / decel, 0.0, 1.0])
@@ -166,7 +166,7 @@ def cruise_then_brake(decel: float) -> tuple[Trajectory, np.ndarray]:
     return traj, stop
 
 
-def dwell(traj: Trajectory, center, radius: float = 0.3) -> float | None:
+def dwell(traj: Segments, center, radius: float = 0.3) -> float | None:
     return goal_dwell_end_s(traj, goal_center=np.asarray(center, dtype=float), goal_radius_m=radius)
 
 
@@ -194,7 +194,7 @@ def test_no_success_when_passing_through_or_missing_the_goal():
 
 def test_dwell_matches_dense_sampling_of_the_rule():
     rng = np.random.default_rng(12)
-    traj = Trajectory.from_plan(np.array([0, 0, 1, 0.5, 0.2, 0, -0.3, 0, 0]), 0.0, 0.05,
+    traj = Segments.from_plan(np.array([0, 0, 1, 0.5, 0.2, 0, -0.3, 0, 0]), 0.0, 0.05,
                                 rng.normal(0, 0.3, (80, 3)))
     center = traj.sample(1.2)[0] + [0.05, -0.03, 0.0]
     rule = SuccessRule(speed_max_mps=0.6, accel_max_mps2=0.8, dwell_s=0.3)
@@ -230,7 +230,7 @@ def test_success_requires_no_collision_until_then():
 # --- one episode --------------------------------------------------------------------------------------------------
 def scene_with(lo: np.ndarray, hi: np.ndarray, goal: np.ndarray) -> Scene:
     return Scene(name="metrics-test", workspace_min=WS_MIN, workspace_max=WS_MAX, vehicle=Vehicle(0.1, 0.05),
-                 resolution=0.1, goal=Goal(center=goal, radius=0.3),
+                 resolution=0.1, goal=GoalRegion(center=goal, radius=0.3),
                  obstacle_names=tuple(f"b{i}" for i in range(len(lo))), obstacles_lo=lo, obstacles_hi=hi,
                  starts=np.zeros((1, 3)))
 

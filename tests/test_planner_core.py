@@ -10,7 +10,7 @@ from hfmpc.common.dynamics import rollout, stage_control_points, step
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances, supporting_halfspace
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.scene import Goal, Scene, Vehicle
+from hfmpc.common.scene import GoalRegion, Scene, Vehicle
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.core import (PlannerCore, box_support, hull_box_separation, select_initial_state,
                                    shifted_jerks, stage_halfspaces)
@@ -27,7 +27,7 @@ def make_scene(obstacles=(), ws_min=(0.0, -3.0, 0.0), ws_max=(30.0, 3.0, 3.0), g
     lo = np.array([o[0] for o in obstacles], dtype=float).reshape(-1, 3)
     hi = np.array([o[1] for o in obstacles], dtype=float).reshape(-1, 3)
     return Scene(name="test", workspace_min=np.array(ws_min, float), workspace_max=np.array(ws_max, float),
-                 vehicle=Vehicle(0.10, 0.05), resolution=0.1, goal=Goal(np.array(goal, float), goal_radius),
+                 vehicle=Vehicle(0.10, 0.05), resolution=0.1, goal=GoalRegion(np.array(goal, float), goal_radius),
                  obstacle_names=tuple(f"box{i}" for i in range(len(lo))), obstacles_lo=lo, obstacles_hi=hi,
                  starts=np.zeros((1, 3)))
 

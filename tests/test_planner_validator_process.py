@@ -24,7 +24,7 @@ from hfmpc.common.messages import Goal, Pose, Status, Trajectory, Verdict, decod
 from hfmpc.common.reference import plan_state_at
 from hfmpc.common.runtime import RateLoop
 from hfmpc.common.scene import load_scene
-from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import save_field
 from loopback import free_endpoint

@@ -1,4 +1,4 @@
-"""Trajectory type: exact sampling against the continuous model, slicing, joining, npz, polynomial extrema."""
+"""Segments type: exact sampling against the continuous model, slicing, joining, npz, polynomial extrema."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,13 +10,13 @@ from hypothesis import strategies as st
 
 from hfmpc.common import dynamics
 from hfmpc.common.errors import InputError
-from hfmpc.common.trajectory import NPZ_KEYS, Trajectory, polynomial_max, polynomial_roots
+from hfmpc.common.trajectory import NPZ_KEYS, Segments, polynomial_max, polynomial_roots
 
 
-def random_plan(seed: int, n: int = 12, dt: float | np.ndarray = 0.05, t0: float = 3.0) -> Trajectory:
+def random_plan(seed: int, n: int = 12, dt: float | np.ndarray = 0.05, t0: float = 3.0) -> Segments:
     rng = np.random.default_rng(seed)
     x0 = np.concatenate([rng.uniform(-2, 2, 3), rng.normal(0, 1, 3), rng.normal(0, 2, 3)])
-    return Trajectory.from_plan(x0, t0, dt, rng.normal(0, 5, (n, 3)))
+    return Segments.from_plan(x0, t0, dt, rng.normal(0, 5, (n, 3)))
 
 
 def expm_state(x: np.ndarray, jerk: np.ndarray, tau: float) -> np.ndarray:
@@ -66,13 +66,13 @@ def test_bezier_hull_of_every_stage_contains_dense_states():
 def test_end_state_and_continuity():
     rng = np.random.default_rng(4)
     x0, jerks = rng.normal(size=9), rng.normal(size=(12, 3))
-    traj = Trajectory.from_plan(x0, 0.0, 0.05, jerks)
+    traj = Segments.from_plan(x0, 0.0, 0.05, jerks)
     np.testing.assert_allclose(traj.end_state(), dynamics.rollout(x0, jerks, 0.05)[-1], rtol=1e-14, atol=1e-14)
     assert traj.is_continuous()
     assert traj.continuity_errors().max() < 1e-12
     bumped = traj.x0.copy()
     bumped[7, 4] += 2e-9
-    broken = Trajectory(traj.t0_s, traj.dt_s, bumped, traj.jerk)
+    broken = Segments(traj.t0_s, traj.dt_s, bumped, traj.jerk)
     errors = broken.continuity_errors()
     assert int(np.argmax(errors)) == 6 and errors[6] == pytest.approx(2e-9, rel=1e-3)
     assert not broken.is_continuous(tol=1e-9)
@@ -80,7 +80,7 @@ def test_end_state_and_continuity():
 
 
 def test_duration_and_times():
-    traj = Trajectory.from_plan(np.zeros(9), 10.0, np.array([0.1, 0.2, 0.3]), np.zeros((3, 3)))
+    traj = Segments.from_plan(np.zeros(9), 10.0, np.array([0.1, 0.2, 0.3]), np.zeros((3, 3)))
     np.testing.assert_allclose(traj.t0_s, [10.0, 10.1, 10.3])
     assert traj.start_s == 10.0 and traj.end_s == pytest.approx(10.6) and traj.duration_s == pytest.approx(0.6)
     assert len(traj) == 3
@@ -110,16 +110,16 @@ def test_slice_and_truncate_agree_with_the_original():
 
 def test_concatenate_joins_in_time_and_rejects_gaps():
     a = random_plan(6, n=4, t0=0.0)
-    b = Trajectory.from_plan(a.end_state(), a.end_s, 0.1, np.ones((3, 3)))
-    joined = Trajectory.concatenate([a, b])
+    b = Segments.from_plan(a.end_state(), a.end_s, 0.1, np.ones((3, 3)))
+    joined = Segments.concatenate([a, b])
     assert len(joined) == 7 and joined.duration_s == pytest.approx(0.5)
     assert joined.is_continuous()
     np.testing.assert_allclose(joined.sample(0.35)[0], b.sample(0.35)[0], rtol=1e-14)
-    late = Trajectory.from_plan(a.end_state(), a.end_s + 0.01, 0.1, np.ones((3, 3)))
+    late = Segments.from_plan(a.end_state(), a.end_s + 0.01, 0.1, np.ones((3, 3)))
     with pytest.raises(InputError, match=r"parts\[1\]"):
-        Trajectory.concatenate([a, late])
+        Segments.concatenate([a, late])
     with pytest.raises(InputError, match="parts"):
-        Trajectory.concatenate([])
+        Segments.concatenate([])
 
 
 def test_npz_round_trip_with_exactly_the_spec_keys(tmp_path):
@@ -128,13 +128,13 @@ def test_npz_round_trip_with_exactly_the_spec_keys(tmp_path):
     assert tuple(arrays) == NPZ_KEYS == ("t0", "dt", "x0", "jerk")
     np.savez(tmp_path / "traj.npz", **arrays)
     with np.load(tmp_path / "traj.npz") as data:
-        back = Trajectory.from_npz_arrays(data)
+        back = Segments.from_npz_arrays(data)
     for name in ("t0_s", "dt_s", "x0", "jerk"):
         np.testing.assert_array_equal(getattr(back, name), getattr(traj, name))
     with pytest.raises(InputError, match="missing"):
-        Trajectory.from_npz_arrays({k: v for k, v in arrays.items() if k != "jerk"})
+        Segments.from_npz_arrays({k: v for k, v in arrays.items() if k != "jerk"})
     with pytest.raises(InputError, match="unknown"):
-        Trajectory.from_npz_arrays({**arrays, "extra": np.zeros(3)})
+        Segments.from_npz_arrays({**arrays, "extra": np.zeros(3)})
 
 
 @pytest.mark.parametrize("change, field", [
@@ -149,16 +149,16 @@ def test_bad_trajectory_arrays_name_the_field(change, field):
     fields = dict(t0_s=np.array([0.0, 0.1]), dt_s=np.array([0.1, 0.1]), x0=np.zeros((2, 9)), jerk=np.zeros((2, 3)))
     fields.update(change)
     with pytest.raises(InputError, match=field):
-        Trajectory(**fields)
+        Segments(**fields)
 
 
 def test_bad_plans_and_sample_times_raise():
     with pytest.raises(InputError, match="dt_s"):
-        Trajectory.from_plan(np.zeros(9), 0.0, -0.05, np.zeros((3, 3)))
+        Segments.from_plan(np.zeros(9), 0.0, -0.05, np.zeros((3, 3)))
     with pytest.raises(InputError, match="jerks"):
-        Trajectory.from_plan(np.zeros(9), 0.0, 0.05, np.zeros((0, 3)))
+        Segments.from_plan(np.zeros(9), 0.0, 0.05, np.zeros((0, 3)))
     with pytest.raises(InputError, match="x0"):
-        Trajectory.from_plan(np.zeros(6), 0.0, 0.05, np.zeros((3, 3)))
+        Segments.from_plan(np.zeros(6), 0.0, 0.05, np.zeros((3, 3)))
     traj = random_plan(8)
     with pytest.raises(InputError, match="t="):
         traj.sample(traj.end_s + 1e-6)
@@ -230,7 +230,7 @@ def test_segment_bounds_and_max_speed_against_dense_sampling():
         assert vmax[k] == pytest.approx(np.linalg.norm(v, axis=1).max(), abs=1e-8)
         assert amax[k] == pytest.approx(np.linalg.norm(a, axis=1).max(), abs=1e-12)
     # by hand: v(t) = (1 - 2t, 0, 0) over 1 s has max speed 1 (at both ends), position max 0.25 at t = 0.5
-    by_hand = Trajectory(np.zeros(1), np.ones(1), np.array([[0, 0, 0, 1, 0, 0, -2, 0, 0.0]]), np.zeros((1, 3)))
+    by_hand = Segments(np.zeros(1), np.ones(1), np.array([[0, 0, 0, 1, 0, 0, -2, 0, 0.0]]), np.zeros((1, 3)))
     assert by_hand.max_speed_mps()[0] == pytest.approx(1.0, abs=1e-15)
     assert by_hand.position_bounds()[1][0, 0] == pytest.approx(0.25, abs=1e-15)
     assert by_hand.position_bounds()[0][0, 0] == pytest.approx(0.0, abs=1e-15)

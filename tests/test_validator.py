@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.scene import Goal, Scene, Vehicle
-from hfmpc.common.trajectory import Trajectory
-from hfmpc.common.validate import CHECKS, LANDING_COLUMN, ValidatorConfig, ValidatorGeometry, Verdict, validate
+from hfmpc.common.scene import GoalRegion, Scene, Vehicle
+from hfmpc.common.trajectory import Segments
+from hfmpc.common.validate import CHECKS, LANDING_COLUMN, ValidatorConfig, ValidatorGeometry, ValidationResult, validate
 
 R = 0.15
 PILLAR_LO, PILLAR_HI = np.array([5.0, 0.5, 0.0]), np.array([6.0, 1.5, 3.0])
@@ -27,7 +27,7 @@ def state(p, v=(0, 0, 0), a=(0, 0, 0)) -> np.ndarray:
 
 
 def check(x0, jerks, dt=0.05, *, reference="same", now_s=T0 - 0.1, geometry=GEOMETRY,
-          config=ValidatorConfig()) -> Verdict:
+          config=ValidatorConfig()) -> ValidationResult:
     ref = x0 if isinstance(reference, str) else reference
     return validate((x0, T0, dt, np.asarray(jerks, dtype=float)), geometry, reference_state_at_t0=ref, now_s=now_s,
                     config=config)
@@ -190,7 +190,7 @@ def test_far_boxes_only_bound_the_margin_and_no_boxes_means_no_obstacle_value():
 
 def test_geometry_from_a_scene_and_bad_inputs_raise():
     scene = Scene(name="v", workspace_min=GEOMETRY.workspace_min, workspace_max=GEOMETRY.workspace_max,
-                  vehicle=Vehicle(0.1, 0.05), resolution=0.08, goal=Goal(np.array([11.0, 0, 1.2]), 0.3),
+                  vehicle=Vehicle(0.1, 0.05), resolution=0.08, goal=GoalRegion(np.array([11.0, 0, 1.2]), 0.3),
                   obstacle_names=("pillar",), obstacles_lo=PILLAR_LO[None], obstacles_hi=PILLAR_HI[None],
                   starts=np.zeros((1, 3)))
     geometry = ValidatorGeometry.from_scene(scene)
@@ -222,7 +222,7 @@ def test_geometry_from_a_scene_and_bad_inputs_raise():
 SAMPLES_PER_STAGE = 400
 
 
-def dense_reference(traj: Trajectory, geometry: ValidatorGeometry) -> dict[str, tuple[float, float]]:
+def dense_reference(traj: Segments, geometry: ValidatorGeometry) -> dict[str, tuple[float, float]]:
     """Per check, an interval [low, high] holding the true worst value, from dense sampling and Lipschitz bounds."""
     tau = np.linspace(0.0, 1.0, SAMPLES_PER_STAGE + 1)
     times = (traj.t0_s[:, None] + traj.dt_s[:, None] * tau).ravel()
@@ -249,7 +249,7 @@ def random_case(seed: int, limit_factors: tuple[float, float, float], ws_slack: 
     rng = np.random.default_rng(seed)
     x0 = np.concatenate([rng.uniform([3, -1, 1], [9, 1, 2]), rng.normal(0, 0.6, 3), rng.normal(0, 1.2, 3)])
     jerks = rng.normal(0, 3.0, (12, 3))
-    traj = Trajectory.from_plan(x0, T0, 0.05, jerks)
+    traj = Segments.from_plan(x0, T0, 0.05, jerks)
     p = traj.sample(np.linspace(traj.start_s, traj.end_s, 2001))[0]
     # workspace: the swept extent grown by r and 0.3 m, except one random face at r + ws_slack (maybe negative)
     slack = np.full((2, 3), 0.3)

@@ -11,8 +11,8 @@ from hfmpc.common.braking import braking_tail
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.messages import Trajectory as PlanMessage
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.messages import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.crazyflie.buffer import TrajectoryBuffer
 from hfmpc.common.validate import CHECKS, ValidatorConfig, ValidatorGeometry, validate
 
@@ -35,7 +35,7 @@ def check(x0, jerks, geometry=GEOMETRY, config=ValidatorConfig()):
 
 
 def end_of(x0, jerks) -> np.ndarray:
-    return Trajectory.from_plan(x0, T0, DT, np.asarray(jerks, dtype=float)).end_state()
+    return Segments.from_plan(x0, T0, DT, np.asarray(jerks, dtype=float)).end_state()
 
 
 def test_a_climb_whose_tail_crosses_the_ceiling_fails_only_the_tail_by_the_exact_overshoot():
@@ -107,7 +107,7 @@ def test_the_validated_tail_is_the_one_the_buffer_streams():
     open_space = ValidatorGeometry(WS_MIN, WS_MAX, np.zeros((0, 3)), np.zeros((0, 3)), R)
     verdict = check(x0, jerks, geometry=open_space)
     buffer = TrajectoryBuffer(epoch, x0[:3])
-    msg = PlanMessage(stamp_ns=epoch, seq=1, plan_id=1, epoch_ns=epoch, t0_ns=epoch + round(T0 * 1e9), dt_s=DT,
+    msg = Trajectory(stamp_ns=epoch, seq=1, plan_id=1, epoch_ns=epoch, t0_ns=epoch + round(T0 * 1e9), dt_s=DT,
                       x0=x0, jerk_mps3=jerks, committed_stages=2, method="hf", solve_ms=0.5, x0_source="measured")
     assert buffer.offer(msg, now_s=T0).accepted
     held = buffer.sample(buffer.rest_s + 0.1).position_m

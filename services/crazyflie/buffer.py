@@ -36,9 +36,9 @@ import numpy as np
 from hfmpc.common import dynamics
 from hfmpc.common.braking import BrakingConfig, BrakingTail, braking_tail
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import Trajectory as TrajectoryMessage
+from hfmpc.common.messages import Trajectory
 from hfmpc.common.reference import at_rest
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.common.flatness import GRAVITY_MPS2
 from hfmpc.common.validate import ValidatorGeometry, validate
 
@@ -106,7 +106,7 @@ class TrajectoryBuffer:
             raise InputError("config", config, "must be a BufferConfig")
         self.epoch_ns = epoch_ns
         self.config = config
-        self._segments: Trajectory | None = None          # plans, gaps, and the last plan's braking tail
+        self._segments: Segments | None = None          # plans, gaps, and the last plan's braking tail
         self._plan_ids = np.zeros(0, dtype=np.int64)      # per segment
         self._modes = np.zeros(0, dtype=np.int8)          # per segment, index into MODES
         self._horizon_end_s = -math.inf                   # end of the last plan's horizon (the tail starts there)
@@ -185,12 +185,12 @@ class TrajectoryBuffer:
         return ReferenceSample(t, p, v, a, j, MODES[self._modes[k]], int(self._plan_ids[k]))
 
     # --- plans --------------------------------------------------------------------------------------------------
-    def offer(self, plan: TrajectoryMessage, now_s: float) -> Decision:
+    def offer(self, plan: Trajectory, now_s: float) -> Decision:
         """Accept `plan` into the buffer, or say why not. `now_s`: buffer time of the decision."""
-        if not isinstance(plan, TrajectoryMessage):
+        if not isinstance(plan, Trajectory):
             raise InputError("plan", type(plan).__name__, "must be a hfmpc.common.messages.Trajectory")
         t0 = self.seconds(plan.t0_ns)
-        incoming = Trajectory.from_plan(plan.x0, t0, plan.dt_s, plan.jerk_mps3)
+        incoming = Segments.from_plan(plan.x0, t0, plan.dt_s, plan.jerk_mps3)
         if t0 < now_s - self.config.staleness_limit_s or incoming.end_s <= now_s:
             return Decision(False, "stale", f"plan {plan.plan_id} starts {now_s - t0:.3f} s ago and ends "
                                             f"{now_s - incoming.end_s:+.3f} s from now (limit "
@@ -229,7 +229,7 @@ class TrajectoryBuffer:
             raise InputError("state", state, "must be 9 finite numbers")
         tail = braking_tail(x, self.config.braking)
         if tail.empty:
-            self._segments = Trajectory(np.array([t_s]), np.array([_TIME_TOL_S]), at_rest(x[0:3])[None, :],
+            self._segments = Segments(np.array([t_s]), np.array([_TIME_TOL_S]), at_rest(x[0:3])[None, :],
                                         np.zeros((1, 3)))
             self._modes = np.array([_HOLD], dtype=np.int8)
         else:
@@ -245,18 +245,18 @@ class TrajectoryBuffer:
         """Where the reference comes to rest: after the last braking tail (or the hold of `reset_hold`)."""
         return self._hold_state[:3].copy()
 
-    def fly_leg(self, t_s: float, leg: Trajectory) -> None:
+    def fly_leg(self, t_s: float, leg: Segments) -> None:
         """Forget the buffer and fly, from `t_s` on, the rest-to-rest `leg` (its own times start at 0) from the
         hold, then hold where it ends. The leg must start at the hold position: the reference is at rest there."""
-        if not isinstance(leg, Trajectory):
-            raise InputError("leg", type(leg).__name__, "must be a hfmpc.common.trajectory.Trajectory")
+        if not isinstance(leg, Segments):
+            raise InputError("leg", type(leg).__name__, "must be a hfmpc.common.trajectory.Segments")
         start, end = leg.x0[0], leg.end_state()
         if (start[:3] != self._hold_state[:3]).any() or np.abs(start[3:]).max() > 0.0:
             raise InputError("leg", np.round(start, 6).tolist(), f"must start at rest at the hold "
                                                                  f"{self._hold_state[:3].tolist()}")
         if np.abs(end[3:]).max() > 1e-9:
             raise InputError("leg", np.round(end, 6).tolist(), "must end at rest")
-        self._segments = Trajectory(leg.t0_s - leg.t0_s[0] + t_s, leg.dt_s, leg.x0, leg.jerk)
+        self._segments = Segments(leg.t0_s - leg.t0_s[0] + t_s, leg.dt_s, leg.x0, leg.jerk)
         self._modes = np.full(len(leg), _LAND, dtype=np.int8)
         self._plan_ids = np.full(len(leg), self._hold_plan_id, dtype=np.int64)
         self._horizon_end_s = self._segments.end_s
@@ -278,10 +278,10 @@ class TrajectoryBuffer:
         self._plan_ids, self._modes = self._plan_ids[-len(kept):], self._modes[-len(kept):]
         self._segments = kept
 
-    def _insert(self, incoming: Trajectory, tail: BrakingTail, plan_id: int, now_s: float) -> None:
+    def _insert(self, incoming: Segments, tail: BrakingTail, plan_id: int, now_s: float) -> None:
         """The buffered reference (plans, gaps and braking tail) up to t0, then `incoming` and its braking tail."""
         t0 = incoming.start_s
-        parts: list[Trajectory] = []
+        parts: list[Segments] = []
         ids: list[np.ndarray] = []
         modes: list[np.ndarray] = []
         seg = self._segments
@@ -292,7 +292,7 @@ class TrajectoryBuffer:
                 modes.append(self._modes)
             gap_start = now_s if seg is None else seg.end_s
             if t0 > gap_start + _TIME_TOL_S:
-                parts.append(Trajectory(np.array([gap_start]), np.array([t0 - gap_start]),
+                parts.append(Segments(np.array([gap_start]), np.array([t0 - gap_start]),
                                         self._hold_state[None, :], np.zeros((1, 3))))
                 ids.append(np.array([self._hold_plan_id]))
                 modes.append(np.array([_HOLD], dtype=np.int8))
@@ -308,7 +308,7 @@ class TrajectoryBuffer:
             parts.append(tail.trajectory(incoming.end_s))
             ids.append(np.full(len(tail.jerks), plan_id, dtype=np.int64))
             modes.append(np.full(len(tail.jerks), _BRAKE, dtype=np.int8))
-        self._segments = Trajectory.concatenate(parts)
+        self._segments = Segments.concatenate(parts)
         self._plan_ids = np.concatenate(ids).astype(np.int64)
         self._modes = np.concatenate(modes)
         self._horizon_end_s = incoming.end_s
@@ -326,11 +326,11 @@ def warm_up() -> None:
                             0.15)
     validate((np.array([1.0, 0.5, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0]), 0.0, 0.05, np.full((12, 3), 0.1)), box,
              reference_state_at_t0=None, now_s=0.0)
-    _range_violation(Trajectory.from_plan(np.zeros(9), 0.0, 0.05, np.ones((2, 3))), config)
+    _range_violation(Segments.from_plan(np.zeros(9), 0.0, 0.05, np.ones((2, 3))), config)
     braking_tail(np.array([0.0, 0.0, 1.0, 0.5, 0.2, 0.0, 0.3, 0.0, 0.0]), config.braking)
 
 
-def _range_violation(traj: Trajectory, config: BufferConfig) -> str:
+def _range_violation(traj: Segments, config: BufferConfig) -> str:
     """'' when `traj` stays within the ranges of the module docstring (exact extrema), else what does not."""
     lo, hi = traj.position_bounds()
     position = max(float(np.max(np.abs(lo))), float(np.max(np.abs(hi))))

@@ -18,7 +18,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
 from hfmpc.common.scene import Scene  # noqa: E402
-from hfmpc.common.trajectory import Trajectory  # noqa: E402
+from hfmpc.common.trajectory import Segments  # noqa: E402
 from hfmpc.services.experiments.jobs import load_trajectory  # noqa: E402
 from hfmpc.services.experiments.structured import METHOD_LABELS, METRIC_LABELS, METRICS  # noqa: E402
 
@@ -29,7 +29,7 @@ DPI = 110
 TOP, SIDE = (0, 1), (0, 2)
 
 
-def positions(traj: Trajectory, step_s: float = SAMPLE_STEP_S) -> np.ndarray:
+def positions(traj: Segments, step_s: float = SAMPLE_STEP_S) -> np.ndarray:
     t = np.append(np.arange(traj.start_s, traj.end_s, step_s), traj.end_s)
     return traj.sample(t)[0]
 
@@ -60,7 +60,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def plot_case(path: Path, scene: Scene, trajectories: dict[str, Trajectory], title: str) -> Path:
+def plot_case(path: Path, scene: Scene, trajectories: dict[str, Segments], title: str) -> Path:
     """One start, several methods: top view and side view."""
     fig, axes = plt.subplots(2, 1, figsize=(9, 7), height_ratios=[2, 1.1])
     for ax, view in zip(axes, (TOP, SIDE)):
@@ -74,7 +74,7 @@ def plot_case(path: Path, scene: Scene, trajectories: dict[str, Trajectory], tit
     return _save(fig, path)
 
 
-def plot_all(path: Path, scene: Scene, trajectories: list[Trajectory], method: str, title: str) -> Path:
+def plot_all(path: Path, scene: Scene, trajectories: list[Segments], method: str, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(9, 5))
     _draw_scene(ax, scene, TOP)
     for traj in trajectories:
@@ -98,7 +98,7 @@ def plot_same_passage_boxes(path: Path, same: dict) -> Path:
     return _save(fig, path)
 
 
-def plot_maze(path: Path, scene: Scene, trajectories: dict[int, Trajectory]) -> Path:
+def plot_maze(path: Path, scene: Scene, trajectories: dict[int, Segments]) -> Path:
     fig, ax = plt.subplots(figsize=(9, 9))
     _draw_scene(ax, scene, TOP, passages=False)
     colors = plt.cm.viridis(np.linspace(0.0, 0.9, max(1, len(trajectories))))
@@ -137,7 +137,7 @@ def structured_figures(out_dir: Path, scene: Scene, summary: dict) -> dict[str, 
     per_start = summary["passages"]["per_start"]
     made: dict[str, str] = {}
 
-    def trajectory(method: str, i: int) -> Trajectory:
+    def trajectory(method: str, i: int) -> Segments:
         return load_trajectory(out_dir, "structured", method, i)
 
     differing = summary["passages"].get("differing_starts")

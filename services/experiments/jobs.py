@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.scene import Scene, load_scene
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import Field, load_field, save_field
 from hfmpc.services.planner.ipc.episode import IpcEpisodeConfig, run_ipc_episode
@@ -107,11 +107,11 @@ def stored_report(job: Job, out_dir: Path) -> dict | None:
     return stored if bench.get("inputs") == json.loads(job.inputs) else None
 
 
-def load_trajectory(out_dir: Path, suite: str, method: str, start_index: int) -> Trajectory:
+def load_trajectory(out_dir: Path, suite: str, method: str, start_index: int) -> Segments:
     _, npz_path = episode_paths(out_dir, suite, method, start_index)
     try:
         with np.load(npz_path, allow_pickle=False) as npz:
-            return Trajectory.from_npz_arrays({k: npz[k] for k in npz.files})
+            return Segments.from_npz_arrays({k: npz[k] for k in npz.files})
     except OSError as exc:
         raise InputError("trajectory file", str(npz_path), f"cannot read: {exc}") from None
 
@@ -243,7 +243,7 @@ def run_job(job: Job, out_dir: Path, config: ExperimentConfig) -> EpisodeRecord:
     return EpisodeRecord(job, report, wall_s, reused=False)
 
 
-def _store(job: Job, out_dir: Path, report: dict, trajectory: Trajectory) -> None:
+def _store(job: Job, out_dir: Path, report: dict, trajectory: Segments) -> None:
     json_path, npz_path = episode_paths(out_dir, *job.key)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     # The npz first and the json last, each atomically: a json on disk means the episode is complete.

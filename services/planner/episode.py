@@ -22,7 +22,7 @@ from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
 from hfmpc.common.passage import passages_crossed
 from hfmpc.common.scene import Scene
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.core import PlannerCore, aligned_previous
 from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
@@ -47,7 +47,7 @@ class EpisodeConfig:
 @dataclass(frozen=True)
 class EpisodeResult:
     report: dict                # the docs/reference.md `--json` object
-    trajectory: Trajectory      # executed, constant-jerk segments (the `--traj` arrays)
+    trajectory: Segments      # executed, constant-jerk segments (the `--traj` arrays)
     cycle_log: dict             # per cycle: qp_ms, cycle_ms, iterations, accepted (numpy arrays, for benchmarks)
 
 
@@ -80,13 +80,13 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     t = 0.0
     executing: _Executing | None = None
     applied_jerk = np.zeros(3)
-    segments: list[Trajectory] = []
+    segments: list[Segments] = []
     qp_ms: list[float] = []
     cycle_ms: list[float] = []
     iterations: list[int] = []
     accepted: list[bool] = []
     rejected = failed_solves = cycles = fallback_cycles = 0
-    fallback: Trajectory | None = None
+    fallback: Segments | None = None
     outcome = "timeout"
     max_cycles = int(math.ceil(timeout_s / cycle_s))
 
@@ -106,7 +106,7 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
                                config=config.validator)
             if verdict.accepted:
                 executing = _Executing(np.array(result.jerks))
-                fallback = _fallback(Trajectory.from_plan(x, t, dt, result.jerks), BrakingConfig(config.limits))
+                fallback = _fallback(Segments.from_plan(x, t, dt, result.jerks), BrakingConfig(config.limits))
             else:
                 rejected += 1
         else:
@@ -120,7 +120,7 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         if len(executing.future()) >= commit:
             stage_jerks = executing.future()[:commit]
             executing.used += commit
-            piece = Trajectory.from_plan(x, t, dt, stage_jerks)
+            piece = Segments.from_plan(x, t, dt, stage_jerks)
         else:       # the streamer's fallback: the last plan's braking tail, then the hold where it ends
             piece = fallback.slice(t, t + cycle_s)
             fallback_cycles += 1
@@ -138,7 +138,7 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
 
     if not segments:
         raise InputError("start", start.tolist(), f"no plan could be made from it ({outcome})")
-    traj = Trajectory.concatenate(segments)
+    traj = Segments.concatenate(segments)
     metrics = episode_metrics(traj, scene, config.success)
     covered = traj if metrics["success_time_s"] is None else traj.truncate(metrics["success_time_s"])
     report = {
@@ -169,28 +169,28 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     return EpisodeResult(report, traj, log)
 
 
-def _fallback(plan: Trajectory, braking: BrakingConfig) -> Trajectory:
+def _fallback(plan: Segments, braking: BrakingConfig) -> Segments:
     """What the streamer flies after `plan`'s horizon: its braking tail, then a long hold where it ends."""
     tail = braking_tail(plan.end_state(), braking)
     parts = [] if tail.empty else [tail.trajectory(plan.end_s)]
     rest = np.concatenate([tail.rest_position_m, np.zeros(6)])
-    parts.append(Trajectory(np.array([plan.end_s + tail.duration_s]), np.array([1e4]), rest[None], np.zeros((1, 3))))
-    return Trajectory.concatenate(parts)
+    parts.append(Segments(np.array([plan.end_s + tail.duration_s]), np.array([1e4]), rest[None], np.zeros((1, 3))))
+    return Segments.concatenate(parts)
 
 
 def _dwell_possible(x: np.ndarray, scene: Scene) -> bool:
     return float(np.linalg.norm(x[0:3] - scene.goal.center)) <= scene.goal.radius
 
 
-def _succeeded(segments: list[Trajectory], scene: Scene, rule: SuccessRule) -> bool:
+def _succeeded(segments: list[Segments], scene: Scene, rule: SuccessRule) -> bool:
     # Only the recent past can complete a dwell; collisions were checked stage by stage already.
     window_s = rule.dwell_s + 0.5
-    recent = Trajectory.concatenate(segments[-int(math.ceil(window_s / segments[-1].duration_s)) - 1:])
+    recent = Segments.concatenate(segments[-int(math.ceil(window_s / segments[-1].duration_s)) - 1:])
     return goal_dwell_end_s(recent, goal_center=scene.goal.center, goal_radius_m=scene.goal.radius,
                             rule=rule) is not None
 
 
-def passage_class(traj: Trajectory, scene: Scene) -> str | None:
+def passage_class(traj: Segments, scene: Scene) -> str | None:
     if not scene.passages:
         return None
     crossed = passages_crossed(traj, scene.passages)

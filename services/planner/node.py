@@ -53,10 +53,10 @@ from hfmpc.common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
 from hfmpc.common.metrics import SuccessRule, goal_dwell_end_s
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
 from hfmpc.common.reference import ReferenceHistory, at_rest
-from hfmpc.common.scene import Goal as GoalRegion
+from hfmpc.common.scene import GoalRegion
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import validate_id
-from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.common.trajectory import Segments
 from hfmpc.common.field_client import FieldQueryError, FieldTimeout
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.core import PlannerCore, PlanResult, aligned_previous, select_initial_state

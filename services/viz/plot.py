@@ -34,7 +34,7 @@ from hfmpc.common.reference import ReferenceHistory
 from hfmpc.common.resources import scenes_dir
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.topics import DEFAULT_VEHICLE
-from hfmpc.common.trajectory import Trajectory as Segments
+from hfmpc.common.trajectory import Segments
 
 SCENE_METADATA = "hfmpc.scene"
 FIGURES = ("top.png", "side.png", "speed_jerk.png")

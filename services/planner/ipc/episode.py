@@ -24,7 +24,7 @@ from hfmpc.common.grid import Domain, build_domain
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
 from hfmpc.common.scene import Scene, Vehicle
-from hfmpc.common.trajectory import Trajectory
+from hfmpc.common.trajectory import Segments
 from hfmpc.services.planner.episode import EpisodeResult, checked_start, passage_class, stats_ms
 from hfmpc.services.planner.ipc.astar import astar_route
 from hfmpc.services.planner.ipc.config import IpcConfig
@@ -281,9 +281,9 @@ def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None 
     return EpisodeResult(report, traj, log)
 
 
-def _trajectory(states: list[np.ndarray], jerks: list[np.ndarray], first_tick: int, tick_s: float) -> Trajectory:
+def _trajectory(states: list[np.ndarray], jerks: list[np.ndarray], first_tick: int, tick_s: float) -> Segments:
     m = len(states)
-    return Trajectory((first_tick + np.arange(m)) * tick_s, np.full(m, tick_s), np.array(states), np.array(jerks))
+    return Segments((first_tick + np.arange(m)) * tick_s, np.full(m, tick_s), np.array(states), np.array(jerks))
 
 
 def _collides(states: list[np.ndarray], jerks: list[np.ndarray], first_tick: int, tick_s: float,
