@@ -32,14 +32,7 @@ differences between processes are meaningful. Definitions (flight):
   publishes, one that is not (the first, a measured replan, a new goal) plans on this path: how many of each
   (`planner_preparation`, from the planner's last Status) says which path the distribution describes.
   `--no-prepare` flies the planner with its `--no-prepare`: every cycle on the critical path (the baseline).
-Reconnect (`--reconnect`): a publisher peer in a child process, the benchmark's session subscribing, linked
-either both ways (`mesh`: each listens and connects to the other, as the stack's services did until they dialled
-each pair once) or one way (`connect_only`: the subscriber connects, the publisher only listens, as the stack's
-services now — the later-started dials — and a client of a router or a peer on another host that cannot connect
-back). The child is stalled (SIGSTOP for longer than the lease, SIGCONT) and
-restarted on the same port (kill -9, down 1.5 s, started again); reported: time from SIGCONT / from the new
-process's session open to the first sample received, with Zenoh's default connect retry (1 s, doubling to 4 s)
-and with the runtime's (hfmpc.common.runtime.RETRY_PERIOD_MS).
+Reconnect (`--reconnect`): `bench/reconnect.py`, whose docstring says what it measures.
 """
 from __future__ import annotations
 
@@ -65,15 +58,16 @@ import zenoh  # noqa: E402
 from hfmpc.common.errors import InputError  # noqa: E402
 from hfmpc.common.mcap_log import messages_on  # noqa: E402
 from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, Verdict, decode  # noqa: E402
-from hfmpc.common.runtime import RETRY_PERIOD_MS, zenoh_config  # noqa: E402
+from hfmpc.common.runtime import zenoh_config  # noqa: E402
 from hfmpc.common.scene import load_scene  # noqa: E402
 from hfmpc.common.topics import render  # noqa: E402
 from hfmpc.services.field.build import build_field  # noqa: E402
 from hfmpc.common.field_client import FieldClient, FieldQueryError  # noqa: E402
 from hfmpc.services.field.fieldfile import save_field  # noqa: E402
 from hfmpc.services.launch import run_flight  # noqa: E402
-from hfmpc.services.stack import FIELD_ID, StackConfig, endpoint, free_tcp_port  # noqa: E402
+from hfmpc.services.stack_config import FIELD_ID, StackConfig, endpoint, free_tcp_port  # noqa: E402
 from hfmpc.common.resources import shipped_scene
+from reconnect import reconnect_experiment  # noqa: E402  (bench/reconnect.py, beside this script)
 
 ARENA = shipped_scene("arena")
 VEHICLE = "cf1"
@@ -82,15 +76,6 @@ QUERY_POINTS = 12
 QUERY_PERIOD_S = 0.02
 TARGETS_MS = {"streamer_period_jitter_p99": 1.0, "pose_to_vehicle_p99": 5.0, "planner_cycle_p99": 10.0}
 LINK_LOG = "vehicle_link.csv"
-RECONNECT_KEY = "hfmpc/bench/reconnect"
-RECONNECT_PERIOD_S = 0.01
-RECONNECT_STALL_S = 3.0             # > the 1 s lease: the peers close the link
-RECONNECT_DOWN_S = 1.5
-RECONNECT_REPEATS = 3
-RECONNECT_WAIT_S = 20.0
-# Zenoh's own connect retry, written out: a --config that sets it keeps it (zenoh_config's defaults yield to it).
-ZENOH_DEFAULT_RETRY_JSON5 = "{ connect: { retry: { period_init_ms: 1000, period_max_ms: 4000, " \
-                            "period_increase_factor: 2 } } }\n"
 
 
 def _ms_stats(values_ns: np.ndarray) -> dict[str, float | int | None]:
@@ -295,104 +280,6 @@ def _report(mcap: Path, link_log: Path, result: dict, probe: MeshProbe | None, q
     }
 
 
-# ------------------------------------------------------------------------------------------------------------------
-# Reconnect experiment
-
-def _session_args(listen: list[str], connect: list[str], config: str | None) -> argparse.Namespace:
-    return argparse.Namespace(vehicle=VEHICLE, connect=connect, listen=listen, config=config, log_level="warning")
-
-
-def _reconnect_peer(listen: str, connect: str, config: str) -> int:
-    """The child: publish a counter every 10 ms; say `open <monotonic s>` once the session is open."""
-    args = _session_args([listen], [] if connect == "-" else [connect], None if config == "-" else config)
-    with zenoh.open(zenoh_config(args)) as session:
-        print("open", time.monotonic(), flush=True)
-        publisher = session.declare_publisher(RECONNECT_KEY)
-        k = 0
-        while True:
-            publisher.put(str(k).encode())
-            k += 1
-            time.sleep(RECONNECT_PERIOD_S)
-
-
-class _Arrivals:
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._times: list[float] = []
-
-    def on_sample(self, _sample: zenoh.Sample) -> None:
-        now = time.monotonic()
-        with self._lock:
-            self._times.append(now)
-
-    def first_after(self, t_s: float) -> float | None:
-        """Seconds from t_s to the first sample received after it (None: none within RECONNECT_WAIT_S)."""
-        deadline = time.monotonic() + RECONNECT_WAIT_S
-        while time.monotonic() < deadline:
-            with self._lock:
-                later = [t for t in self._times if t > t_s]      # appended in time order
-            if later:
-                return round(later[0] - t_s, 4)
-            time.sleep(0.005)
-        return None
-
-
-def _reconnect_trial(topology: str, config: str | None) -> dict:
-    """Stalls and restarts of a publisher child; the seconds until this process receives again each time."""
-    child_at, own_at = endpoint(free_tcp_port()), endpoint(free_tcp_port())
-    mesh = topology == "mesh"
-    child_cmd = [sys.executable, str(Path(__file__).resolve()), "--reconnect-peer", child_at,
-                 own_at if mesh else "-", config or "-"]
-
-    def spawn() -> tuple[subprocess.Popen, float]:
-        proc = subprocess.Popen(child_cmd, stdout=subprocess.PIPE, text=True)
-        line = proc.stdout.readline().split()
-        if len(line) != 2 or line[0] != "open":
-            proc.kill()
-            raise RuntimeError(f"reconnect peer did not start: {line}")
-        return proc, float(line[1])
-
-    arrivals = _Arrivals()
-    child, opened_s = spawn()
-    result: dict = {"stall_resume_s": [], "restart_s": []}
-    try:
-        own = _session_args([own_at] if mesh else [], [child_at], config)
-        with zenoh.open(zenoh_config(own)) as session:
-            subscriber = session.declare_subscriber(RECONNECT_KEY, arrivals.on_sample)
-            result["first_data_s"] = arrivals.first_after(opened_s)
-            for _ in range(RECONNECT_REPEATS):
-                time.sleep(0.5)
-                child.send_signal(signal.SIGSTOP)
-                time.sleep(RECONNECT_STALL_S)
-                resumed_s = time.monotonic()
-                child.send_signal(signal.SIGCONT)
-                # what the child queued while stopped may come at once: wait for fresh samples (one period on)
-                result["stall_resume_s"].append(arrivals.first_after(resumed_s + 2 * RECONNECT_PERIOD_S))
-            for _ in range(RECONNECT_REPEATS):
-                child.kill()
-                child.wait()
-                time.sleep(RECONNECT_DOWN_S)
-                child, opened_s = spawn()
-                result["restart_s"].append(arrivals.first_after(opened_s))
-            subscriber.undeclare()
-    finally:
-        child.kill()
-        child.wait()
-    return result
-
-
-def reconnect_experiment(tmp: Path) -> dict:
-    default_retry = tmp / "zenoh-default-retry.json5"
-    default_retry.write_text(ZENOH_DEFAULT_RETRY_JSON5)
-    report: dict = {"bench": "runtime.reconnect", "host": platform.node(), "stall_s": RECONNECT_STALL_S,
-                    "down_s": RECONNECT_DOWN_S, "runtime_retry_period_ms": RETRY_PERIOD_MS}
-    for topology in ("mesh", "connect_only"):
-        report[topology] = {"zenoh_default_retry": _reconnect_trial(topology, str(default_retry)),
-                            "runtime_retry": _reconnect_trial(topology, None)}
-    report["load_average_1_5_15_min_at_end"] = [round(v, 2) for v in os.getloadavg()]
-    return report
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--log", help="flight folder (default: a temporary one)")
@@ -401,10 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-prepare", action="store_true",
                         help="fly the planner with --no-prepare: every cycle plans on its critical path (baseline)")
     parser.add_argument("--reconnect", action="store_true", help="only the reconnect experiment (no flight)")
-    parser.add_argument("--reconnect-peer", nargs=3, help=argparse.SUPPRESS)   # the experiment's child process
     args = parser.parse_args(argv)
-    if args.reconnect_peer:
-        return _reconnect_peer(*args.reconnect_peer)
     if args.field_queries < 1:
         print(f"runtime: error: --field-queries {args.field_queries}: must be >= 1", file=sys.stderr)
         return 2

@@ -6,19 +6,21 @@ Layout (what `services/recorder` writes):
   (else the receive time); keys of the topic table have the schema `hfmpc.<MessageType>` (schema encoding "",
   no data: msgpack describes itself), other keys no schema;
 - `liveliness`: JSON {key, alive, stamp_ns} per liveliness token change seen (schema `hfmpc.LivelinessChange`);
-- visualization channels in JSON with Foxglove schemas: `viz/scene` (SceneUpdate: obstacles, workspace, goal of
-  the scene) and per vehicle `viz/<v>/vehicle` (PoseInFrame), `viz/<v>/goal`, `viz/<v>/planned_path`,
-  `viz/<v>/executed_path` (SceneUpdate).
+- visualization channels in protobuf with the schemas of foxglove-sdk's messages (`foxglove.PoseInFrame`,
+  `foxglove.SceneUpdate`; schema encoding "protobuf", data a FileDescriptorSet): `viz/scene` (SceneUpdate:
+  obstacles, workspace, goal of the scene) and per vehicle `viz/<v>/vehicle` (PoseInFrame), `viz/<v>/goal`,
+  `viz/<v>/planned_path`, `viz/<v>/executed_path` (SceneUpdate).
 
-Reading uses only the `mcap` package's readers and `hfmpc.common.messages.decode`, so it checks the recorder rather
-than trusting it: `make_reader` (the summary section) for complete files, and for a file without its summary —
-a recorder killed before `finish()` — `NonSeekingReader` over the file's complete records only (the record
-framing is walked first, so the half-written record at the cut is never parsed). Messages come in file order
-(chunk by chunk, as written), the same for both readers.
+Reading uses only the `mcap` package's readers, `hfmpc.common.messages.decode` and mcap-protobuf-support's decoder
+(the protobuf classes built from the schemas the file holds), so it checks the recorder rather than trusting it:
+`make_reader` (the summary section) for complete files, and for a file without its summary — a recorder killed
+before `finish()` — `NonSeekingReader` over the file's complete records only (the record framing is walked first,
+so the half-written record at the cut is never parsed). Messages come in file order (chunk by chunk, as written),
+the same for both readers. Array views of the poses and plans: `hfmpc.common.log_arrays`.
 """
 from __future__ import annotations
 
-import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -28,22 +30,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple, TypeVar
 
-import numpy as np
 import zstandard
+from google.protobuf.message import DecodeError
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import MESSAGE_TYPES, Message, Pose, Trajectory, decode
-from hfmpc.common.topics import DEFAULT_VEHICLE, render, validate_vehicle
+from hfmpc.common.messages import MESSAGE_TYPES, Message, decode
+from hfmpc.common.topics import validate_vehicle
 
 RAW_ENCODING = "msgpack"
 JSON_ENCODING = "json"
 JSON_SCHEMA_ENCODING = "jsonschema"
+PROTOBUF_ENCODING = "protobuf"      # message and schema encoding of the visualization channels
 SCHEMA_PREFIX = "hfmpc."
 LIVELINESS_TOPIC = "liveliness"
 LIVELINESS_SCHEMA = "hfmpc.LivelinessChange"
@@ -74,32 +78,42 @@ def viz_topic(vehicle: str, stream: str) -> str:
 
 # --------------------------------------------------------------------------------------------------- decoding
 
-def _decode_msgpack(message_type: type[Message] | None, data: bytes) -> Message | bytes:
-    if message_type is None:
-        return bytes(data)
-    try:
-        return decode(data, message_type)
-    except InputError:
-        return bytes(data)      # recorded malformed: the raw bytes are the record
+def _or_bytes(decode_data: Callable[[bytes], Any], errors: type | tuple[type, ...]) -> Callable[[bytes], Any]:
+    """`decode_data`, or the raw bytes when it raises one of `errors` (recorded malformed: the bytes are the record)."""
+    def decoder(data: bytes) -> Any:
+        try:
+            return decode_data(data)
+        except errors:
+            return bytes(data)
+    return decoder
 
 
-def _decode_json(data: bytes) -> Any:
+@functools.lru_cache(maxsize=64)
+def protobuf_decoder(name: str, data: bytes) -> Callable[[bytes], Any] | None:
+    """The decoder of protobuf schema `name` described by the FileDescriptorSet `data` (None when it does not
+    describe `name`); one per schema, so that messages read twice are of one class and compare equal."""
     try:
-        return json.loads(data)
-    except (UnicodeDecodeError, ValueError):
-        return bytes(data)
+        schema = Schema(id=1, name=name, encoding=PROTOBUF_ENCODING, data=data)
+        return ProtobufDecoderFactory().decoder_for(PROTOBUF_ENCODING, schema)
+    except (McapError, DecodeError, TypeError, KeyError):
+        return None
 
 
 class HfmpcDecoderFactory(DecoderFactory):
-    """Decoders for the log's channels: msgpack → the message (by schema name), JSON → objects; anything that does
-    not decode (malformed payloads, keys outside the topic table, unknown encodings) → the raw bytes."""
+    """Decoders for the log's channels: msgpack → the message (by schema name), JSON → objects, protobuf → the
+    protobuf message of the channel's schema (e.g. `foxglove.SceneUpdate`); anything that does not decode
+    (malformed payloads, keys outside the topic table, unusable schemas, unknown encodings) → the raw bytes."""
 
     def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any]:
         if message_encoding == RAW_ENCODING:
             message_type = _TYPES_BY_SCHEMA.get(schema.name) if schema is not None else None
-            return lambda data: _decode_msgpack(message_type, data)
+            return bytes if message_type is None else _or_bytes(lambda data: decode(data, message_type), InputError)
         if message_encoding == JSON_ENCODING:
-            return _decode_json
+            return _or_bytes(json.loads, (UnicodeDecodeError, ValueError))
+        if message_encoding == PROTOBUF_ENCODING and schema is not None and schema.encoding == PROTOBUF_ENCODING:
+            decoder = protobuf_decoder(schema.name, bytes(schema.data))
+            if decoder is not None:
+                return _or_bytes(decoder, DecodeError)
         return bytes
 
 
@@ -108,7 +122,7 @@ class HfmpcDecoderFactory(DecoderFactory):
 class LoggedMessage(NamedTuple):
     topic: str
     log_time_ns: int
-    value: Any          # a Message (raw channels), a JSON object (JSON channels) or the raw bytes
+    value: Any          # a Message (raw), a JSON object (JSON), a protobuf message (protobuf) or the raw bytes
 
 
 @dataclass(frozen=True)
@@ -380,89 +394,3 @@ def messages_on(path: str | os.PathLike, key: str, message_type: type[M], gate: 
         return [(log_ns, msg) for log_ns, msg in admitted if msg is not None]
     return [(log_ns, value) for topic, log_ns, value in read_messages(path)
             if topic == key and isinstance(value, message_type)]
-
-
-# ---------------------------------------------------------------------------------------------- array views
-
-@dataclass(frozen=True, eq=False)
-class PoseLog:
-    """The recorded poses of one vehicle, one row per message (in file order)."""
-    log_ns: np.ndarray              # (M,) int64 receive time
-    stamp_ns: np.ndarray            # (M,) int64
-    capture_ns: np.ndarray          # (M,) int64
-    seq: np.ndarray                 # (M,) int64
-    position_m: np.ndarray          # (M, 3)
-    orientation_xyzw: np.ndarray    # (M, 4)
-    velocity_mps: np.ndarray        # (M, 3)
-    messages: tuple[Pose, ...]
-
-    def __len__(self) -> int:
-        return len(self.log_ns)
-
-    def subset(self, keep: np.ndarray) -> PoseLog:
-        """The rows where `keep` (M,) bool is true."""
-        return _subset(self, keep)
-
-
-def poses(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE, gate: Any = None) -> PoseLog:
-    rows = messages_on(path, render("pose", vehicle=vehicle), Pose, gate)
-    msgs = [m for _t, m in rows]
-    return PoseLog(
-        log_ns=np.array([t for t, _m in rows], dtype=np.int64),
-        stamp_ns=np.array([m.stamp_ns for m in msgs], dtype=np.int64),
-        capture_ns=np.array([m.capture_ns for m in msgs], dtype=np.int64),
-        seq=np.array([m.seq for m in msgs], dtype=np.int64),
-        position_m=np.array([m.position_m for m in msgs]).reshape(-1, 3),
-        orientation_xyzw=np.array([m.orientation_xyzw for m in msgs]).reshape(-1, 4),
-        velocity_mps=np.array([m.velocity_mps for m in msgs]).reshape(-1, 3),
-        messages=tuple(msgs),
-    )
-
-
-@dataclass(frozen=True, eq=False)
-class PlanLog:
-    """The accepted plans of one vehicle (validator/accepted), one row per plan (in file order)."""
-    log_ns: np.ndarray              # (K,) int64 receive time
-    plan_id: np.ndarray             # (K,) int64
-    epoch_ns: np.ndarray            # (K,) int64
-    t0_ns: np.ndarray               # (K,) int64
-    dt_s: np.ndarray                # (K,)
-    committed_stages: np.ndarray    # (K,) int64
-    x0: np.ndarray                  # (K, 9) start state [p, v, a]
-    jerk_mps3: tuple[np.ndarray, ...]   # K arrays (N_k, 3): horizons may differ in length
-    messages: tuple[Trajectory, ...]
-
-    def __len__(self) -> int:
-        return len(self.log_ns)
-
-    def subset(self, keep: np.ndarray) -> PlanLog:
-        """The rows where `keep` (K,) bool is true."""
-        return _subset(self, keep)
-
-
-def _subset(log: Any, keep: np.ndarray) -> Any:
-    keep = np.asarray(keep, dtype=bool)
-    if keep.shape != (len(log),):
-        raise InputError("keep", keep.shape, f"must be ({len(log)},) booleans")
-    values = {}
-    for f in dataclasses.fields(log):
-        value = getattr(log, f.name)
-        values[f.name] = value[keep] if isinstance(value, np.ndarray) else tuple(
-            v for v, k in zip(value, keep) if k)
-    return type(log)(**values)
-
-
-def accepted_plans(path: str | os.PathLike, vehicle: str = DEFAULT_VEHICLE, gate: Any = None) -> PlanLog:
-    rows = messages_on(path, render("accepted", vehicle=vehicle), Trajectory, gate)
-    msgs = tuple(m for _t, m in rows)
-    return PlanLog(
-        log_ns=np.array([t for t, _m in rows], dtype=np.int64),
-        plan_id=np.array([m.plan_id for m in msgs], dtype=np.int64),
-        epoch_ns=np.array([m.epoch_ns for m in msgs], dtype=np.int64),
-        t0_ns=np.array([m.t0_ns for m in msgs], dtype=np.int64),
-        dt_s=np.array([m.dt_s for m in msgs], dtype=np.float64),
-        committed_stages=np.array([m.committed_stages for m in msgs], dtype=np.int64),
-        x0=np.array([m.x0 for m in msgs]).reshape(-1, 9),
-        jerk_mps3=tuple(m.jerk_mps3 for m in msgs),
-        messages=msgs,
-    )

@@ -1,31 +1,31 @@
 """What every service process shares: its command-line flags, the Zenoh configuration, the service session (Zenoh
-session + liveliness token + SIGINT/SIGTERM → stop event + a close that always happens), a drift-free rate loop,
-counters for dropped input, and the hand-off of Zenoh samples and queries to worker code.
+session + liveliness token + SIGINT/SIGTERM → stop event + a close that always happens), admitting received samples
+through the inbound gate, and a drift-free rate loop. The process around them (exit codes, hand-offs, Status) is
+hfmpc.common.service_kit.
 
 Rule for all services: a Zenoh callback never blocks and never calls back into Zenoh (a documented deadlock risk);
-it hands its sample or query over (a Zenoh channel, or `QueryWorker`) and returns.
+it hands its sample or query over (a Zenoh channel, a `service_kit.Inbox` or `service_kit.QueryWorker`) and returns.
 """
 from __future__ import annotations
 
 import argparse
-import collections
 import itertools
 import json
 import logging
 import math
 import os
-import queue
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import zenoh
 
+from hfmpc.common.counters import Counters
 from hfmpc.common.errors import InputError
 from hfmpc.common.inbound import EnvelopeConfig, InboundGate
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
@@ -62,9 +62,11 @@ _RUNTIME_DEFAULTS = {
 M = TypeVar("M", bound=Message)
 
 
-# A service's exit codes: 0 done, 1 a link or session that cannot be opened, 2 bad flags; and the streamer's
-# EXIT_LANDED: it landed the vehicle without being asked (motion capture lost), so the mission is over and a
-# supervisor must not restart it.
+# A service's exit codes: 0 done, 1 a link that cannot be opened (or a recorder that cannot write), 2 bad flags or
+# input; and the streamer's EXIT_LANDED: it landed the vehicle without being asked (motion capture lost), so the
+# mission is over and a supervisor must not restart it.
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
 EXIT_LANDED = 3
 
 
@@ -189,39 +191,7 @@ def configure_logging(service: str, level: str) -> logging.Logger:
 
 
 # ------------------------------------------------------------------------------------------------------------------
-# Counters and decoding of received payloads
-
-class Counters:
-    """Thread-safe event counters (published in Status); bad input is counted and logged, rate-limited."""
-
-    LOG_FIRST = 5           # log the first few malformed messages in full ...
-    LOG_EVERY = 1000        # ... then every n-th, so that a flood cannot flood the log
-
-    def __init__(self, log: logging.Logger):
-        self._log = log
-        self._lock = threading.Lock()
-        self._counts: dict[str, int] = {}
-
-    def increment(self, name: str, n: int = 1) -> int:
-        with self._lock:
-            self._counts[name] = self._counts.get(name, 0) + n
-            return self._counts[name]
-
-    def get(self, name: str) -> int:
-        with self._lock:
-            return self._counts.get(name, 0)
-
-    def snapshot(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._counts)
-
-    def malformed(self, key: str, error: InputError) -> int:
-        """Count one dropped malformed message received on `key`; returns the running total."""
-        total = self.increment("malformed")
-        if total <= self.LOG_FIRST or total % self.LOG_EVERY == 0:
-            self._log.warning("dropped malformed message #%d on %s: %s", total, key, error)
-        return total
-
+# Admitting received payloads
 
 def admit(gate: InboundGate, sample: Any, expected_type: type[M], now_ns: int | None = None) -> M | None:
     """The message of a Zenoh sample through `gate`: its size is read before the payload is copied."""
@@ -249,50 +219,6 @@ def guarded(counters: Counters, log: logging.Logger, what: str, handler: Callabl
             if total <= Counters.LOG_FIRST or total % Counters.LOG_EVERY == 0:
                 log.exception("%s failed (internal error #%d)", what, total)
     return run
-
-
-class Inbox:
-    """Admitted messages handed from Zenoh callbacks to a service loop: bounded, and full it keeps the newest
-    (the oldest is dropped and counted as `dropped_<name>`), so that a flood can delay nothing by more than the
-    inbox's length and the latest real message is never the one lost. The callback only gates and appends."""
-
-    def __init__(self, ctx: ServiceContext, name: str, capacity: int):
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-            raise InputError("capacity", capacity, "must be an integer >= 1")
-        self._ctx, self._name = ctx, name
-        self._items: collections.deque = collections.deque()
-        self._capacity = capacity
-        self._ready = threading.Condition()
-        ctx.counters.increment(f"dropped_{name}", 0)
-
-    def callback(self, expected_type: type[M]) -> Callable[[Any], None]:
-        """A subscriber callback that admits samples of `expected_type` through the context's gate."""
-        def on_sample(sample: Any) -> None:
-            message = admit(self._ctx.gate, sample, expected_type)
-            if message is not None:
-                self.put(message)
-        return guarded(self._ctx.counters, self._ctx.log, f"receiving on {self._name}", on_sample)
-
-    def put(self, item: Any) -> None:
-        with self._ready:
-            if len(self._items) >= self._capacity:
-                self._items.popleft()
-                self._ctx.counters.increment(f"dropped_{self._name}")
-            self._items.append(item)
-            self._ready.notify()
-
-    def get(self, timeout_s: float = 0.0) -> Any | None:
-        """The oldest waiting item, waiting up to `timeout_s` for one; None when none came."""
-        with self._ready:
-            if not self._items and timeout_s > 0:
-                self._ready.wait(timeout_s)
-            return self._items.popleft() if self._items else None
-
-    def take_all(self) -> list:
-        with self._ready:
-            items = list(self._items)
-            self._items.clear()
-            return items
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -325,9 +251,10 @@ class ServiceContext:
         if self._alive_token is None:
             self._alive_token = self.session.liveliness().declare_token(self.key("alive"))
 
-    def publish_status(self, state: str, fault: str = "") -> Status:
+    def publish_status(self, state: str, fault: str = "", extra: Mapping[str, int] | None = None) -> Status:
+        """Put a Status on `hfmpc/<v>/<service>/status`: the counters, and `extra` ones (the service's own figures)."""
         status = Status(stamp_ns=wall_clock_ns(), seq=next(self._status_seq), service=self.service, state=state,
-                        counters=self.counters.snapshot(), fault=fault[:2000])
+                        counters={**self.counters.snapshot(), **(extra or {})}, fault=fault[:2000])
         self.session.put(self.key("status"), encode(status))
         return status
 
@@ -446,59 +373,3 @@ class RateLoop:
             else:
                 self._spin()
         return False
-
-
-# ------------------------------------------------------------------------------------------------------------------
-# Queries answered off the Zenoh callback thread
-
-_STOP = object()
-
-
-class QueryWorker:
-    """Answers Zenoh queries on one worker thread: the queryable callback only enqueues (never blocks, never
-    replies), the worker computes, replies and finalises the query.
-
-    Usage: `session.declare_queryable(key, worker.callback(key, answer))` with `answer(payload) -> reply bytes`.
-    A full queue drops the query (counted as `queries_dropped`): the querier sees no reply instead of a stalled
-    Zenoh thread. `close()` answers what is queued and stops the thread; call it before closing the session.
-    """
-
-    def __init__(self, counters: Counters, log: logging.Logger, capacity: int = 64):
-        self._counters = counters
-        self._log = log
-        self._queue: queue.Queue = queue.Queue(capacity)
-        self._thread = threading.Thread(target=self._run, name="query-worker", daemon=True)
-        self._thread.start()
-
-    def callback(self, reply_key: str, answer: Callable[[bytes], bytes]) -> Callable[[Any], None]:
-        def on_query(query: Any) -> None:
-            try:
-                self._queue.put_nowait((reply_key, answer, query))
-            except queue.Full:
-                self._counters.increment("queries_dropped")
-                query.drop()    # releases the query at once (no network wait): the querier's get ends
-        return on_query
-
-    def close(self, timeout_s: float = 2.0) -> None:
-        self._queue.put(_STOP, timeout=timeout_s)
-        self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        while (item := self._queue.get()) is not _STOP:
-            reply_key, answer, query = item
-            with query:     # finalises the query however this block is left
-                payload = b"" if query.payload is None else query.payload.to_bytes()
-                try:
-                    reply = answer(payload)
-                except Exception as exc:  # a bug in `answer`: keep serving the others, but say so loudly
-                    self._counters.increment("internal_errors")
-                    self._log.exception("query on %s failed", reply_key)
-                    query.reply_err(f"internal error: {type(exc).__name__}: {exc}".encode())
-                    continue
-                try:
-                    query.reply(reply_key, reply)
-                except zenoh.ZError as exc:     # e.g. the querier went away
-                    self._counters.increment("reply_failures")
-                    self._log.warning("reply on %s failed: %s", reply_key, exc)
-                    continue
-                self._counters.increment("replies")

@@ -16,9 +16,9 @@ Every check is a certificate over the whole horizon, so a pass implies the const
                 points of the (sub)stage lie beyond it the curve does too (convex hull). Else bisect the stage;
                 a part still uncertified after the depth or piece budget (config) is a failure.
 - braking_tail: (config.braking_tail, default on) the fallback the streamer flies if no later plan arrives: the
-                braking tail of the candidate's end state (`hfmpc.common.braking`, under config.limits) stays in the
-                inflated workspace and clear of the inflated obstacles (the same two certificates), and it exists
-                within the limits (an end state outside the brakable set fails).
+                braking tail of the candidate's end state (`hfmpc.common.reference.tail_after`, under
+                config.limits) stays in the inflated workspace and clear of the inflated obstacles (the same two
+                certificates), and it exists within the limits (an end state outside the brakable set fails).
 The limit checks allow a relative tolerance, the geometric ones an absolute one (config).
 
 ValidationResult.worst holds, per evaluated check, the worst value: well_formed = number of problems; continuity = max
@@ -41,10 +41,11 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from hfmpc.common.braking import BrakingConfig, BrakingTail, braking_tail
+from hfmpc.common.braking import BrakingConfig, BrakingTail
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances, checked_boxes, checked_workspace, column_distances
 from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.reference import tail_after
 from hfmpc.common.scene import Scene
 from hfmpc.common.trajectory import Segments
 
@@ -193,7 +194,7 @@ def validate(candidate: tuple, geometry: ValidatorGeometry, *, reference_state_a
                                            config.max_obstacle_pieces)
         record("obstacles", margin, not violated)
     if config.braking_tail:
-        tail = braking_tail(traj.end_state(), config.braking)
+        tail = tail_after(traj, config.braking)      # the tail the executing reference flies after this plan
         margin, violated = _tail_geometry(tail, traj.end_s, geometry, config)
         record("braking_tail", margin, tail.within_limits and not violated)
         worst[LANDING_COLUMN] = float(landing_column_clearance(tail.rest_position_m, geometry, config.floor_z_m))

@@ -1,8 +1,8 @@
-"""Foxglove visualization messages (JSON objects of `foxglove_schemas`) made from scenes and wire messages.
+"""Foxglove visualization messages (foxglove-sdk's `foxglove.messages`, protobuf) made from scenes and wire messages.
 
 Everything is in the world frame `world` (z up, metres). Entities carry a zero lifetime: each stays until an
-entity with the same id on the same topic replaces it. Coordinates are rounded to `VizConfig.decimals` places
-(0.1 mm by default) to keep the JSON small; the raw channels keep the exact values.
+entity with the same id on the same topic replaces it. The SDK's message classes are write-only (no getters):
+what a message holds is read back by decoding `msg.encode()` with its `get_schema()` (as any log reader does).
 """
 from __future__ import annotations
 
@@ -10,18 +10,20 @@ import math
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+from foxglove.messages import (ArrowPrimitive, Color, CubePrimitive, Duration, KeyValuePair, LinePrimitive,
+                               LinePrimitiveLineType, Point3, Pose as FoxglovePose, PoseInFrame, Quaternion,
+                               SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3)
 
 from hfmpc.common import trajectory
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import Goal, Pose, Trajectory
 from hfmpc.common.scene import Scene
-from hfmpc.common.foxglove_schemas import LINE_LIST, LINE_STRIP
 
 FRAME_ID = "world"
 IDENTITY_XYZW = (0.0, 0.0, 0.0, 1.0)
+_MAX_TIMESTAMP_S = 2 ** 32     # foxglove Timestamp seconds are uint32
 
 OBSTACLE_RGBA = (0.55, 0.55, 0.6, 0.8)
 WORKSPACE_RGBA = (0.2, 0.2, 0.2, 1.0)
@@ -38,7 +40,6 @@ class VizConfig:
     executed_window_s: float = 30.0     # ... showing the poses of this recent past
     executed_spacing_s: float = 0.1     # ... at least this far apart in receive time
     planned_samples_per_stage: int = 4  # line-strip points per planned stage (plus the start point)
-    decimals: int = 4                   # coordinate rounding in the JSON
 
     def __post_init__(self) -> None:
         for name in ("executed_period_s", "executed_window_s", "executed_spacing_s"):
@@ -46,60 +47,63 @@ class VizConfig:
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
                     and value > 0):
                 raise InputError(f"VizConfig.{name}", value, "must be a finite number > 0")
-        for name, lo, hi in (("planned_samples_per_stage", 1, 100), ("decimals", 1, 12)):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi):
-                raise InputError(f"VizConfig.{name}", value, f"must be an integer in [{lo}, {hi}]")
+        value = self.planned_samples_per_stage
+        if not (isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= 100):
+            raise InputError("VizConfig.planned_samples_per_stage", value, "must be an integer in [1, 100]")
 
 
 # ------------------------------------------------------------------------------------------------------ pieces
 
-def timestamp(stamp_ns: int) -> dict[str, int]:
+def timestamp(stamp_ns: int) -> Timestamp:
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return {"sec": sec, "nsec": nsec}
+    if not 0 <= sec < _MAX_TIMESTAMP_S:
+        raise InputError("stamp_ns", stamp_ns, "outside the Foxglove timestamp range [0, 2^32) s")
+    return Timestamp(sec=sec, nsec=nsec)
 
 
-def _xyz(values: Sequence[float], decimals: int) -> dict[str, float]:
-    return {"x": round(float(values[0]), decimals), "y": round(float(values[1]), decimals),
-            "z": round(float(values[2]), decimals)}
+def point3(values: Sequence[float]) -> Point3:
+    return Point3(x=float(values[0]), y=float(values[1]), z=float(values[2]))
 
 
-def _rgba(rgba: tuple[float, float, float, float]) -> dict[str, float]:
-    return dict(zip("rgba", rgba))
+def vector3(values: Sequence[float]) -> Vector3:
+    return Vector3(x=float(values[0]), y=float(values[1]), z=float(values[2]))
 
 
-def _pose(position: Sequence[float], orientation_xyzw: Sequence[float], decimals: int) -> dict[str, Any]:
-    return {"position": _xyz(position, decimals),
-            "orientation": {axis: float(value) for axis, value in zip("xyzw", orientation_xyzw)}}
+def color(rgba: Sequence[float]) -> Color:
+    return Color(r=float(rgba[0]), g=float(rgba[1]), b=float(rgba[2]), a=float(rgba[3]))
 
 
-def _line(kind: int, points: np.ndarray, rgba: tuple[float, float, float, float], thickness_m: float,
-          decimals: int) -> dict[str, Any]:
-    return {"type": kind, "pose": _pose((0.0, 0.0, 0.0), IDENTITY_XYZW, decimals), "thickness": thickness_m,
-            "scale_invariant": False, "points": [_xyz(p, decimals) for p in points], "color": _rgba(rgba),
-            "colors": [], "indices": []}
+def pose(position: Sequence[float], orientation_xyzw: Sequence[float] = IDENTITY_XYZW) -> FoxglovePose:
+    x, y, z, w = (float(v) for v in orientation_xyzw)
+    return FoxglovePose(position=vector3(position), orientation=Quaternion(x=x, y=y, z=z, w=w))
 
 
-def entity(entity_id: str, stamp_ns: int, *, cubes: Iterable[dict] = (), spheres: Iterable[dict] = (),
-           lines: Iterable[dict] = (), metadata: dict[str, str] | None = None) -> dict[str, Any]:
-    """A foxglove.SceneEntity in the world frame with every list the schema requires."""
-    return {"timestamp": timestamp(stamp_ns), "frame_id": FRAME_ID, "id": entity_id,
-            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-            "metadata": [{"key": k, "value": v} for k, v in (metadata or {}).items()],
-            "arrows": [], "cubes": list(cubes), "spheres": list(spheres), "cylinders": [], "lines": list(lines),
-            "triangles": [], "texts": [], "models": []}
+def line(kind: LinePrimitiveLineType, points: np.ndarray, rgba: Sequence[float], thickness_m: float
+         ) -> LinePrimitive:
+    return LinePrimitive(type=kind, pose=pose((0.0, 0.0, 0.0)), thickness=thickness_m, scale_invariant=False,
+                         points=[point3(p) for p in points], color=color(rgba))
 
 
-def scene_update(entities: Iterable[dict]) -> dict[str, Any]:
-    return {"deletions": [], "entities": list(entities)}
+def entity(entity_id: str, stamp_ns: int, *, cubes: Iterable[CubePrimitive] = (),
+           spheres: Iterable[SpherePrimitive] = (), lines: Iterable[LinePrimitive] = (),
+           arrows: Iterable[ArrowPrimitive] = (), metadata: dict[str, str] | None = None) -> SceneEntity:
+    """A foxglove.SceneEntity in the world frame that stays until replaced (zero lifetime)."""
+    return SceneEntity(timestamp=timestamp(stamp_ns), frame_id=FRAME_ID, id=entity_id,
+                       lifetime=Duration(sec=0, nsec=0), frame_locked=False,
+                       metadata=[KeyValuePair(key=k, value=v) for k, v in (metadata or {}).items()],
+                       arrows=list(arrows), cubes=list(cubes), spheres=list(spheres), lines=list(lines))
+
+
+def scene_update(entities: Iterable[SceneEntity]) -> SceneUpdate:
+    return SceneUpdate(deletions=[], entities=list(entities))
 
 
 # ---------------------------------------------------------------------------------------------------- messages
 
-def pose_in_frame(pose: Pose, decimals: int = VizConfig.decimals) -> dict[str, Any]:
+def pose_in_frame(vehicle_pose: Pose) -> PoseInFrame:
     """foxglove.PoseInFrame of the vehicle, stamped with the capture time."""
-    return {"timestamp": timestamp(pose.capture_ns), "frame_id": FRAME_ID,
-            "pose": _pose(pose.position_m, pose.orientation_xyzw, decimals)}
+    return PoseInFrame(timestamp=timestamp(vehicle_pose.capture_ns), frame_id=FRAME_ID,
+                       pose=pose(vehicle_pose.position_m, vehicle_pose.orientation_xyzw))
 
 
 def _box_edges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -109,28 +113,27 @@ def _box_edges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.array([corners[i] for pair in pairs for i in pair])
 
 
-def goal_sphere(center_m: Sequence[float], radius_m: float, decimals: int = VizConfig.decimals) -> dict[str, Any]:
-    diameter = round(2.0 * float(radius_m), decimals)
-    return {"pose": _pose(center_m, IDENTITY_XYZW, decimals), "size": {"x": diameter, "y": diameter, "z": diameter},
-            "color": _rgba(GOAL_RGBA)}
+def goal_sphere(center_m: Sequence[float], radius_m: float) -> SpherePrimitive:
+    diameter = 2.0 * float(radius_m)
+    return SpherePrimitive(pose=pose(center_m), size=vector3((diameter, diameter, diameter)), color=color(GOAL_RGBA))
 
 
-def scene_entities(scene: Scene, stamp_ns: int, decimals: int = VizConfig.decimals) -> list[dict[str, Any]]:
+def scene_entities(scene: Scene, stamp_ns: int) -> list[SceneEntity]:
     """The scene as three entities: `obstacles` (a cube per raw box), `workspace` (its edges), `goal` (the ball)."""
-    cubes = [{"pose": _pose((lo + hi) / 2.0, IDENTITY_XYZW, decimals), "size": _xyz(hi - lo, decimals),
-              "color": _rgba(OBSTACLE_RGBA)} for lo, hi in zip(scene.obstacles_lo, scene.obstacles_hi)]
-    edges = _line(LINE_LIST, _box_edges(scene.workspace_min, scene.workspace_max), WORKSPACE_RGBA,
-                  WORKSPACE_THICKNESS_M, decimals)
+    cubes = [CubePrimitive(pose=pose((lo + hi) / 2.0), size=vector3(hi - lo), color=color(OBSTACLE_RGBA))
+             for lo, hi in zip(scene.obstacles_lo, scene.obstacles_hi)]
+    edges = line(LinePrimitiveLineType.LineList, _box_edges(scene.workspace_min, scene.workspace_max),
+                 WORKSPACE_RGBA, WORKSPACE_THICKNESS_M)
     return [
         entity("obstacles", stamp_ns, cubes=cubes, metadata={"scene": scene.name, "boxes": str(len(cubes))}),
         entity("workspace", stamp_ns, lines=[edges]),
-        entity("goal", stamp_ns, spheres=[goal_sphere(scene.goal.center, scene.goal.radius, decimals)]),
+        entity("goal", stamp_ns, spheres=[goal_sphere(scene.goal.center, scene.goal.radius)]),
     ]
 
 
-def goal_entity(goal: Goal, decimals: int = VizConfig.decimals) -> dict[str, Any]:
+def goal_entity(goal: Goal) -> SceneEntity:
     """The commanded goal ball of a Goal message."""
-    return entity("goal", goal.stamp_ns, spheres=[goal_sphere(goal.center_m, goal.radius_m, decimals)],
+    return entity("goal", goal.stamp_ns, spheres=[goal_sphere(goal.center_m, goal.radius_m)],
                   metadata={"field_id": goal.field_id})
 
 
@@ -142,12 +145,14 @@ def planned_positions(plan: Trajectory, samples_per_stage: int) -> np.ndarray:
     return positions
 
 
-def planned_path_entity(plan: Trajectory, config: VizConfig) -> dict[str, Any]:
-    line = _line(LINE_STRIP, planned_positions(plan, config.planned_samples_per_stage), PLANNED_RGBA,
-                 PATH_THICKNESS_M, config.decimals)
-    return entity("planned", plan.stamp_ns, lines=[line],
+def planned_path_entity(plan: Trajectory, config: VizConfig, *, entity_id: str = "planned",
+                        rgba: Sequence[float] = PLANNED_RGBA, metadata: dict[str, str] | None = None) -> SceneEntity:
+    """The plan's sampled positions as a line strip; `metadata` adds to the plan's id, method and commitment."""
+    strip = line(LinePrimitiveLineType.LineStrip, planned_positions(plan, config.planned_samples_per_stage), rgba,
+                 PATH_THICKNESS_M)
+    return entity(entity_id, plan.stamp_ns, lines=[strip],
                   metadata={"plan_id": str(plan.plan_id), "method": plan.method,
-                            "committed_stages": str(plan.committed_stages)})
+                            "committed_stages": str(plan.committed_stages), **(metadata or {})})
 
 
 class ExecutedPath:
@@ -158,10 +163,10 @@ class ExecutedPath:
         self._points: deque[tuple[int, np.ndarray]] = deque()   # (receive ns, position)
         self._last_sent_ns: int | None = None
 
-    def update(self, pose: Pose, log_time_ns: int) -> dict[str, Any] | None:
+    def update(self, vehicle_pose: Pose, log_time_ns: int) -> SceneEntity | None:
         cfg = self._config
         if not self._points or log_time_ns - self._points[-1][0] >= cfg.executed_spacing_s * 1e9:
-            self._points.append((log_time_ns, pose.position_m))
+            self._points.append((log_time_ns, vehicle_pose.position_m))
         while log_time_ns - self._points[0][0] > cfg.executed_window_s * 1e9:
             self._points.popleft()
         if self._last_sent_ns is not None and log_time_ns - self._last_sent_ns < cfg.executed_period_s * 1e9:
@@ -169,7 +174,6 @@ class ExecutedPath:
         self._last_sent_ns = log_time_ns
         points = [p for _t, p in self._points]
         if self._points[-1][0] != log_time_ns:      # the newest pose, even when thinning skipped it
-            points.append(pose.position_m)
-        points = np.array(points)
-        line = _line(LINE_STRIP, points, EXECUTED_RGBA, PATH_THICKNESS_M, cfg.decimals)
-        return entity("executed", pose.capture_ns, lines=[line])
+            points.append(vehicle_pose.position_m)
+        strip = line(LinePrimitiveLineType.LineStrip, np.array(points), EXECUTED_RGBA, PATH_THICKNESS_M)
+        return entity("executed", vehicle_pose.capture_ns, lines=[strip])

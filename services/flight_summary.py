@@ -2,7 +2,7 @@
 
 Everything comes from what the recorder wrote, so the summary can be recomputed from `flight.mcap` by anyone:
 - reference: the accepted plans (validator/accepted), each from its t0 until the next one starts, past its horizon
-  its braking tail and then rest (hfmpc.common.reference.ReferenceHistory: the rule the streamer flies);
+  its braking tail and then rest (hfmpc.common.reference.ExecutingReference: the rule the streamer flies);
 - tracking error: |measured position − reference position at the pose's capture time| over the streamed span;
 - minimum planned clearance: exact body clearance of that reference (hfmpc.common.metrics.min_clearance_m);
 - success: the reference completes the goal dwell (hfmpc.common.metrics) and the last measured pose lies in the goal ball,
@@ -29,11 +29,12 @@ import numpy as np
 
 from hfmpc.common.geometry import box_distances, clearance
 from hfmpc.common.inbound import EnvelopeConfig, InboundGate
-from hfmpc.common.mcap_log import PoseLog, accepted_plans, messages_on, poses
+from hfmpc.common.log_arrays import PoseLog, accepted_plans, poses
+from hfmpc.common.mcap_log import messages_on
 from hfmpc.common.messages import Setpoint, Status, Trajectory, Verdict
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
 from hfmpc.common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
-from hfmpc.common.reference import ReferenceHistory, plan_tail
+from hfmpc.common.reference import plan_tail, reference_of
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import render, status_key
 
@@ -101,18 +102,16 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
         summary.update(success=False, reason="no accepted plan or no pose was recorded")
         return summary
 
-    reference = ReferenceHistory(keep_s=1e9)
-    for plan in sorted(plans.messages, key=lambda p: p.t0_ns):
-        reference.accept(plan)
-    epoch_ns = int(plans.messages[0].epoch_ns)
+    reference = reference_of(plans.messages, int(plans.messages[0].epoch_ns))
     t_first = int(min(p.t0_ns for p in plans.messages))
     # The span ends where the last plan's braking tail comes to rest: a mission may end by braking into the goal.
     t_last = int(max(p.t0_ns + round((p.stages * p.dt_s + plan_tail(p).duration_s) * 1e9) for p in plans.messages))
-    ref_traj = reference.segments(t_first, t_last, epoch_ns)
+    ref_traj = reference.segments(reference.seconds(t_first), reference.seconds(t_last))
 
     streamed = (pose_log.capture_ns >= t_first) & (pose_log.capture_ns <= t_last)
     measured = pose_log.position_m[streamed]
-    expected = np.array([reference.state_at(int(t))[0:3] for t in pose_log.capture_ns[streamed]]).reshape(-1, 3)
+    expected = np.array([reference.state_at(reference.seconds(int(t)))[0:3]
+                         for t in pose_log.capture_ns[streamed]]).reshape(-1, 3)
     error = np.linalg.norm(measured - expected, axis=1)
     body = scene.vehicle.body_radius
     # Take-off and landing (high-level commander, near the floor) are outside the planned span and not judged here.

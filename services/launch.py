@@ -25,7 +25,8 @@ from pathlib import Path
 import zenoh
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.envelope import EnvelopeConfig
+from hfmpc.common.inbound import InboundGate
 from hfmpc.common.mcap_log import merge_logs
 from hfmpc.common.messages import Status
 from hfmpc.common.resources import fields_dir, runs_dir, scene_argument, shipped_scene
@@ -34,7 +35,8 @@ from hfmpc.common.scene import load_scene
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import load_field, save_field
 from hfmpc.services.flight_summary import flight_summary
-from hfmpc.services.stack import Stack, StackConfig, endpoint, local_routing, router_ready_path, wait_until
+from hfmpc.services.stack import Stack, wait_until
+from hfmpc.services.stack_config import StackConfig, endpoint, local_routing, router_ready_path
 from hfmpc.services.supervisor import RestartPolicy, Supervisor
 
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
@@ -201,47 +203,13 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
             script: FaultScript | None = None
             mission_done = False
             try:
-                for name in config.order:
-                    # (A custom order that starts the vehicle side after the planner opts out of this wait.)
-                    if name == "planner" and {"crazyflie", "mocap_sim"} <= set(stack.procs) and not wait_until(
-                            lambda: monitor.state("crazyflie") not in (None, "starting") or stop.is_set()
-                            or not stack.alive("crazyflie"), TAKEOFF_TIMEOUT_S):
-                        # Plans are only flown once the streamer streams (after its take-off to the start); a
-                        # planner started earlier would build on plans the streamer refuses.
-                        failure = f"the streamer did not finish its take-off within {TAKEOFF_TIMEOUT_S:.0f} s"
-                        break
-                    if name == "planner" and before_planner is not None:
-                        before_planner(stack, monitor)
-                    if name == "planner" and supervisor is not None:
-                        supervisor.prepare_spares()
-                    stack.start(name)
-                    print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
-                    if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
-                                      START_TIMEOUT_S):
-                        failure = f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
-                    elif not stack.alive(name):
-                        failure = f"{name} exited with code {stack.procs[name].returncode} at start-up"
-                    if failure or stop.is_set():
-                        break
+                failure = _start_services(stack, monitor, stop, before_planner, supervisor)
                 if not failure and not stop.is_set():
                     t_start = time.monotonic()
                     if fault_script is not None:
                         script = FaultScript(fault_script, stack, monitor)
-                    lost = _supervision(stack, supervisor)
-                    done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
-                                      or bool(lost()) or stop.is_set()
-                                      or (script is not None and script.failed), timeout_s,
-                                      poll_s=0.1 if supervisor is None else SUPERVISION_POLL_S,
-                                      sleep=time.sleep if supervisor is None else stack.sleep_until_an_exit)
-                    if lost():
-                        failure = lost()
-                    elif script is not None and script.failed:
-                        failure = script.error
-                    elif not done:
-                        failure = f"the mission did not complete within {timeout_s:.0f} s"
-                    else:
-                        print(f"launch: mission complete after {time.monotonic() - t_start:.1f} s",
-                              file=sys.stderr)
+                    failure = _await_mission(stack, monitor, stop, supervisor, script, timeout_s, t_start)
+                    if not failure:
                         mission_done = True
                         time.sleep(SETTLE_S)
             except RuntimeError as exc:     # a spare that would not start: the stack is stopped, and said why
@@ -260,6 +228,59 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                 codes.update(stack.stop_all())
     if stop.is_set() and not failure:
         failure = "interrupted"
+    return _outcome(stack, codes, failure, supervisor, launched_s)
+
+
+def _start_services(stack: Stack, monitor: Monitor, stop: threading.Event,
+                    before_planner: Callable[[Stack, Monitor], None] | None, supervisor: Supervisor | None) -> str:
+    """Start the services in the configured order, each until it is alive; '' when all are up (or stopped)."""
+    for name in stack.config.order:
+        # (A custom order that starts the vehicle side after the planner opts out of this wait.)
+        if name == "planner" and {"crazyflie", "mocap_sim"} <= set(stack.procs) and not wait_until(
+                lambda: monitor.state("crazyflie") not in (None, "starting") or stop.is_set()
+                or not stack.alive("crazyflie"), TAKEOFF_TIMEOUT_S):
+            # Plans are only flown once the streamer streams (after its take-off to the start); a planner started
+            # earlier would build on plans the streamer refuses.
+            return f"the streamer did not finish its take-off within {TAKEOFF_TIMEOUT_S:.0f} s"
+        if name == "planner" and before_planner is not None:
+            before_planner(stack, monitor)
+        if name == "planner" and supervisor is not None:
+            supervisor.prepare_spares()
+        stack.start(name)
+        print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
+        if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
+                          START_TIMEOUT_S):
+            return f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
+        if not stack.alive(name):
+            return f"{name} exited with code {stack.procs[name].returncode} at start-up"
+        if stop.is_set():
+            break
+    return ""
+
+
+def _await_mission(stack: Stack, monitor: Monitor, stop: threading.Event, supervisor: Supervisor | None,
+                   script: FaultScript | None, timeout_s: float, t_start: float) -> str:
+    """Wait for the planner to report the mission complete; '' when it did, else why the flight ends."""
+    lost = _supervision(stack, supervisor)
+    done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
+                      or bool(lost()) or stop.is_set()
+                      or (script is not None and script.failed), timeout_s,
+                      poll_s=0.1 if supervisor is None else SUPERVISION_POLL_S,
+                      sleep=time.sleep if supervisor is None else stack.sleep_until_an_exit)
+    if lost():
+        return lost()
+    if script is not None and script.failed:
+        return script.error
+    if not done:
+        return f"the mission did not complete within {timeout_s:.0f} s"
+    print(f"launch: mission complete after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
+    return ""
+
+
+def _outcome(stack: Stack, codes: dict, failure: str, supervisor: Supervisor | None,
+             launched_s: float) -> tuple[bool, dict]:
+    """(ok, summary) of a flight that has ended: its log merged and summarised, with exit codes and failure."""
+    config = stack.config
     bad_exit = {n: c for n, c in codes.items() if c not in (0, None) and n not in stack.killed}
     segments: list[Path] = []
     try:

@@ -1,8 +1,8 @@
-"""The distributed stack on one machine: which processes, with which flags, on which loopback endpoints.
+"""The distributed stack on one machine, run: its child processes, their fault hooks and spares.
 
 Used by `deploy/run_all.sh` (through hfmpc.services.launch) and by the process-level fault-injection tests, which kill,
-stall and restart single processes of a running stack. Imports no Zenoh: it only builds command lines and
-supervises child processes.
+stall and restart single processes of a running stack. Imports no Zenoh: it only runs the command lines
+`hfmpc.services.stack_config` builds and supervises child processes.
 
 A cold start of a service costs more than a second (interpreter, imports, numba cache loads, Zenoh's scouting
 delay at open), longer than the 0.5 s the vehicle's firmware waits for setpoints before it levels out. A *spare*
@@ -10,12 +10,6 @@ delay at open), longer than the 0.5 s the vehicle's firmware waits for setpoints
 to run the service (`Stack.swap_in_spare`); it opens its Zenoh session without the scouting delay (its endpoints
 are explicit, the peers it connects to are already up). That standby process is
 `python -m hfmpc.services.stack spare NAME READY-FILE SERVICE-ARGS...`.
-
-Two topologies. The default is a loopback mesh of peers (every service listens on its own port and connects to
-all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (docs/architecture.md): one
-`RouterHost` per machine, its router process (`python -m hfmpc.services.router`) started before the services, and every
-service a client of its host's router with the role config `<clients_dir>/<service>.json5`. A host may carry a
-command prefix (`ip netns exec NS`), which is how the two-host test puts ground and vehicle in network namespaces.
 """
 from __future__ import annotations
 
@@ -23,219 +17,23 @@ import importlib
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+# The configuration's names stay importable from here too: the tests, benchmarks and experiments import them so.
+from hfmpc.services.stack_config import (FIELD_ID, ROUTER_PREFIX, RouterHost, Routing, endpoint,  # noqa: F401
+                                         free_tcp_port, free_udp_port, local_routing)
+from hfmpc.services.stack_config import (SERVICE_ORDER, STANDBY_SERVICES, StackConfig, log_segment_path,
+                                         router_command, router_ready_path, service_command, spare_command,
+                                         spare_ready_path)
 
-from hfmpc.common import resources
-from hfmpc.common.errors import InputError
-from hfmpc.common.scene import Scene
-
-# Start order: the recorder first so that it sees everything; the field before its clients; the vehicle side before
-# the planner so that the first plan finds the streamer ready.
-SERVICE_ORDER = ("recorder", "field", "validator", "mocap_sim", "crazyflie", "planner")
-# Services whose __main__ has `standby(argv, ready, go)`: their spare opens its session and subscribes before the
-# word (see there), on a standby port of its own (StackConfig.standby_ports).
-STANDBY_SERVICES = ("recorder", "crazyflie")
-FIELD_ID = "main"
 # Zenoh settings of a spare: no scouting delay at open (the default waits 0.5 s for peers to appear).
 SPARE_ZENOH_JSON5 = "{ scouting: { delay: 0 } }\n"
 SPARE_START_TIMEOUT_S = 30.0
-ROUTER_PREFIX = "router@"         # Stack.procs name of a host's router: router@<host>
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-@dataclass(frozen=True)
-class RouterHost:
-    """One machine of a routed stack: its router and the services that run on it."""
-    name: str
-    services: tuple[str, ...]
-    profile: Path                       # router JSON5 (deploy/router.json5, deploy/router-vehicle.json5)
-    listen: tuple[str, ...]             # the router's endpoints
-    local_endpoint: str                 # where this host's services reach their router
-    connect: tuple[str, ...] = ()       # other routers (the vehicle side's uplink)
-    command_prefix: tuple[str, ...] = ()    # run this host's processes through it, e.g. ip netns exec NS
-
-    @property
-    def router_name(self) -> str:
-        return ROUTER_PREFIX + self.name
-
-
-@dataclass(frozen=True)
-class Routing:
-    hosts: tuple[RouterHost, ...]
-    clients_dir: Path                   # <role>.json5 client configs (usrpwd credentials of each role)
-    monitor_endpoint: str               # where the launcher (role operator) reaches a router
-
-    def host_of(self, service: str) -> RouterHost:
-        for host in self.hosts:
-            if service in host.services:
-                return host
-        raise InputError("routing", service, "runs on no host")
-
-
-def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, reachable: bool = False
-                  ) -> Routing:
-    """Every service on this machine, through one router (deploy/router.json5) on a loopback port; `reachable`:
-    the router listens on every interface at `port`, so a viz or operator on another machine can connect."""
-    port = port or free_tcp_port()
-    at = endpoint(port)
-    listen = f"tcp/0.0.0.0:{port}" if reachable else at
-    deploy_dir = deploy_dir or resources.deploy_dir()
-    host = RouterHost("local", SERVICE_ORDER, deploy_dir / "router.json5", (listen,), at)
-    return Routing((host,), deploy_dir / "clients", at)
-
-
-@dataclass(frozen=True)
-class StackConfig:
-    scene_path: Path
-    scene: Scene
-    field_path: Path
-    log_dir: Path
-    method: str = "hf"                  # hf | dijkstra
-    backend: str = "sim"                # sim | radio
-    vehicle: str = "cf1"
-    log_level: str = "info"
-    mocap_args: tuple[str, ...] = ()    # extra mocap_sim flags (noise, dropouts) for experiments and tests
-    planner_args: tuple[str, ...] = ()  # extra planner flags (e.g. --no-prepare for the runtime benchmark)
-    monitor_port: int = field(default_factory=free_tcp_port)
-    udp_port: int = field(default_factory=free_udp_port)
-    ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in SERVICE_ORDER})
-    # Where the standbys of the recorder and the streamer listen, in turn (the one replaced last is dead by then):
-    # a service dials the standby ports of those it dials, so that a standby has every link before it is needed
-    # and a restarted service has one at once.
-    standby_ports: dict = field(default_factory=lambda: {name: (free_tcp_port(), free_tcp_port())
-                                                         for name in STANDBY_SERVICES})
-    # Start order; tests change it (e.g. mocap_sim last, so that its clock starts with the flight).
-    order: tuple[str, ...] = SERVICE_ORDER
-    routing: Routing | None = None      # None: the loopback mesh of peers
-
-    def __post_init__(self) -> None:
-        if sorted(self.order) != sorted(SERVICE_ORDER):
-            raise InputError("order", self.order, f"must be an ordering of {', '.join(SERVICE_ORDER)}")
-        if self.routing is not None:
-            placed = sorted(s for host in self.routing.hosts for s in host.services)
-            if placed != sorted(SERVICE_ORDER):
-                raise InputError("routing", placed, f"every service on exactly one host: {', '.join(SERVICE_ORDER)}")
-            if self.routing.host_of("mocap_sim") != self.routing.host_of("crazyflie"):
-                raise InputError("routing", "mocap_sim, crazyflie", "must share a host (their CRTP link is UDP on "
-                                                                    "127.0.0.1)")
-
-
-def _xyz(p: np.ndarray) -> str:
-    return ",".join(f"{float(v):.6f}" for v in p)
-
-
-def log_segment_path(log_dir: Path, segment: int) -> Path:
-    """Where the recorder of `segment` writes: flight.mcap, then flight.1.mcap, ... for each restarted recorder
-    (a new recorder never replaces what the one before it wrote)."""
-    return log_dir / ("flight.mcap" if segment == 0 else f"flight.{segment}.mcap")
-
-
-def service_args(config: StackConfig, name: str, segment: int = 0, zenoh_args: list[str] | None = None) -> list[str]:
-    """The flags of one service of the stack (its command line after `python -m hfmpc.services.<name>`); `segment`:
-    the recorder's log segment; `zenoh_args`: instead of the service's own endpoints."""
-    start = np.asarray(config.scene.starts[0], dtype=np.float64)
-    scene = str(config.scene_path)
-    specific = {
-        "recorder": ["--out", str(log_segment_path(config.log_dir, segment)), "--scene", scene],
-        "field": ["--field", f"{FIELD_ID}={config.field_path}"],
-        "validator": ["--scene", scene],
-        "mocap_sim": ["--udp", f"127.0.0.1:{config.udp_port}", f"--initial={_xyz([start[0], start[1], 0.0])}",
-                      *config.mocap_args],
-        "crazyflie": ["--backend", config.backend, "--scene", scene, f"--start={_xyz(start)}"]
-                     + (["--uri", f"udp://127.0.0.1:{config.udp_port}"] if config.backend == "sim" else []),
-        "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method, *config.planner_args],
-    }[name]
-    zenoh_args = _zenoh_args(config, name) if zenoh_args is None else zenoh_args
-    return ["--vehicle", config.vehicle, "--log-level", config.log_level, *zenoh_args, *specific]
-
-
-def _zenoh_args(config: StackConfig, name: str) -> list[str]:
-    if config.routing is not None:
-        host = config.routing.host_of(name)
-        return ["--config", str(config.routing.clients_dir / f"{name}.json5"), "--connect", host.local_endpoint]
-    # One connection per pair, dialled by the later of the two in the start order (each listens on its own port, a
-    # restarted one dials the earlier ones again, the later ones redial it): two peers that dial each other race on
-    # every reconnect. Measured after a 2.5 s SIGSTOP of one of two peers: queries answered again within 0.2 s in
-    # 30 of 30 trials dialled one way, 2.2–2.4 s in 2 of 35 dialled both ways; in the stack, once, never.
-    return ["--listen", endpoint(config.ports[name])] + _connect_flags(_dialled(config, name))
-
-
-def _connect_flags(endpoints: list[str]) -> list[str]:
-    return [arg for e in endpoints for arg in ("--connect", e)]
-
-
-def _dialled(config: StackConfig, name: str) -> list[str]:
-    earlier = config.order[:config.order.index(name)]
-    standbys = [endpoint(port) for other in earlier for port in config.standby_ports.get(other, ())]
-    return [endpoint(config.ports[other]) for other in earlier] + [endpoint(config.monitor_port)] + standbys
-
-
-def _standby_zenoh_args(config: StackConfig, name: str, generation: int) -> list[str]:
-    """The endpoints of a standby (recorder, streamer), which serves on the session it opened before the word,
-    while the one it stands by for still listened on the service's port: a standby port of its own, in turn (the
-    services that dial this one dial both), and what the service dials."""
-    ports = config.standby_ports[name]
-    own = ports[generation % len(ports)]
-    return ["--listen", endpoint(own)] + _connect_flags(_dialled(config, name))
-
-
-def _prefix(config: StackConfig, name: str) -> list[str]:
-    return list(config.routing.host_of(name).command_prefix) if config.routing is not None else []
-
-
-def service_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
-    """The full command line of one service of the stack."""
-    return [*_prefix(config, name), sys.executable, "-m", f"hfmpc.services.{name}", *service_args(config, name, segment)]
-
-
-def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[str]:
-    """The command line of a standby process for `name` (see the module docstring). Through a router, the spare
-    uses its role's client config as it is (a client opens without the peers' scouting delay). A standby
-    (STANDBY_SERVICES) opens its session before the word, while the one it stands by for still listens on the
-    service's port: in the mesh it gets a standby port instead (`_standby_zenoh_args`) and keeps it. `generation`:
-    which standby of that service this is (the recorder's: its log segment)."""
-    fast_open = [] if config.routing is not None else ["--config", str(config.log_dir / "spare-zenoh.json5")]
-    standby = _standby_zenoh_args(config, name, generation) if name in STANDBY_SERVICES and config.routing is None \
-        else None
-    argv = service_args(config, name, generation if name == "recorder" else 0, standby)
-    return [*_prefix(config, name), sys.executable, "-m", "hfmpc.services.stack", "spare", name,
-            str(_spare_ready_path(config.log_dir, name)), *argv, *fast_open]
-
-
-def router_command(config: StackConfig, host: RouterHost) -> list[str]:
-    """The command line of `host`'s router; it touches `router_ready_path` once it listens."""
-    endpoints = [arg for e in host.listen for arg in ("--listen", e)]
-    endpoints += [arg for e in host.connect for arg in ("--connect", e)]
-    return [*host.command_prefix, sys.executable, "-m", "hfmpc.services.router", "--profile", str(host.profile),
-            *endpoints, "--ready-file", str(router_ready_path(config.log_dir, host))]
-
-
-def router_ready_path(log_dir: Path, host: RouterHost) -> Path:
-    return log_dir / f"{host.router_name}.ready"
 
 
 class Stack:
@@ -332,7 +130,7 @@ class Stack:
         self._write_spare_zenoh_config()
         started = []
         for name in names:
-            ready = _spare_ready_path(self.config.log_dir, name)
+            ready = spare_ready_path(self.config.log_dir, name)
             ready.unlink(missing_ok=True)
             generation = self._next_segment() if name == "recorder" else self._next_generation(name)
             proc = self._spawn(name, spare_command(self.config, name, generation), subprocess.PIPE)
@@ -447,10 +245,6 @@ def wait_until(predicate, timeout_s: float, poll_s: float = 0.05,
             return True
         sleep(poll_s)
     return bool(predicate())
-
-
-def _spare_ready_path(log_dir: Path, name: str) -> Path:
-    return log_dir / f"{name}.spare-ready"
 
 
 # What a spare runs ahead of time beyond importing the service (module, function without arguments).

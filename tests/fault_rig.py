@@ -5,10 +5,11 @@ arena scene) with a fault script that kills, stalls and restarts processes mid-f
 recorder wrote. Pieces:
 - `fly`: one flight with a script; the script gets the Stack, a `Watch` (live counts of accepted plans and the
   latest setpoint, on the launcher's Zenoh session) and the list to append its `Fault`s to;
-- `Recording`: everything of one MCAP log, read once;
+- `WitnessRecorder`: a second recorder next to the stack's own;
+- `Recording` (tests/recording.py): everything of one MCAP log, read once;
 - `hover_after`: the fallback that follows an outage of the plan supply (docs/architecture.md row 1: the braking tail of the
   last plan, then the hold where it ends), from the setpoints;
-- `fuzz_corpus`: malformed and hostile payloads for a message type, each of which `decode` must refuse.
+- `fuzz_corpus` (tests/hostile_payloads.py): malformed and hostile payloads, each of which `decode` must refuse.
 """
 from __future__ import annotations
 
@@ -16,32 +17,27 @@ import dataclasses
 import json
 import math
 import signal
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import zenoh
 
 from hfmpc.common import dynamics
 from hfmpc.common.braking import BrakingTail, braking_tail
-from hfmpc.common.mcap_log import LIVELINESS_TOPIC, read_messages
-from hfmpc.common.messages import (MAX_PAYLOAD_BYTES, DirectionQuery, Goal, Message, Pose, Setpoint, Status, Trajectory,
-                             Verdict, decode, encode, wall_clock_ns)
+from hfmpc.common.messages import Setpoint, Status, Trajectory, decode, wall_clock_ns
 from hfmpc.common.scene import load_scene
 from hfmpc.common.topics import render, status_key
 from hfmpc.services import launch
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.stack import SERVICE_ORDER, Stack, StackConfig, endpoint
+from recording import VEHICLE, Recording
+from service_process import REPO, ServiceProcess
 
-REPO = Path(__file__).resolve().parents[1]
 ARENA = REPO / "scenes" / "arena.toml"
-VEHICLE = "cf1"
 OUTAGE_S = 1.5                      # how long a killed service stays away before its restart
 # How long a stalled (SIGSTOP) service stays stopped: beyond the 1 s liveliness lease, so that its peers see it go
 # (docs/architecture.md), and long enough that the hover after the horizon (<= 0.6 s) and its braking tail (~0.8 s) can be
@@ -56,9 +52,9 @@ HOVER_SETTLE_S = 0.25               # after the tail's end (measured: within 0.6
 HOVER_OVERSHOOT_M = 0.05            # bound on |measured − held| from the tail's end on (a step to rest: 0.2)
 BRAKE_TRACKING_M = 0.06             # bound on |measured − reference| during the brake (tracking a 1 m/s move)
 HOVER_TOLERANCE_M = 0.05            # measured poses within this of the held position ("a few cm")
-SETPOINT_GAP_MAX_S = 0.3
+SETPOINT_GAP_MAX_S = 0.3           # well inside the firmware's 0.5 s watchdog
 # mocap_sim started last, so that its clock (blackouts, dropouts) starts with the flight
-MOCAP_LAST = tuple(name for name in SERVICE_ORDER if name != "mocap_sim") + ("mocap_sim",)           # well inside the firmware's 0.5 s watchdog
+MOCAP_LAST = tuple(name for name in SERVICE_ORDER if name != "mocap_sim") + ("mocap_sim",)
 FLIGHT_TIMEOUT_S = 90.0             # generous: a loaded 2-core machine, several outages in one flight
 WAIT_TIMEOUT_S = 60.0               # for any single condition a script waits for
 
@@ -142,7 +138,7 @@ class Watch:
 def kill_and_restart(stack: Stack, service: str, outage_s: float = OUTAGE_S) -> Fault:
     start_ns = wall_clock_ns()
     stack.kill(service)
-    time.sleep(outage_s)
+    time.sleep(outage_s)        # the outage itself: how long the service stays away is the fault
     end_ns = wall_clock_ns()
     stack.restart(service)
     return Fault(service, "kill", start_ns, end_ns)
@@ -151,7 +147,7 @@ def kill_and_restart(stack: Stack, service: str, outage_s: float = OUTAGE_S) -> 
 def stall_and_continue(stack: Stack, service: str, outage_s: float = STALL_S) -> Fault:
     start_ns = wall_clock_ns()
     stack.signal(service, signal.SIGSTOP)
-    time.sleep(outage_s)
+    time.sleep(outage_s)        # the stall itself: how long the service stays stopped is the fault
     end_ns = wall_clock_ns()
     stack.signal(service, signal.SIGCONT)
     return Fault(service, "stall", start_ns, end_ns)
@@ -221,112 +217,42 @@ def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
 # A second recorder (a witness) next to the stack's own
 
 class WitnessRecorder:
-    """`python -m hfmpc.services.recorder` connected to every process of a running stack, under another vehicle id so
-    that its Status and liveliness keys do not mix with the stack recorder's (it still records `hfmpc/**`)."""
+    """`python -m hfmpc.services.recorder` next to a running stack, under its own vehicle id so that its Status and
+    liveliness keys do not mix with the stack recorder's (it still records `hfmpc/**`). By default it connects to
+    every process of the stack's loopback mesh; `zenoh_args` and `prefix` place it elsewhere (a router's client in
+    a network namespace)."""
 
     VEHICLE = "witness"
 
-    def __init__(self, config: StackConfig, out: Path):
+    def __init__(self, config: StackConfig, out: Path, *, vehicle: str = VEHICLE, zenoh_args: list[str] | None = None,
+                 prefix: tuple[str, ...] = (), log_name: str = "witness.log"):
         self.out = out
-        standbys = [port for pair in config.standby_ports.values() for port in pair]
-        mesh = [arg for port in [*config.ports.values(), *standbys, config.monitor_port]
-                for arg in ("--connect", endpoint(port))]
-        log = open(config.log_dir / "witness.log", "ab")
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "hfmpc.services.recorder", "--vehicle", self.VEHICLE, "--out", str(out),
-                 "--scene", str(config.scene_path), *mesh], stdout=log, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, cwd=REPO)
-        finally:
-            log.close()
+        self.vehicle = vehicle
+        if zenoh_args is None:
+            standbys = [port for pair in config.standby_ports.values() for port in pair]
+            zenoh_args = [arg for port in [*config.ports.values(), *standbys, config.monitor_port]
+                          for arg in ("--connect", endpoint(port))]
+        self.proc = ServiceProcess("recorder", ["--vehicle", vehicle, "--out", str(out), "--scene",
+                                                str(config.scene_path), *zenoh_args],
+                                   config.log_dir / log_name, prefix)
 
     def wait_recording(self, watch: Watch) -> None:
         """Until its first Status "ok" (it has declared its subscribers)."""
         states: list[str] = []
-        sub = watch.session.declare_subscriber(status_key(self.VEHICLE, "recorder"),
-                                         lambda s: states.append(decode(s.payload.to_bytes(), Status).state))
+        sub = watch.session.declare_subscriber(status_key(self.vehicle, "recorder"),
+                                               lambda s: states.append(decode(s.payload.to_bytes(), Status).state))
         try:
-            watch.wait(lambda: "ok" in states or self.proc.poll() is not None, "the witness recorder")
+            watch.wait(lambda: "ok" in states or not self.proc.alive(), f"the {self.vehicle} recorder")
         finally:
             sub.undeclare()
-        assert self.proc.poll() is None, f"the witness recorder exited with {self.proc.returncode}"
+        assert self.proc.alive(), f"the {self.vehicle} recorder exited with {self.proc.returncode}"
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-        return self.proc.wait(30)
+        return self.proc.stop(timeout_s=30.0)
 
 
 # ------------------------------------------------------------------------------------------------------------------
 # The recorded flight
-
-@dataclass(frozen=True)
-class LivelinessChange:
-    log_ns: int
-    service: str
-    alive: bool
-
-
-class Recording:
-    """Everything of one MCAP log that the fault tests look at, in file order, read once."""
-
-    def __init__(self, path: Path, vehicle: str = VEHICLE):
-        self.path = path
-        keys = {render("accepted", vehicle=vehicle): ("accepted", Trajectory),
-                render("candidate", vehicle=vehicle): ("candidates", Trajectory),
-                render("setpoint", vehicle=vehicle): ("setpoints", Setpoint),
-                render("pose", vehicle=vehicle): ("poses", Pose)}
-        self.accepted: list[tuple[int, Trajectory]] = []
-        self.candidates: list[tuple[int, Trajectory]] = []
-        self.setpoints: list[tuple[int, Setpoint]] = []
-        self.poses: list[tuple[int, Pose]] = []
-        self.status: dict[str, list[tuple[int, Status]]] = {}
-        self.liveliness: list[LivelinessChange] = []
-        self.raw_counts: dict[str, int] = {}       # messages per topic, malformed ones included
-        self.last_log_ns = 0
-        self.messages: list[tuple[str, int, object]] = []
-        for topic, log_ns, value in read_messages(path):
-            self.messages.append((topic, log_ns, value))
-            self.last_log_ns = max(self.last_log_ns, log_ns)
-            self.raw_counts[topic] = self.raw_counts.get(topic, 0) + 1
-            if topic in keys:
-                name, kind = keys[topic]
-                if isinstance(value, kind):
-                    getattr(self, name).append((log_ns, value))
-            elif isinstance(value, Status) and topic == status_key(vehicle, value.service):
-                self.status.setdefault(value.service, []).append((log_ns, value))
-            elif topic == LIVELINESS_TOPIC and value["key"].startswith(f"hfmpc/{vehicle}/"):
-                self.liveliness.append(LivelinessChange(log_ns, value["key"].split("/")[2], value["alive"]))
-
-    def plan(self, plan_id: int) -> Trajectory:
-        matches = [p for _t, p in self.accepted if p.plan_id == plan_id]
-        assert matches, f"plan {plan_id} was never accepted"
-        return matches[-1]
-
-    # "Published between" by the publisher's stamp, not the log time: a loaded recorder logs a message late.
-    def accepted_between(self, a_ns: int, b_ns: int) -> list[Trajectory]:
-        return [p for _t, p in self.accepted if a_ns < p.stamp_ns < b_ns]
-
-    def candidates_between(self, a_ns: int, b_ns: int) -> list[Trajectory]:
-        return [c for _t, c in self.candidates if a_ns < c.stamp_ns < b_ns]
-
-    def statuses(self, service: str, a_ns: int = 0, b_ns: int = 2 ** 63) -> list[Status]:
-        return [s for t, s in self.status.get(service, []) if a_ns <= t <= b_ns]
-
-    def counter_rise(self, service: str, name: str, a_ns: int, b_ns: int) -> int:
-        """How much `name` in `service`'s Status grew from its last report at or before a_ns to its last at or
-        before b_ns (one process incarnation: the counters restart with a restarted service)."""
-        before = self.statuses(service, 0, a_ns)
-        after = self.statuses(service, 0, b_ns)
-        assert after, f"no Status of {service} before {b_ns}"
-        return int(after[-1].counters.get(name, 0)) - (int(before[-1].counters.get(name, 0)) if before else 0)
-
-    def pose_array(self, a_ns: int = 0, b_ns: int = 2 ** 63) -> tuple[np.ndarray, np.ndarray]:
-        """(capture_ns (M,), position_m (M, 3)) of the poses captured in [a_ns, b_ns]."""
-        rows = [(p.capture_ns, p.position_m) for _t, p in self.poses if a_ns <= p.capture_ns <= b_ns]
-        return (np.array([r[0] for r in rows], dtype=np.int64),
-                np.array([r[1] for r in rows], dtype=np.float64).reshape(-1, 3))
-
 
 @dataclass(frozen=True)
 class Hover:
@@ -448,88 +374,3 @@ def assert_flight_succeeded(flight: Flight) -> None:
     assert summary.get("success") is True, flight.describe()
     assert summary["collision"] is False and summary["min_measured_clearance_m"] > 0.0, flight.describe()
     assert summary["missions_completed"] == 1, flight.describe()
-
-
-# ------------------------------------------------------------------------------------------------------------------
-# Hostile payloads
-
-def _wire(msg: Message) -> dict:
-    return msgpack.unpackb(encode(msg), raw=False)
-
-
-def _pack(wire: object) -> bytes:
-    return msgpack.packb(wire, use_bin_type=True)
-
-
-def _array_fields(wire: dict) -> list[str]:
-    return [k for k, v in wire.items() if isinstance(v, list) and len(v) == 2 and isinstance(v[1], bytes)]
-
-
-def _float_fields(wire: dict) -> list[str]:
-    return [k for k, v in wire.items() if isinstance(v, float)]
-
-
-def fuzz_corpus(template: Message, rng: np.random.Generator) -> list[bytes]:
-    """Malformed and hostile variants of the valid message `template`: random bytes, truncated msgpack, wrong
-    types, NaN and infinity, huge shapes, wrong schema and type, a missing and an unknown key, a message of another
-    type, a non-map, a nesting bomb and (last) an oversized payload. `decode(payload, type(template))` refuses
-    every one."""
-    good = encode(template)
-    wire = _wire(template)
-
-    def changed(**fields) -> bytes:
-        return _pack({**wire, **fields})
-
-    other = Status(stamp_ns=1, seq=0, service="planner", state="ok", counters={}, fault="")
-    required = next(k for k in wire if k not in ("schema", "type"))
-    payloads = [
-        rng.bytes(int(rng.integers(1, 200))),
-        good[: len(good) // 2],
-        good[:-1],
-        b"",
-        changed(schema=2),
-        changed(schema="1"),
-        changed(type="Goal" if type(template).__name__ != "Goal" else "Pose"),
-        changed(stamp_ns="yesterday"),
-        changed(seq=-1),
-        changed(surprise=1),
-        _pack({k: v for k, v in wire.items() if k != required}),
-        encode(other),
-        _pack([1, 2, 3]),
-        _pack({1: "int key"}),
-        b"\x91" * 100_000,                     # a 100 000-deep nest of one-element arrays
-    ]
-    for name in _array_fields(wire)[:1]:
-        shape = wire[name][0]
-        n = int(np.prod(shape))
-        payloads += [
-            changed(**{name: [shape, np.full(n, np.nan).tobytes()]}),
-            changed(**{name: [shape, np.full(n, np.inf).tobytes()]}),
-            changed(**{name: [[10 ** 9, 3], b""]}),
-            changed(**{name: [[2 ** 62] * 2, b"\0" * 48]}),
-            changed(**{name: [shape, b"\0" * 7]}),
-            changed(**{name: [shape, "not bytes"]}),
-            changed(**{name: [float("nan")] * 3}),
-        ]
-    for name in _float_fields(wire)[:1]:
-        payloads += [changed(**{name: float("nan")}), changed(**{name: float("-inf")}), changed(**{name: "1.0"}),
-                     changed(**{name: [1.0] * 10 ** 5})]
-    payloads.append(_pack({**wire, "pad": b"\0" * (MAX_PAYLOAD_BYTES + 1)}))
-    return payloads
-
-
-def fuzz_templates(now_ns: int) -> dict[str, Message]:
-    """A valid message for every key the services subscribe to (pose, candidate, verdict, accepted, goal, field
-    query), far from anything the flight does: the fuzz variants of these are what the fuzzer sends."""
-    plan = Trajectory(stamp_ns=now_ns, seq=0, plan_id=7, epoch_ns=now_ns, t0_ns=now_ns, dt_s=0.05, x0=np.zeros(9),
-                      jerk_mps3=np.zeros((12, 3)), committed_stages=2, method="hf", solve_ms=0.1,
-                      x0_source="measured")
-    return {
-        "pose": Pose(stamp_ns=now_ns, seq=0, capture_ns=now_ns, position_m=np.zeros(3),
-                     orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]), velocity_mps=np.zeros(3)),
-        "candidate": plan,
-        "accepted": plan,
-        "verdict": Verdict(stamp_ns=now_ns, seq=0, plan_id=7, accepted=True, failed=(), worst={}, check_ms=0.1),
-        "goal": Goal(stamp_ns=now_ns, seq=0, center_m=np.array([1.0, 1.0, 1.0]), radius_m=0.3, field_id="main"),
-        "field_query": DirectionQuery(stamp_ns=now_ns, seq=0, field_id="main", points_m=np.zeros((4, 3))),
-    }

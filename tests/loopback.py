@@ -1,10 +1,13 @@
-"""Loopback Zenoh for process-level tests: fresh explicit endpoints, scouting off (shared by the test files)."""
+"""Loopback Zenoh for process-level tests: fresh explicit endpoints, scouting off, and what a subscriber got
+(shared by the test files)."""
 from __future__ import annotations
 
 import json
+import time
 
 import zenoh
 
+from hfmpc.common.messages import decode
 from hfmpc.services.stack import endpoint, free_tcp_port
 
 
@@ -19,3 +22,17 @@ def listening_session(at: str) -> zenoh.Session:
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps([at]))
     return zenoh.open(config)
+
+
+class Received:
+    """Everything a subscriber of `key` got, decoded as `kind`, with the local receive time (`pull` drains it)."""
+
+    def __init__(self, session: zenoh.Session, key: str, kind: type):
+        self.kind = kind
+        self.items: list[tuple[float, object]] = []
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000))
+
+    def pull(self) -> list:
+        while (sample := self._sub.try_recv()) is not None:
+            self.items.append((time.time(), decode(sample.payload.to_bytes(), self.kind)))
+        return [msg for _t, msg in self.items]

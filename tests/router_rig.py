@@ -1,20 +1,22 @@
 """Shared helpers of the router tests: the shipped router profile on a fresh loopback port, clients of a role from
-the shipped client configs, and an inbox that collects what a subscriber received."""
+the shipped client configs, an inbox that collects what a subscriber received, and waits for a route to exist."""
 from __future__ import annotations
 
 import json
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
 from hfmpc.services.router.router import router_config
+from hfmpc.services.stack import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
-SETTLE_S = 0.3          # declarations reach the router and its other clients well within this on loopback
+QUIET_S = 0.3           # a test waits this long to show nothing more arrives (loopback deliveries take milliseconds)
+PROBE = b"probe"        # payload of a probe put: an Inbox keeps it apart from what it received
+PROBE_VEHICLE = "probe"  # vehicle of a probe liveliness token (a token carries no payload to mark it by)
 
 
 def open_router(listen: str, profile: Path = DEPLOY / "router.json5") -> zenoh.Session:
@@ -34,26 +36,52 @@ def open_client(role: str, endpoint: str, password: str | None = None) -> zenoh.
 
 
 class Inbox:
-    """Payloads received per key (a subscriber or liveliness callback; it only appends)."""
+    """Payloads received per key (a subscriber or liveliness callback; it only appends); probes are kept apart, as
+    the keys they arrived on."""
 
     def __init__(self):
         self._lock = threading.Lock()
         self.received: dict[str, list[bytes]] = {}
+        self._probed: set[str] = set()
 
     def __call__(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
         payload = sample.payload.to_bytes() if sample.kind == zenoh.SampleKind.PUT else b"<delete>"
         with self._lock:
-            self.received.setdefault(str(sample.key_expr), []).append(payload)
+            if payload == PROBE or key.split("/")[1:2] == [PROBE_VEHICLE]:
+                self._probed.add(key)
+            else:
+                self.received.setdefault(key, []).append(payload)
 
     def get(self, key: str) -> list[bytes]:
         with self._lock:
             return list(self.received.get(key, []))
 
+    def probed(self, key: str) -> bool:
+        with self._lock:
+            return key in self._probed
+
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
+    """Whether `predicate()` came to hold within `timeout_s` (polled every 10 ms: deliveries on loopback are fast)."""
+    return wait_until(predicate, timeout_s, poll_s=0.01)
+
+
+def routed(put: Callable[[bytes], object], *arrivals: tuple[Inbox, str]) -> bool:
+    """Whether a probe sent by `put` reached every (inbox, key) of `arrivals` within wait_for's timeout: the
+    subscribers' declarations have spread through the router. It is sent again each poll, as one sent before the route
+    exists is dropped."""
+    def arrived() -> bool:
+        put(PROBE)
+        return all(inbox.probed(key) for inbox, key in arrivals)
+    return wait_for(arrived)
+
+
+def knows_subscriber(session: zenoh.Session, key: str) -> bool:
+    """Whether `session` comes to know of a subscriber matching `key` (a client sends a put only towards subscribers
+    it knows of, so a denied put must be tried once it does, or the router never sees it)."""
+    publisher = session.declare_publisher(key)
+    try:
+        return wait_for(lambda: publisher.matching_status.matching)
+    finally:
+        publisher.undeclare()

@@ -13,6 +13,7 @@ from scipy.sparse.csgraph import dijkstra
 from hfmpc.common.grid import build_domain
 from hfmpc.common.scene import load_scene
 from hfmpc.services.cli import main
+from scene_texts import scene_text
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -103,34 +104,21 @@ def test_arena_route_is_a_real_detour(tmp_path):
     assert report["warnings"] == []
 
 
-SMALL = """\
-schema = 1
-name = "small"
-[workspace]
-min = [0.0, 0.0, 0.0]
-max = [3.0, 1.0, 1.0]
-[vehicle]
-body_radius = 0.1
-safety_margin = 0.05
-[grid]
-resolution = 0.1
-[goal]
-center = [2.5, 0.5, 0.5]
-radius = 0.2
-[[obstacle]]
-name = "outside"
-min = [1.0, -0.5, 0.0]
-max = [1.2, 0.4, 1.0]
-[[start]]
-position = [0.5, 0.5, 0.5]
-[[start]]
-position = [0.5, 0.2, 0.5]
-"""
+SMALL = {
+    "schema": 1,
+    "name": "small",
+    "workspace": {"min": [0.0, 0.0, 0.0], "max": [3.0, 1.0, 1.0]},
+    "vehicle": {"body_radius": 0.1, "safety_margin": 0.05},
+    "grid": {"resolution": 0.1},
+    "goal": {"center": [2.5, 0.5, 0.5], "radius": 0.2},
+    "obstacles": [{"name": "outside", "min": [1.0, -0.5, 0.0], "max": [1.2, 0.4, 1.0]}],
+    "starts": [[0.5, 0.5, 0.5], [0.5, 0.2, 0.5]],
+}
 
 
 def test_warnings_for_obstacles_outside_and_starts_near_obstacles(tmp_path, capsys):
     path = tmp_path / "small.toml"
-    path.write_text(SMALL)
+    path.write_text(scene_text(SMALL))
     report = check_json(tmp_path, path)
     warnings = "\n".join(report["warnings"])
     assert "obstacle 'outside' extends outside the workspace" in warnings
@@ -140,21 +128,20 @@ def test_warnings_for_obstacles_outside_and_starts_near_obstacles(tmp_path, caps
 
 
 def test_start_outside_omega_exits_2_naming_the_start(tmp_path, capsys):
-    text = SMALL + "[[obstacle]]\nname = \"cage\"\nmin = [0.0, 0.0, 0.0]\nmax = [0.3, 1.0, 1.0]\n" \
-                   "[[start]]\nposition = [0.1, 0.5, 0.5]\n"
+    cage = {"name": "cage", "min": [0.0, 0.0, 0.0], "max": [0.3, 1.0, 1.0]}
     path = tmp_path / "bad.toml"
-    path.write_text(text)
+    path.write_text(scene_text(SMALL, obstacles=[*SMALL["obstacles"], cage],
+                               starts=[*SMALL["starts"], [0.1, 0.5, 0.5]]))
     assert main(["scene", "check", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("hfmpc: error: start[2]=[0.1, 0.5, 0.5]") and len(err.splitlines()) == 1
 
 
 def test_start_in_an_enclosed_pocket_exits_2(tmp_path, capsys):
-    walls = "".join(f'[[obstacle]]\nname = "w{i}"\nmin = {lo}\nmax = {hi}\n' for i, (lo, hi) in enumerate([
-        ([0.6, 0.0, 0.0], [0.7, 1.0, 1.0]), ([1.4, 0.0, 0.0], [1.5, 1.0, 1.0])]))
+    walls = [{"name": "w0", "min": [0.6, 0.0, 0.0], "max": [0.7, 1.0, 1.0]},
+             {"name": "w1", "min": [1.4, 0.0, 0.0], "max": [1.5, 1.0, 1.0]}]
     path = tmp_path / "pocket.toml"
-    path.write_text(SMALL.replace('[[obstacle]]\nname = "outside"\nmin = [1.0, -0.5, 0.0]\nmax = [1.2, 0.4, 1.0]\n',
-                                  walls).replace("position = [0.5, 0.2, 0.5]", "position = [1.05, 0.5, 0.5]"))
+    path.write_text(scene_text(SMALL, obstacles=walls, starts=[[0.5, 0.5, 0.5], [1.05, 0.5, 0.5]]))
     assert main(["scene", "check", str(path)]) == 2
     assert "start[0]=[0.5, 0.5, 0.5]" in capsys.readouterr().err
 

@@ -6,11 +6,8 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import signal
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,10 +22,10 @@ from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
 from hfmpc.services.mocap_sim.service import FRAMES_MATCHED, VehicleSim
 from hfmpc.services.mocap_sim.simulator import Simulator
 from hfmpc.services.mocap_sim.udp import DatagramReceiver
-from loopback import free_endpoint, listening_session
-from test_crazyflie_process import Received, free_udp_port
+from hfmpc.services.stack import free_udp_port
+from loopback import Received, free_endpoint, listening_session
+from service_process import REPO, ServiceProcess, wait_for
 
-REPO = Path(__file__).resolve().parents[1]
 HOVER = np.array([0.5, 0.5, 0.8])
 WALL0_NS = 1_700_000_000_000_000_000
 
@@ -172,35 +169,21 @@ def test_the_streamer_forwards_every_pose_it_receives_to_the_simulated_vehicle(t
     link_log = tmp_path / "link.csv"
     session = listening_session(own)
     poses = Received(session, "hfmpc/cf1/mocap/pose", Pose)
-    logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("mocap_sim", "crazyflie")}
-    procs = {
-        "mocap_sim": subprocess.Popen(
-            [sys.executable, "-m", "hfmpc.services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial", "1.5,1.5,0",
-             "--link-log", str(link_log), "--listen", sim_at, "--connect", own, "--log-level", "info"],
-            cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["mocap_sim"]),
-        "crazyflie": subprocess.Popen(
-            [sys.executable, "-m", "hfmpc.services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
-             "--start", "1.5,1.5,0.8", "--takeoff-duration", "1.0", "--connect", own, "--connect", sim_at,  # clear of every box
-             "--log-level", "info"],
-            cwd=REPO, stdout=subprocess.DEVNULL, stderr=logs["crazyflie"]),
-    }
-    try:
-        deadline = time.monotonic() + 40.0
-        while len(poses.pull()) < 240 and time.monotonic() < deadline:      # ~2 s of frames
-            assert all(p.poll() is None for p in procs.values())
-            time.sleep(0.05)
-        for name in ("crazyflie", "mocap_sim"):                             # clean exits flush the log
-            procs[name].send_signal(signal.SIGTERM)
-            assert procs[name].wait(timeout=15) == 0, name
-        published = {p.seq: p.stamp_ns for p in poses.pull()}
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-            p.wait()
-        session.close()
-        for f in logs.values():
-            f.close()
+    arena = str(REPO / "scenes" / "arena.toml")
+    with ServiceProcess("mocap_sim", ["--udp", f"127.0.0.1:{udp}", "--initial", "1.5,1.5,0", "--link-log",
+                                      str(link_log), "--listen", sim_at, "--connect", own, "--log-level", "info"],
+                        tmp_path / "mocap_sim.log") as mocap_sim, \
+            ServiceProcess("crazyflie", ["--backend", "sim", "--scene", arena, "--uri", f"udp://127.0.0.1:{udp}",
+                                         "--start", "1.5,1.5,0.8",     # clear of every box
+                                         "--takeoff-duration", "1.0", "--connect", own, "--connect", sim_at,
+                                         "--log-level", "info"], tmp_path / "crazyflie.log") as crazyflie:
+        try:
+            wait_for(lambda: len(poses.pull()) >= 240, "~2 s of poses", [crazyflie, mocap_sim], timeout_s=40.0)
+            for proc in (crazyflie, mocap_sim):                            # clean exits flush the log
+                assert proc.stop(timeout_s=15) == 0, proc.output()
+            published = {p.seq: p.stamp_ns for p in poses.pull()}
+        finally:
+            session.close()
     with open(link_log, newline="", encoding="ascii") as f:
         rows = list(csv.DictReader(f))
     ext = [r for r in rows if r["kind"] == "ext_pose"]

@@ -4,7 +4,7 @@ poses — the simulated vehicle takes off, follows the plan, hovers when its hor
 streamer with SIGKILL and watches the simulated firmware level out after 0.5 s and cut the motors after 2 s."""
 from __future__ import annotations
 
-import socket
+import signal
 import subprocess
 import sys
 import time
@@ -12,93 +12,66 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
-from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, decode, encode
+from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, encode
 from hfmpc.common.trajectory import Segments
-from loopback import listening_session
+from hfmpc.services.stack import free_udp_port
+from loopback import Received, free_endpoint, listening_session
+from service_process import REPO, ServiceProcess, wait_for
 
-REPO = Path(__file__).resolve().parents[1]
 START = (-1.5, 1.5, 0.8)      # clear of the arena's boxes, along the whole test move
-
-
-def free_tcp_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Received:
-    """Everything a subscriber got, decoded, with the local receive time."""
-
-    def __init__(self, session: zenoh.Session, key: str, kind: type):
-        self.kind = kind
-        self.items: list[tuple[float, object]] = []
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000))
-
-    def pull(self) -> list:
-        while (sample := self._sub.try_recv()) is not None:
-            self.items.append((time.time(), decode(sample.payload.to_bytes(), self.kind)))
-        return [msg for _t, msg in self.items]
+# At rest at the start: what the plan's x0 (the start, at rest) assumes of the vehicle it is sent to.
+HOVER_TOLERANCE_M = 0.005
+HOVER_SPEED_MPS = 0.02
 
 
 class Vehicle:
     """The two processes and the test's view of the keys."""
 
     def __init__(self, tmp_path: Path, takeoff_s: float = 1.0, land_s: float = 2.0):
-        self.endpoint = free_tcp_endpoint()
-        sim_endpoint = free_tcp_endpoint()
+        self.endpoint = free_endpoint()
+        sim_endpoint = free_endpoint()
         udp = free_udp_port()
         self.session = listening_session(self.endpoint)
         self.poses = Received(self.session, "hfmpc/cf1/mocap/pose", Pose)
         self.setpoints = Received(self.session, "hfmpc/cf1/crazyflie/setpoint", Setpoint)
         self.sim_status = Received(self.session, "hfmpc/cf1/mocap_sim/status", Status)
         self.cf_status = Received(self.session, "hfmpc/cf1/crazyflie/status", Status)
-        self.logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("mocap_sim", "crazyflie")}
         common = ["--log-level", "info"]
-        self.mocap_sim = subprocess.Popen(
-            [sys.executable, "-m", "hfmpc.services.mocap_sim", "--udp", f"127.0.0.1:{udp}", "--initial=-1.5,1.5,0",
-             "--listen", sim_endpoint, "--connect", self.endpoint, *common],
-            cwd=REPO, stdout=subprocess.DEVNULL, stderr=self.logs["mocap_sim"])
-        self.crazyflie = subprocess.Popen(
-            [sys.executable, "-m", "hfmpc.services.crazyflie", "--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"), "--uri", f"udp://127.0.0.1:{udp}",
-             f"--start={','.join(map(str, START))}", "--takeoff-duration", str(takeoff_s), "--land-duration",
-             str(land_s), "--connect", self.endpoint,
-             "--connect", sim_endpoint, *common],
-            cwd=REPO, stdout=subprocess.DEVNULL, stderr=self.logs["crazyflie"])
+        self.mocap_sim = ServiceProcess(
+            "mocap_sim", ["--udp", f"127.0.0.1:{udp}", "--initial=-1.5,1.5,0", "--listen", sim_endpoint,
+                          "--connect", self.endpoint, *common], tmp_path / "mocap_sim.log")
+        self.crazyflie = ServiceProcess(
+            "crazyflie", ["--backend", "sim", "--scene", str(REPO / "scenes" / "arena.toml"),
+                          "--uri", f"udp://127.0.0.1:{udp}", f"--start={','.join(map(str, START))}",
+                          "--takeoff-duration", str(takeoff_s), "--land-duration", str(land_s),
+                          "--connect", self.endpoint, "--connect", sim_endpoint, *common], tmp_path / "crazyflie.log")
 
-    def log_text(self) -> str:
-        out = []
-        for name, f in self.logs.items():
-            f.seek(0)
-            out.append(f"--- {name}\n{f.read()}")
-        return "\n".join(out)
+    def wait_for(self, predicate, what: str, timeout_s: float = 10.0) -> None:
+        """Until `predicate()` holds, both processes running."""
+        wait_for(predicate, what, [self.mocap_sim, self.crazyflie], timeout_s)
 
-    def wait_for_setpoints(self, timeout_s: float = 40.0) -> Setpoint:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for proc in (self.mocap_sim, self.crazyflie):
-                assert proc.poll() is None, self.log_text()
-            got = self.setpoints.pull()
-            if got:
-                return got[-1]
-            time.sleep(0.02)
-        raise AssertionError("no setpoint streamed\n" + self.log_text())
+    def first_setpoint(self) -> Setpoint:
+        self.wait_for(self.setpoints.pull, "a streamed setpoint", timeout_s=40.0)
+        return self.setpoints.pull()[0]
+
+    def wait_hovering(self) -> None:
+        """Until the newest pose is at rest at the start (the takeoff's end settled into the streamed hold)."""
+        def hovering() -> bool:
+            poses = self.poses.pull()
+            return bool(poses) and np.linalg.norm(poses[-1].position_m - START) < HOVER_TOLERANCE_M \
+                and np.linalg.norm(poses[-1].velocity_mps) < HOVER_SPEED_MPS
+        self.wait_for(hovering, "a settled hover at the start")
+
+    def wait_pose_after(self, t_s: float, what: str, processes: list[ServiceProcess]) -> None:
+        """Until a pose captured after wall time `t_s` has come (every earlier one has: one publisher, in order)."""
+        wait_for(lambda: any(seconds(p.capture_ns) > t_s for p in self.poses.pull()[-1:]), what, processes,
+                 max(0.0, t_s - time.time()) + 10.0)
 
     def close(self) -> None:
-        for proc in (self.crazyflie, self.mocap_sim):
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait(timeout=10)
+        self.crazyflie.close()
+        self.mocap_sim.close()
         self.session.close()
-        for f in self.logs.values():
-            f.close()
 
 
 def straight_move(j: float = 1.0 / 0.45 ** 2) -> np.ndarray:
@@ -119,9 +92,9 @@ def tilt_rad(q: np.ndarray) -> float:
 def test_simulated_vehicle_follows_a_plan_hovers_and_falls_when_the_streamer_dies(tmp_path):
     vehicle = Vehicle(tmp_path)
     try:
-        first = vehicle.wait_for_setpoints()
+        first = vehicle.first_setpoint()
         assert first.mode == "hold" and first.plan_id == -1 and np.allclose(first.position_m, START)
-        time.sleep(0.5)                                  # settle the hover after the takeoff
+        vehicle.wait_hovering()
         now_ns = time.time_ns()
         t0_ns = now_ns + 200_000_000
         x0 = np.concatenate([START, np.zeros(6)])
@@ -131,7 +104,8 @@ def test_simulated_vehicle_follows_a_plan_hovers_and_falls_when_the_streamer_die
         vehicle.session.put("hfmpc/cf1/validator/accepted", encode(plan))
         reference = Segments.from_plan(x0, seconds(t0_ns), 0.05, plan.jerk_mps3)
         end = reference.end_state()[:3]
-        time.sleep(reference.end_s - time.time() + 1.3)
+        vehicle.wait_pose_after(reference.end_s + 1.3, "poses 1.3 s past the plan's horizon",
+                                [vehicle.mocap_sim, vehicle.crazyflie])
 
         # --- it followed the plan
         poses = vehicle.poses.pull()
@@ -158,13 +132,15 @@ def test_simulated_vehicle_follows_a_plan_hovers_and_falls_when_the_streamer_die
 
         # --- the streamer dies: level-out after 0.5 s, motors off after 2 s, it falls
         last_setpoint_s = seconds(setpoints[-1].t_ns)
-        vehicle.crazyflie.kill()
+        vehicle.crazyflie.send_signal(signal.SIGKILL)
         killed_s = time.time()
-        time.sleep(3.2)
-        sim_statuses = vehicle.sim_status.pull()
 
-        def first_status(fragment: str) -> float:
-            return min(seconds(s.stamp_ns) for s in sim_statuses if fragment in s.fault)
+        def first_status(fragment: str) -> float | None:
+            return min((seconds(s.stamp_ns) for s in vehicle.sim_status.pull() if fragment in s.fault), default=None)
+        wait_for(lambda: all(first_status(f) is not None for f in ("level-out", "motors off", "locked")),
+                 "the simulator's level-out, motors-off and on-the-floor reports", [vehicle.mocap_sim], timeout_s=10.0)
+        vehicle.wait_pose_after(first_status("locked") + 0.6, "half a second of poses on the floor",
+                                [vehicle.mocap_sim])
 
         level_out_s, motors_off_s, locked_s = first_status("level-out"), first_status("motors off"), \
             first_status("locked")
@@ -182,7 +158,7 @@ def test_simulated_vehicle_follows_a_plan_hovers_and_falls_when_the_streamer_die
         down = [p for p in poses if seconds(p.capture_ns) > locked_s + 0.1]
         assert down and all(abs(p.position_m[2]) < 0.005 for p in down)
         assert killed_s < level_out_s
-        assert vehicle.mocap_sim.poll() is None          # the simulator itself keeps running
+        assert vehicle.mocap_sim.alive()                 # the simulator itself keeps running
     finally:
         vehicle.close()
 
@@ -191,12 +167,11 @@ def test_simulated_vehicle_follows_a_plan_hovers_and_falls_when_the_streamer_die
 def test_sigterm_lands_the_vehicle_and_exits_cleanly(tmp_path):
     vehicle = Vehicle(tmp_path, takeoff_s=0.5, land_s=1.0)
     try:
-        vehicle.wait_for_setpoints()
-        time.sleep(0.3)
+        vehicle.first_setpoint()
+        vehicle.wait_hovering()
         terminated_ns = time.time_ns()
-        vehicle.crazyflie.terminate()
-        assert vehicle.crazyflie.wait(timeout=15) == 0, vehicle.log_text()
-        time.sleep(0.2)
+        assert vehicle.crazyflie.stop(timeout_s=15) == 0, vehicle.crazyflie.output()
+        vehicle.wait_pose_after(time.time(), "a pose after the streamer's exit", [vehicle.mocap_sim])
         poses = vehicle.poses.pull()
         assert abs(poses[-1].position_m[2]) < 0.005                 # on the floor ...
         low = [p for p in poses if p.capture_ns > terminated_ns and 0.005 < p.position_m[2] < 0.3]

@@ -17,7 +17,8 @@ from hfmpc.common.messages import Trajectory
 from hfmpc.common.scene import load_scene
 from hfmpc.common.trajectory import Segments
 from hfmpc.services.crazyflie.backends import SimBackend
-from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
+from hfmpc.services.crazyflie.flight_config import FlightConfig
+from hfmpc.services.crazyflie.streamer import Streamer
 from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
 from hfmpc.services.mocap_sim.service import VehicleSim
 from hfmpc.services.mocap_sim.simulator import Simulator

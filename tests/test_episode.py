@@ -19,6 +19,7 @@ from hfmpc.services.field.fieldfile import save_field
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.services.planner.episode import EpisodeConfig, run_episode
 from hfmpc.common.validate import ValidatorConfig
+from scene_texts import scene_text
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 STRUCTURED_SAMPLE = (0, 21, 49)
@@ -160,26 +161,9 @@ def test_start_index_out_of_range(tmp_path, capsys):
 def test_unreachable_goal_is_a_clear_error(tmp_path, capsys):
     """A start sealed off from the goal by a wall is outside Ω: refused before any planning."""
     scene = tmp_path / "sealed.toml"
-    scene.write_text("""schema = 1
-name = "sealed"
-[workspace]
-min = [0.0, 0.0, 0.0]
-max = [4.0, 2.0, 2.0]
-[vehicle]
-body_radius = 0.10
-safety_margin = 0.05
-[grid]
-resolution = 0.1
-[goal]
-center = [3.5, 1.0, 1.0]
-radius = 0.3
-[[obstacle]]
-name = "wall"
-min = [1.9, 0.0, 0.0]
-max = [2.1, 2.0, 2.0]
-[[start]]
-position = [0.5, 1.0, 1.0]
-""")
+    scene.write_text(scene_text(name="sealed", workspace={"min": [0.0, 0.0, 0.0], "max": [4.0, 2.0, 2.0]},
+                                goal={"center": [3.5, 1.0, 1.0]}, passages=None, starts=[[0.5, 1.0, 1.0]],
+                                obstacles=[{"name": "wall", "min": [1.9, 0.0, 0.0], "max": [2.1, 2.0, 2.0]}]))
     assert main(["sim", str(scene), "--method", "dijkstra", "--json", str(tmp_path / "x.json")]) == 2
     assert "start[0]" in capsys.readouterr().err
 

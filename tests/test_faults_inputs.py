@@ -18,7 +18,8 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.inbound import EnvelopeConfig
 from hfmpc.common.messages import DirectionQuery, DirectionReply, Goal, Pose, Trajectory, Verdict, decode, wall_clock_ns
 from hfmpc.common.topics import field_query_key, render
-from fault_rig import (MOCAP_LAST, VEHICLE, Recording, assert_flight_succeeded, fly, fuzz_corpus, fuzz_templates)
+from fault_rig import MOCAP_LAST, VEHICLE, Recording, assert_flight_succeeded, fly
+from hostile_payloads import fuzz_corpus, fuzz_templates
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.stack import FIELD_ID, SERVICE_ORDER
 
@@ -115,7 +116,7 @@ def _fuzz(session: zenoh.Session, log_notes: dict) -> None:
                   for key in TYPES if key != "field_query"}
     try:
         for round_index in range(FUZZ_ROUNDS):
-            if round_index:
+            if round_index:     # the time between rounds is the subject: past the repeat window (see above)
                 time.sleep(REPEAT_WINDOW_S + 0.2)
             for key, template in fuzz_templates(wall_clock_ns()).items():
                 corpus = fuzz_corpus(template, rng)
@@ -127,7 +128,7 @@ def _fuzz(session: zenoh.Session, log_notes: dict) -> None:
                     else:
                         publishers[key].put(payload)
                     sent[key] += 1
-                    time.sleep(0.005)
+                    time.sleep(0.005)       # pacing, so that no service's inbox overflows
     finally:
         for publisher in publishers.values():
             publisher.undeclare()

@@ -6,7 +6,6 @@ import json
 import logging
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,11 +23,10 @@ from hfmpc.services.field.build import build_field
 from hfmpc.common.field_client import FieldClient, FieldQueryError
 from hfmpc.services.field.fieldfile import Field, load_field, save_field
 from hfmpc.services.field.service import FieldServer, load_fields, parse_field_spec
+from hfmpc.services.stack import wait_until
 from loopback import free_endpoint, listening_session
 from scene_texts import TINY_SCENE
-
-REPO = Path(__file__).resolve().parents[1]
-
+from service_process import REPO, ServiceProcess, module_command
 
 
 @pytest.fixture(scope="module")
@@ -157,38 +155,27 @@ class FieldProcess:
     """`python -m hfmpc.services.field` connecting to a test session that listens on a fresh loopback port (the other
     way round, the test would wait for Zenoh's connect retry while the service starts)."""
 
-    def __init__(self, specs: list[str], vehicle: str = "cf1"):
+    def __init__(self, specs: list[str], log: Path, vehicle: str = "cf1"):
         self.endpoint = free_endpoint()
         self.session = listening_session(self.endpoint)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hfmpc.services.field", *sum((["--field", s] for s in specs), []),
-             "--connect", self.endpoint, "--vehicle", vehicle, "--log-level", "warning"],
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.alive: list[str] = []
         self.session.liveliness().declare_subscriber(
             f"hfmpc/{vehicle}/field/alive", lambda s: self.alive.append(str(s.kind)), history=True)
         self.statuses = self.session.declare_subscriber(f"hfmpc/{vehicle}/field/status",
                                                         zenoh.handlers.FifoChannel(64))
-
-    def wait_alive(self, timeout_s: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while "SampleKind.PUT" not in self.alive:
-            assert self.proc.poll() is None, self.proc.communicate()
-            assert time.monotonic() < deadline, "field service never became alive"
-            time.sleep(0.02)
+        self.proc = ServiceProcess("field", [*sum((["--field", s] for s in specs), []), "--connect", self.endpoint,
+                                             "--vehicle", vehicle, "--log-level", "warning"], log)
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.communicate()
+        self.proc.close()
         self.session.close()
 
 
 @pytest.fixture
-def service(field_files):
-    running = FieldProcess([f"{fid}={path}" for fid, path in field_files.items()])
+def service(field_files, tmp_path):
+    running = FieldProcess([f"{fid}={path}" for fid, path in field_files.items()], tmp_path / "field.log")
     try:
-        running.wait_alive()
+        running.proc.wait_for(lambda: "SampleKind.PUT" in running.alive, "liveliness token")
         yield running
     finally:
         running.close()
@@ -221,16 +208,16 @@ def test_process_survives_malformed_queries(service, fields):
     points = free_points(12, seed=11)
     assert np.array_equal(client.directions(points, timeout_s=2.0), fields["tiny-hf"].directions(points))
     # the 1 Hz status reports what happened
-    deadline = time.monotonic() + 5.0
-    status = None
-    while time.monotonic() < deadline:
-        sample = service.statuses.try_recv()
-        if sample is not None:
-            status = decode(sample.payload.to_bytes(), Status)
-            if status.counters.get("malformed", 0) == 3:
-                break
-        time.sleep(0.05)
-    assert status is not None and status.service == "field" and status.state == "ok"
+    statuses: list[Status] = []
+
+    def reported() -> bool:
+        while (sample := service.statuses.try_recv()) is not None:
+            statuses.append(decode(sample.payload.to_bytes(), Status))
+        return bool(statuses) and statuses[-1].counters.get("malformed", 0) == 3
+
+    service.proc.wait_for(reported, "Status counting the malformed queries", timeout_s=5.0)
+    status = statuses[-1]
+    assert status.service == "field" and status.state == "ok"
     assert status.counters["malformed"] == 3 and status.counters["query_errors"] == 1
     assert status.counters["queries"] >= 1
 
@@ -240,15 +227,11 @@ def test_process_survives_malformed_queries(service, fields):
 def test_process_exits_cleanly_on_signal(service, signum):
     t0 = time.monotonic()
     service.proc.send_signal(signum)
-    code = service.proc.wait(timeout=10.0)      # a hang guard, not a performance assertion
+    code = service.proc.wait()
     elapsed = time.monotonic() - t0
-    _out, err = service.proc.communicate()
-    assert code == 0, err
+    assert code == 0, service.proc.output()
     print(f"exit after {signum.name}: {elapsed * 1e3:.0f} ms")
-    deadline = time.monotonic() + 3.0
-    while "SampleKind.DELETE" not in service.alive and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert "SampleKind.DELETE" in service.alive
+    assert wait_until(lambda: "SampleKind.DELETE" in service.alive, 3.0)
 
 
 @pytest.mark.process
@@ -257,10 +240,8 @@ def test_stalled_process_loses_its_liveliness_after_the_short_lease(service):
     service.proc.send_signal(signal.SIGSTOP)
     try:
         t0 = time.monotonic()
-        while "SampleKind.DELETE" not in service.alive and time.monotonic() - t0 < 8.0:
-            time.sleep(0.02)
+        assert wait_until(lambda: "SampleKind.DELETE" in service.alive, 8.0, poll_s=0.02)
         elapsed = time.monotonic() - t0
-        assert "SampleKind.DELETE" in service.alive
         print(f"stall seen after {elapsed * 1e3:.0f} ms")
         assert elapsed < 5 * rt.LEASE_MS / 1e3       # Zenoh's default 10 s lease would not get here
     finally:
@@ -271,8 +252,8 @@ def test_stalled_process_loses_its_liveliness_after_the_short_lease(service):
 def test_process_bad_field_file_exits_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a field")
-    proc = subprocess.run([sys.executable, "-m", "hfmpc.services.field", "--field", f"x={bad}"], cwd=REPO,
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(module_command("field", ["--field", f"x={bad}"]), cwd=REPO, capture_output=True, text=True,
+                          timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("field: error:") and "bad.npz" in lines[0]

@@ -121,8 +121,8 @@ def test_foxglove_channels(flight):
     for topic, schema in wanted.items():
         assert topic in found, topic
         info = found[topic]
-        assert (info.message_encoding, info.schema_name, info.schema_encoding) == ("json", schema, "jsonschema")
-        assert info.schema_data.startswith(b"{")
+        assert (info.message_encoding, info.schema_name, info.schema_encoding) == ("protobuf", schema, "protobuf")
+        assert info.schema_data       # the FileDescriptorSet of foxglove-sdk's message
     raw = found[render("pose", vehicle=VEHICLE)]
     assert (raw.message_encoding, raw.schema_name) == ("msgpack", "hfmpc.Pose")
 

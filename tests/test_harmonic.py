@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hfmpc.common.errors import InputError
-from hfmpc.services.field import harmonic
+from hfmpc.services.field import _harmonic_fast
 from hfmpc.services.field.harmonic import HarmonicSolution, solve_harmonic, solve_log_laplace
 
 SOLVERS = ("reference", "fast")
@@ -259,11 +259,11 @@ def test_free_voxels_cut_off_from_dirichlet_data_are_exactly_zero(solver):
 @pytest.mark.parametrize("divergence_factor", [1e4, 10.0])      # 10: also take the checkpoint-restore path
 def test_backoff_recovers_from_an_over_correcting_alpha(divergence_factor):
     omega, goal = room(shape=(40, 24, 14))
-    wild = dataclasses.replace(harmonic.DEFAULT_FAST, alpha=10.0, correction_min=1e-6, correction_max=1e6,
+    wild = dataclasses.replace(_harmonic_fast.DEFAULT_FAST, alpha=10.0, correction_min=1e-6, correction_max=1e6,
                                divergence_factor=divergence_factor)
     val = np.pad(np.where(goal, 0.0, -np.inf), 1, constant_values=-np.inf)
     free = np.pad(omega & ~goal, 1, constant_values=False)
-    u, sweeps, max_du, history, residual = harmonic._solve_fast(val, free, 1e-9, None, None, wild)
+    u, sweeps, max_du, history, residual = _harmonic_fast.solve_fast(val, free, 1e-9, None, None, wild)
     assert max(history) > 10 * history[0]                 # alpha = 10 does diverge at first …
     assert residual <= 1e-9 and np.isfinite(u[free]).all()  # … and the backoff still reaches the fixed point
     good = solve_harmonic(omega, goal, tol=1e-9)
@@ -276,7 +276,7 @@ def test_max_sweeps_stops_early_and_progress_reports(solver):
     calls = []
     sol = solve_harmonic(omega, goal, tol=1e-12, solver=solver, max_sweeps=20,
                          progress=lambda sweep, res: calls.append((sweep, res)))
-    assert 20 <= sol.sweeps < 20 + harmonic.DEFAULT_FAST.pre_sweeps + harmonic.DEFAULT_FAST.post_sweeps
+    assert 20 <= sol.sweeps < 20 + _harmonic_fast.DEFAULT_FAST.pre_sweeps + _harmonic_fast.DEFAULT_FAST.post_sweeps
     assert not sol.converged and sol.residual > 1e-12
     assert calls and [c[0] for c in calls] == sorted(c[0] for c in calls)
     assert all(isinstance(r, float) and r >= 0 for _, r in calls)

@@ -1,4 +1,5 @@
-"""Each numba kernel of the harmonic solvers against a slow numpy/python reference (services/field/_harmonic_kernels).
+"""Each numba kernel of the harmonic solvers against a slow numpy/python reference (services/field/_harmonic_kernels,
+_guess_kernels and _galerkin_kernels).
 
 Arrays are padded by one ghost layer, as the kernels expect (interior [1, n] per axis, ghost = H 0).
 """
@@ -11,6 +12,8 @@ import pytest
 import scipy.sparse as sp
 from scipy.special import logsumexp
 
+from hfmpc.services.field import _galerkin_kernels as G
+from hfmpc.services.field import _guess_kernels as N
 from hfmpc.services.field import _harmonic_kernels as K
 
 LOG6 = math.log(6.0)
@@ -126,7 +129,7 @@ def test_closure_matches_brute_force_fixed_point(seed):
     s, free = random_problem(rng, shape=(9, 8, 6))
     s[free & (rng.random(s.shape) < 0.6)] = -np.inf      # many holes to fill
     got = s.copy()
-    K._closure(got, free)
+    N._closure(got, free)
     np.testing.assert_array_equal(got, ref_closure(s, free))
     assert np.array_equal(got[~free], s[~free])          # fixed voxels untouched
 
@@ -136,7 +139,7 @@ def test_closure_fills_a_long_corridor_with_the_single_neighbour_bound():
     free[1, 1, 2:-1] = True
     s = np.full(free.shape, -np.inf)
     s[1, 1, 1] = 0.0
-    K._closure(s, free)
+    N._closure(s, free)
     np.testing.assert_allclose(s[1, 1, 2:-1], -LOG6 * np.arange(1, 2000), rtol=1e-13)
 
 
@@ -165,7 +168,7 @@ def test_coarsen_problem_matches_numpy(shape):
     val, free = random_problem(rng, shape, p_free=0.9)
     cshape = tuple((n - 1) // 2 + 2 for n in val.shape)
     cval, cfree = np.full(cshape, -np.inf), np.zeros(cshape, dtype=np.bool_)
-    K._coarsen_problem(val, free, cval, cfree)
+    N._coarsen_problem(val, free, cval, cfree)
     want_val, want_free = ref_coarsen(val, free)
     np.testing.assert_array_equal(cfree, want_free)
     np.testing.assert_allclose(cval[~cfree], want_val[~cfree], rtol=1e-12, atol=1e-12)
@@ -200,20 +203,20 @@ def test_prolong_log_matches_python(spread):
     cu[2, 2, 2] = -np.inf
     free = pad(rng.random((8, 6, 9)) < 0.8, False)
     got = np.full(free.shape, -np.inf)
-    K._prolong_log(cu, got, free)
-    want = ref_prolong(cu, free, K._LINEAR_SPAN)
+    N._prolong_log(cu, got, free)
+    want = ref_prolong(cu, free, N._LINEAR_SPAN)
     finite = np.isfinite(want)
     np.testing.assert_array_equal(np.isfinite(got), finite)
     np.testing.assert_allclose(got[finite], want[finite], rtol=0, atol=1e-12)
     # where it interpolates u, that is the H interpolant to second order in the corner spread
     h_space = ref_prolong(cu, free, 0.0)
-    assert np.abs(got[finite] - h_space[finite]).max() <= K._LINEAR_SPAN ** 2 / 8
+    assert np.abs(got[finite] - h_space[finite]).max() <= N._LINEAR_SPAN ** 2 / 8
 
 
 def fine_setup(seed: int, shape=(6, 7, 8)):
     rng = np.random.default_rng(seed)
     s, free = random_problem(rng, shape, p_free=0.8)
-    K._closure(s, free)
+    N._closure(s, free)
     live = free & np.isfinite(s)
     coef = np.zeros(s.shape + (6,))
     K._fine_coefficients(s, live, coef)
@@ -381,7 +384,7 @@ def test_aggregation_is_the_galerkin_product_at_two_levels(seed):
     cshape = tuple((n - 1) // 2 + 2 for n in s.shape)
     live1, log_s1 = np.zeros(cshape, dtype=np.bool_), np.full(cshape, -np.inf)
     c1, dg1 = np.zeros(cshape + (6,)), np.ones(cshape)
-    K._aggregate_fine(s, live, coef, beta, live1, log_s1, c1, dg1)
+    G._aggregate_fine(s, live, coef, beta, live1, log_s1, c1, dg1)
 
     a0, cells0 = relative_operator(s, live, coef)
     a1, coarse1, _, s1 = galerkin_reference(a0, cells0, 2.0 * s, cshape)
@@ -401,7 +404,7 @@ def test_aggregation_is_the_galerkin_product_at_two_levels(seed):
     beta1 = np.zeros(cshape)
     live2, log_s2 = np.zeros(c2shape, dtype=np.bool_), np.full(c2shape, -np.inf)
     c2, dg2 = np.zeros(c2shape + (6,)), np.ones(c2shape)
-    K._aggregate(live1, log_s1, c1, dg1, beta1, live2, log_s2, c2, dg2)
+    G._aggregate(live1, log_s1, c1, dg1, beta1, live2, log_s2, c2, dg2)
     a2, coarse2, _, _ = galerkin_reference(sp.csr_matrix(a1), coarse1, log_s1, c2shape)
     np.testing.assert_allclose(rows_from_kernel(c2, dg2, coarse2, c2shape), a2.toarray(), rtol=1e-10, atol=1e-14)
 
@@ -424,13 +427,13 @@ def test_coarse_smooth_residual_and_prolong_match_numpy():
                 g = sum(c[i, j, k, d] * want[i + dx, j + dy, k + dz] for d, (dx, dy, dz) in enumerate(STEPS))
                 want[i, j, k] = (f[i, j, k] + g) / dg[i, j, k]
     got = e0.copy()
-    K._coarse_smooth(got, f, c, dg, live, 1, 0)
+    G._coarse_smooth(got, f, c, dg, live, 1, 0)
     np.testing.assert_allclose(got, want, rtol=1e-14)
 
     beta = np.where(live, rng.uniform(0.1, 1.0, live.shape), 0.0)
     cshape = tuple((n - 1) // 2 + 2 for n in live.shape)
     fc = np.zeros(cshape)
-    K._coarse_residual(e0, f, c, dg, live, beta, fc)
+    G._coarse_residual(e0, f, c, dg, live, beta, fc)
     g = (np.moveaxis(c, -1, 0)[:, 1:-1, 1:-1, 1:-1] * neighbours(e0)).sum(axis=0)
     r = np.where(interior(live), interior(f) + g - interior(dg) * interior(e0), 0.0) * interior(beta)
     want_fc = np.zeros(cshape)
@@ -440,6 +443,6 @@ def test_coarse_smooth_residual_and_prolong_match_numpy():
 
     e = e0.copy()
     ec = rng.normal(size=cshape)
-    K._coarse_prolong(ec, e, live, 1.5)
+    G._coarse_prolong(ec, e, live, 1.5)
     parent = ec[tuple(np.meshgrid(*[(np.arange(n) + 1) // 2 for n in live.shape], indexing="ij"))]
     np.testing.assert_allclose(e, np.where(live, e0 + 1.5 * parent, e0), rtol=1e-14)

@@ -104,6 +104,10 @@ class Insider:
         with self._lock:
             return self.real[name]
 
+    def seen_every_key(self) -> bool:
+        with self._lock:
+            return set(self.real) == set(KEYS)
+
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
@@ -200,7 +204,7 @@ def _send_cases(insider: Insider, clients: dict, sent: dict, refused: dict, pair
                                    congestion_control=zenoh.CongestionControl.BLOCK)
         sent[name] += 1
         refused[name] += 1
-        time.sleep(pace_s)
+        time.sleep(pace_s)      # pacing, so that no consumer's inbox overflows
 
 
 def _send_hostile(insider: Insider, clients: dict, name: str, examples: int, sent: dict, refused: dict,
@@ -216,12 +220,32 @@ def _send_hostile(insider: Insider, clients: dict, name: str, examples: int, sen
         publisher.put(insider.sending(payload))
         sent[name] += 1
         refused[name] += mutation in ALWAYS_REFUSED
-        time.sleep(pace_s)
+        time.sleep(pace_s)      # pacing, so that no consumer's inbox overflows
 
     try:
         send()
     finally:
         publisher.undeclare()
+
+
+def _wait_for_every_status(watch) -> None:
+    """Until a Status of every service arrived (judged by its key: a hostile one may still claim any stamp)."""
+    reported: set[str] = set()
+    lock = threading.Lock()
+
+    def arrived(sample: zenoh.Sample) -> None:
+        with lock:
+            reported.add(str(sample.key_expr).split("/")[2])
+
+    def every_service() -> bool:
+        with lock:
+            return reported >= set(SERVICE_ORDER)
+
+    sub = watch.session.declare_subscriber(f"hfmpc/{V}/*/status", arrived)
+    try:
+        watch.wait(every_service, "a Status of every service after the last hostile message")
+    finally:
+        sub.undeclare()
 
 
 def hostile_flight(log_dir, examples_per_key: int, pace_s: float = PACE_S):
@@ -236,13 +260,13 @@ def hostile_flight(log_dir, examples_per_key: int, pace_s: float = PACE_S):
         clients = {role: open_client(role, endpoint) for role in roles}
         insider = Insider(clients["operator"])
         try:
-            time.sleep(0.3)         # the insider has seen a real message on every busy key
+            watch.wait(insider.seen_every_key, "a real message on every key")
             log.notes["start_ns"] = wall_clock_ns()
             _send_cases(insider, clients, sent, refused, pairs, pace_s)
             for name in KEYS:
                 _send_hostile(insider, clients, name, examples_per_key, sent, refused, pairs, pace_s)
             log.notes["end_ns"] = wall_clock_ns()
-            time.sleep(1.5)         # a Status of every service after the last hostile message
+            _wait_for_every_status(watch)
         finally:
             insider.close()
             for client in clients.values():

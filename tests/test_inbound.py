@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig, InboundGate, check_time, check_values
+from hfmpc.common.envelope import EnvelopeConfig, check_time, check_values
+from hfmpc.common.inbound import InboundGate
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Goal, Pose, Setpoint, Trajectory, encode
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
 from hfmpc.common.runtime import Counters

@@ -1,5 +1,6 @@
-"""hfmpc.common.mcap_log on files written here with the bare `mcap` Writer (not the recorder): decoding per channel,
-file order, truncation at any byte, damage and bad paths, rates, and the pose/plan array views."""
+"""hfmpc.common.mcap_log on files written here with the bare `mcap` Writer (not the recorder): decoding per channel
+(msgpack, JSON, protobuf), file order, truncation at any byte, damage and bad paths, rates, and the pose/plan array
+views (hfmpc.common.log_arrays)."""
 from __future__ import annotations
 
 import io
@@ -8,13 +9,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove.messages import PoseInFrame
 from mcap.writer import CompressionType, Writer
 
 from hfmpc.common import messages as m
+from hfmpc.common import viz_scene as viz
 from hfmpc.common.errors import InputError
-from hfmpc.common.mcap_log import (LoggedMessage, accepted_plans, channels, is_complete, merge_logs, messages_on, poses,
-                             read_messages, read_raw_messages, schema_name, topic_rates, viz_topic)
+from hfmpc.common.log_arrays import accepted_plans, poses
+from hfmpc.common.mcap_log import (LoggedMessage, channels, is_complete, merge_logs, messages_on, read_messages,
+                                   read_raw_messages, schema_name, topic_rates, viz_topic)
+from foxglove_decode import decoded
 from test_recorder import T0_NS, plan, pose
+
+_SCHEMA_DATA = {"json": ("jsonschema", b'{"type":"object"}'),
+                "protobuf": ("protobuf", PoseInFrame.get_schema().data),   # a FileDescriptorSet of PoseInFrame
+                "msgpack": ("", b"")}
 
 
 def write_log(path: Path, entries: list[tuple[str, str, str, bytes, int]], chunk_size: int = 1024,
@@ -23,15 +32,13 @@ def write_log(path: Path, entries: list[tuple[str, str, str, bytes, int]], chunk
     buffer = io.BytesIO()
     writer = Writer(buffer, chunk_size=chunk_size, compression=CompressionType.ZSTD)
     writer.start()
-    schema_ids: dict[str, int] = {}
+    schema_ids: dict[tuple[str, str], int] = {}
     channel_ids: dict[str, int] = {}
     for topic, encoding, schema, data, log_ns in entries:
         if topic not in channel_ids:
-            if schema and schema not in schema_ids:
-                schema_encoding = "jsonschema" if encoding == "json" else ""
-                schema_ids[schema] = writer.register_schema(
-                    schema, schema_encoding, b'{"type":"object"}' if schema_encoding else b"")
-            channel_ids[topic] = writer.register_channel(topic, encoding, schema_ids.get(schema, 0))
+            if schema and (schema, encoding) not in schema_ids:
+                schema_ids[schema, encoding] = writer.register_schema(schema, *_SCHEMA_DATA.get(encoding, ("", b"")))
+            channel_ids[topic] = writer.register_channel(topic, encoding, schema_ids.get((schema, encoding), 0))
         writer.add_message(channel_ids[topic], log_time=log_ns, data=data, publish_time=log_ns)
     if finish:
         writer.finish()
@@ -60,6 +67,9 @@ def mixed_entries() -> list[tuple[str, str, str, bytes, int]]:
         ("viz/thing", "json", "foxglove.PoseInFrame", b'{"frame_id": "world"}', T0_NS + 50),
         ("viz/bad", "json", "foxglove.PoseInFrame", b"{not json", T0_NS + 60),
         ("other/cbor", "cbor", "", b"\xa0", T0_NS + 70),
+        ("viz/pose", "protobuf", "foxglove.PoseInFrame", viz.pose_in_frame(pose(1, T0_NS)).encode(), T0_NS + 80),
+        ("viz/pose", "protobuf", "foxglove.PoseInFrame", b"\xff\xff\xff", T0_NS + 90),            # corrupt
+        ("viz/unnamed", "protobuf", "foxglove.Grid", b"", T0_NS + 100),      # the schema does not describe it
     ]
 
 
@@ -74,6 +84,8 @@ def test_each_channel_decodes_by_its_encoding_and_schema_in_file_order(tmp_path)
     assert values[2] == b"\x93\x01\x02"                    # malformed: raw
     assert values[3] == m.encode(pose(2, T0_NS))           # no schema: raw, undecoded
     assert values[4] == {"frame_id": "world"} and values[5] == b"{not json" and values[6] == b"\xa0"
+    assert values[7] == decoded(viz.pose_in_frame(pose(1, T0_NS))) and values[7].frame_id == "world"
+    assert values[8] == b"\xff\xff\xff" and values[9] == b""
     found = channels(path)
     assert found["hfmpc/cf1/mocap/pose"].schema_name == "hfmpc.Pose"
     assert found["hfmpc/x/unknown"].schema_name == "" and found["viz/thing"].schema_encoding == "jsonschema"

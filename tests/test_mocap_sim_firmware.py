@@ -26,8 +26,7 @@ def streaming(fw: Firmware, until_s: float, period_s: float = 0.01) -> None:
         fw.receive(full_state(), k * period_s, HOVER, 0.0)
 
 
-def test_timings_are_the_firmware_defaults_and_validated():
-    assert (FirmwareTimings().level_out_after_s, FirmwareTimings().motors_off_after_s) == (0.5, 2.0)
+def test_timings_are_validated():
     with pytest.raises(InputError):
         FirmwareTimings(level_out_after_s=2.0, motors_off_after_s=1.0)
     with pytest.raises(InputError):

@@ -21,7 +21,8 @@ from hfmpc.common.reference import plan_state_at
 from hfmpc.common.runtime import Counters
 from hfmpc.services.validator.node import ValidatorNode
 from hfmpc.common.validate import ValidatorGeometry
-from test_planner_validator_process import ARENA, FIELD_ID, VEHICLE, Rig, field_file, wait_for  # noqa: F401
+from service_process import wait_for
+from test_planner_validator_process import ARENA, FIELD_ID, VEHICLE, Rig, field_file  # noqa: F401
 
 pytestmark = pytest.mark.process
 
@@ -75,8 +76,8 @@ class DyingValidator:
         self._poses.undeclare()
 
 
-def test_a_validator_killed_between_accepted_and_verdict_leaves_planner_and_vehicle_agreeing(field_file):
-    rig = Rig(field_file)
+def test_a_validator_killed_between_accepted_and_verdict_leaves_planner_and_vehicle_agreeing(field_file, tmp_path):
+    rig = Rig(field_file, tmp_path)
     validator = None
     try:
         rig.vehicle.start()
@@ -86,10 +87,10 @@ def test_a_validator_killed_between_accepted_and_verdict_leaves_planner_and_vehi
         rig.launch("planner", "--scene", str(ARENA), "--field-id", FIELD_ID, "--method", "hf")
         rig.wait_alive("planner")
         planner = rig.procs["planner"]
-        wait_for(lambda: validator.last_words is not None, 20.0, "the validator's death", [planner])
+        wait_for(lambda: validator.last_words is not None, "the validator's death", [planner], 20.0)
         last = validator.last_words
-        wait_for(lambda: sum(c.t0_ns > last.t0_ns for c in rig.candidates) >= 5, 5.0,
-                 "five candidates after the last accepted plan", [planner])
+        wait_for(lambda: sum(c.t0_ns > last.t0_ns for c in rig.candidates) >= 5,
+                 "five candidates after the last accepted plan", [planner], 5.0)
         after = [c for c in rig.candidates if c.t0_ns > last.t0_ns]
         # The vehicle flies `last`; every candidate the planner makes afterwards continues it exactly.
         assert all(c.x0_source == "reference" for c in after), [c.x0_source for c in after]
@@ -98,7 +99,7 @@ def test_a_validator_killed_between_accepted_and_verdict_leaves_planner_and_vehi
         previous = validator.published[-2]
         assert max(float(np.max(np.abs(c.x0 - plan_state_at(previous, c.t0_ns)))) for c in after[:1]) > 1e-6
         wait_for(lambda: rig.statuses and rig.planner_status().counters.get("accepted") == len(validator.published),
-                 3.0, "the planner to count every plan the vehicle got", [planner])
+                 "the planner to count every plan the vehicle got", [planner], 3.0)
         assert rig.vehicle.accepted_at_ns and len(rig.vehicle.accepted_at_ns) == len(validator.published)
     finally:
         if validator is not None:

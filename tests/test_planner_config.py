@@ -1,19 +1,8 @@
-"""PlannerConfig: paper Table I and docs/methods.md defaults; bad values name their field."""
+"""PlannerConfig: bad values name their field, cross-field rules, number normalisation."""
 import pytest
 
 from hfmpc.common.errors import InputError
 from hfmpc.services.planner.config import PlannerConfig
-
-
-def test_defaults_are_table_one_and_spec():
-    c = PlannerConfig()
-    assert (c.horizon_stages, c.dt_s, c.rate_hz, c.committed_stages) == (12, 0.05, 10.0, 2)
-    assert (c.q_par, c.q_perp, c.q_a, c.q_j, c.q_dj) == (8.0, 4.0, 0.15, 0.04, 0.12)
-    assert (c.q_vN, c.q_aN, c.q_pN) == (2.0, 0.5, 3.0)
-    assert (c.cruise_speed_mps, c.speed_floor_mps, c.terminal_ramp_m) == (0.95, 0.18, 0.75)
-    assert (c.trust_region_m, c.replan_threshold_m) == (0.3, 0.15)
-    assert 6 <= c.obstacle_slots <= 8
-    assert c.period_s == pytest.approx(0.1)
 
 
 @pytest.mark.parametrize("field, value", [

@@ -12,8 +12,8 @@ from hfmpc.common.geometry import box_distances, supporting_halfspace
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.scene import GoalRegion, Scene, Vehicle
 from hfmpc.services.planner.config import PlannerConfig
-from hfmpc.services.planner.core import (PlannerCore, box_support, hull_box_separation, select_initial_state,
-                                   shifted_jerks, stage_halfspaces)
+from hfmpc.services.planner.core import PlannerCore, select_initial_state, shifted_jerks
+from hfmpc.services.planner.halfspaces import box_support, hull_box_separation, stage_halfspaces
 from hfmpc.services.planner.polytope import inscribed_ball_polytope
 
 LIMITS = VehicleLimits()

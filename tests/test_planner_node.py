@@ -21,7 +21,7 @@ from hfmpc.services.field.build import build_field
 from hfmpc.common.field_client import FieldQueryError, FieldTimeout
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.episode import run_episode
-from hfmpc.services.planner.node import PlannerNode, PlannerNodeConfig, plan_digest
+from hfmpc.services.planner.node import PlannerNode, PlannerNodeConfig
 from hfmpc.services.validator.node import ValidatorNode
 from hfmpc.common.validate import ValidatorGeometry, validate
 
@@ -95,7 +95,7 @@ def first_plan(node: PlannerNode, scene, directions, now_ns: int = T_START_NS) -
 
 def follow(node: PlannerNode, now_ns: int) -> None:
     """A pose exactly on the node's reference at now_ns (perfect tracking)."""
-    state = node.reference.state_at(now_ns)
+    state = node.reference_state_at(now_ns)
     node.on_pose(pose(now_ns, state[0:3], state[3:6]))
 
 
@@ -294,7 +294,7 @@ def test_a_measured_deviation_beyond_the_threshold_replans_from_the_measurement(
     answer(node, first)
     now = T_START_NS + PERIOD_NS
     capture = now - 20_000_000
-    reference = node.reference.state_at(capture)
+    reference = node.reference_state_at(capture)
     for k, (offset_m, source) in enumerate(((0.14, "reference"), (0.16, "measured"))):
         node.on_pose(pose(capture + k, reference[0:3] + [0.0, offset_m, 0.0], reference[3:6]))
         candidate = node.cycle(now, directions)
@@ -370,7 +370,7 @@ def closed_loop(node: PlannerNode, scene, directions, cycles: int, *, lose_candi
         if node.reference.latest is None:
             measured = pose(now, scene.starts[0])
         else:
-            state = node.reference.state_at(now)
+            state = node.reference_state_at(now)
             offset = [0.0, 0.0, 0.2] if k == kick_at else [0.0, 0.0, 0.0]
             measured = pose(now, state[0:3] + offset, state[3:6])
         node.on_pose(measured)
@@ -398,7 +398,7 @@ def test_the_distributed_loop_reproduces_the_in_process_episode(node, scene, fie
     assert episode.report["success"] and episode.report["cycles"] == len(candidates)
     assert np.array_equal(committed, episode.trajectory.jerk)        # the same plans, bit for bit
     later = T_START_NS + 500 * PERIOD_NS
-    reached = node.reference.state_at(later)
+    reached = node.reference_state_at(later)
     assert np.linalg.norm(reached[0:3] - scene.goal.center) <= scene.goal.radius and np.all(reached[3:] == 0.0)
     node.on_pose(pose(later, reached[0:3]))
     assert node.cycle(later, directions) is None                     # mission over: no more candidates
@@ -459,7 +459,7 @@ def fly_cycles(node: PlannerNode, directions, *, prepare: bool, cycles: int = 8,
             node.prepare(now, directions)
         follow(node, now)
         if k == deviate_at:
-            state = node.reference.state_at(now)
+            state = node.reference_state_at(now)
             node.on_pose(pose(now + 1, state[0:3] + np.array([0.0, 0.25, 0.0]), state[3:6]))
         out.append(node.cycle(now, directions))
         answer(node, out[-1])
@@ -520,8 +520,8 @@ def test_a_plan_accepted_after_the_preparation_makes_it_stale(node, scene, direc
     assert node.prepare(later, directions)
     follow(node, later)
     late = dataclasses.replace(second, plan_id=second.plan_id + 100, t0_ns=second.t0_ns + STAGE_NS,
-                               x0=node.reference.state_at(second.t0_ns + STAGE_NS))
-    node._sent[late.plan_id] = plan_digest(late)     # as if it had been one of ours: its record comes late
+                               x0=node.reference_state_at(second.t0_ns + STAGE_NS))
+    node._ledger.add(late, index=node._plans_made)     # as if it had been one of ours: its record comes late
     node.on_accepted(late)
     node.cycle(later, directions)
     assert counters.get("prepared_misses") == 1
@@ -545,7 +545,7 @@ def test_nothing_is_prepared_when_the_next_start_is_not_foreseeable(node, scene,
     first = first_plan(node, scene, directions)
     answer(node, first)
     now = T_START_NS + PERIOD_NS
-    state = node.reference.state_at(now)
+    state = node.reference_state_at(now)
     node.on_pose(pose(now - 1, state[0:3] + np.array([0.0, 0.25, 0.0]), state[3:6]))
     assert not node.prepare(now, directions)        # the latest pose already asks for a measured replan
 

@@ -11,8 +11,9 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.polytope import inscribed_ball_polytope
-from hfmpc.services.planner.qp import (HfMpcQp, QpInputs, goal_distances, objective_reference, speed_targets,
-                                 terminal_position_weight)
+from hfmpc.services.planner.objective import (goal_distances, objective_reference, speed_targets,
+                                        terminal_position_weight)
+from hfmpc.services.planner.qp import HfMpcQp, QpInputs
 
 N, K = 12, PlannerConfig().obstacle_slots
 HUGE = 1e9

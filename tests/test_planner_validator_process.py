@@ -6,7 +6,6 @@ says so, the vehicle finishes the last horizon and holds; a new validator resume
 hostile payloads and a goal for an unserved field are counted and dropped, and every process exits cleanly."""
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
@@ -27,27 +26,20 @@ from hfmpc.common.scene import load_scene
 from hfmpc.common.trajectory import Segments
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import save_field
-from loopback import free_endpoint
+from loopback import free_endpoint, listening_session
+from service_process import REPO, ServiceProcess, wait_for
 
 pytestmark = pytest.mark.process
 
-REPO = Path(__file__).resolve().parents[1]
 ARENA = REPO / "scenes" / "arena.toml"
 VEHICLE = "cf1"
 FIELD_ID = "arena-hf"
 POSE_PERIOD_S = 0.01
 # A verdict that has reached the test may still be leaving the validator for the planner (its own link, flushed
-# by another thread); this long after it, it has. The validator's next candidate is still >= 45 ms away.
+# by another thread); this long after it, it has. The validator's next candidate is still >= 45 ms away. A margin,
+# not a wait for an event: the planner shows that it got the verdict only in its next candidate, and by then the
+# validator is at work on that one.
 VERDICT_DELIVERY_S = 0.02
-
-
-def wait_for(predicate, timeout_s: float, what: str, processes=()) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        for proc in processes:
-            assert proc.poll() is None, f"{proc.args[2]} exited: {proc.communicate()}"
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
 
 
 class FakeVehicle:
@@ -103,16 +95,14 @@ class Rig:
     """The test's listening session, the fake vehicle and the service processes, each listening on its own port
     and connected to everything started before it."""
 
-    def __init__(self, field_file: Path):
+    def __init__(self, field_file: Path, log_dir: Path):
         self.scene = load_scene(ARENA)
         self.endpoint = free_endpoint()
-        config = zenoh.Config()
-        config.insert_json5("mode", '"peer"')
-        config.insert_json5("scouting/multicast/enabled", "false")
-        config.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
-        self.session = zenoh.open(config)
+        self.session = listening_session(self.endpoint)
         self.endpoints = {"test": self.endpoint}
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.log_dir = log_dir
+        self.procs: dict[str, ServiceProcess] = {}     # the newest of each service
+        self._started: list[ServiceProcess] = []
         self.alive: dict[str, bool] = {}
         self.verdicts: list[Verdict] = []
         self.verdict_arrived = threading.Event()
@@ -148,21 +138,22 @@ class Rig:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         self.alive[str(sample.key_expr).split("/")[2]] = sample.kind == zenoh.SampleKind.PUT
 
-    def launch(self, service: str, *flags: str) -> subprocess.Popen:
+    def launch(self, service: str, *flags: str) -> ServiceProcess:
         listen = free_endpoint()
         connect = sum((["--connect", e] for name, e in self.endpoints.items() if name != service), [])
-        proc = subprocess.Popen([sys.executable, "-m", f"hfmpc.services.{service}", *flags, "--listen", listen, *connect,
-                                 "--vehicle", VEHICLE, "--log-level", "warning"],
-                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        nth = 1 + sum(p.name == service for p in self._started)
+        proc = ServiceProcess(service, [*flags, "--listen", listen, *connect, "--vehicle", VEHICLE,
+                                        "--log-level", "warning"], self.log_dir / f"{service}-{nth}.log")
+        self._started.append(proc)
         self.endpoints[service] = listen
         self.procs[service] = proc
         return proc
 
-    def launch_validator(self) -> subprocess.Popen:
+    def launch_validator(self) -> ServiceProcess:
         return self.launch("validator", "--scene", str(ARENA))
 
-    def wait_alive(self, *services: str, timeout_s: float = 30.0) -> None:
-        wait_for(lambda: all(self.alive.get(s) for s in services), timeout_s, f"{services} alive",
+    def wait_alive(self, *services: str) -> None:
+        wait_for(lambda: all(self.alive.get(s) for s in services), f"the liveliness of {', '.join(services)}",
                  [self.procs[s] for s in services])
 
     def planner_status(self) -> Status:
@@ -170,10 +161,8 @@ class Rig:
 
     def close(self) -> None:
         self.vehicle.stop()
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.kill()
-            proc.communicate()
+        for proc in self._started:
+            proc.close()
         for declared in self._declared:
             declared.undeclare()
         self.session.close()
@@ -187,8 +176,8 @@ def field_file(tmp_path_factory) -> Path:
 
 
 @pytest.fixture
-def rig(field_file):
-    running = Rig(field_file)
+def rig(field_file, tmp_path):
+    running = Rig(field_file, tmp_path)
     try:
         yield running
     finally:
@@ -207,7 +196,7 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     planner = rig.procs["planner"]
 
     # flying: plans are accepted at the cycle rate
-    wait_for(lambda: len(rig.vehicle.accepted_at_ns) >= 20, 15.0, "20 accepted plans", [planner])
+    wait_for(lambda: len(rig.vehicle.accepted_at_ns) >= 20, "20 accepted plans", [planner], 15.0)
     position, _ = rig.vehicle.state(time.time_ns())
     assert np.linalg.norm(position - rig.scene.starts[0]) > 0.3          # it moved
 
@@ -219,23 +208,26 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     rig.verdict_arrived.clear()
     assert rig.verdict_arrived.wait(2.0), "no verdict while flying"
     time.sleep(VERDICT_DELIVERY_S)
-    rig.procs["validator"].kill()
+    rig.procs["validator"].send_signal(signal.SIGKILL)
     killed_ns = time.time_ns()
     rig.procs["validator"].wait(5.0)
     accepted_before_kill = len(rig.vehicle.accepted_at_ns)
-    time.sleep(2.0)          # the last horizon (<= 0.6 s) and its braking tail (~0.8-1.1 s) run out
+
+    def holding() -> bool:
+        """The last horizon (<= 0.6 s) and its braking tail (~0.8-1.1 s) have run out, and a periodic planner
+        Status (1 s after the one on the change to degraded) has reported the cycles since the kill."""
+        _, velocity = rig.vehicle.state(time.time_ns())
+        return bool(np.all(velocity == 0.0)) and rig.planner_status().stamp_ns > killed_ns + 1_000_000_000
+    wait_for(holding, "the vehicle at rest and a planner Status a second after the kill", [planner], 2.0)
     assert all(t <= killed_ns + 50_000_000 for t in rig.vehicle.accepted_at_ns)
-    assert planner.poll() is None
+    assert planner.alive()
     during = rig.planner_status()
     flown = len(rig.vehicle.accepted_at_ns)
     assert during.counters["accepted"] == flown, f"the vehicle got {flown} plans: a verdict was lost in the kill"
-    assert during.stamp_ns > killed_ns + 500_000_000
     assert during.counters["cycles"] - before_kill.counters["cycles"] >= 10
     assert during.counters["candidates"] > before_kill.counters["candidates"]
     assert during.counters["unanswered"] - before_kill.counters["unanswered"] >= 5
     assert during.state == "degraded" and "validator silent" in during.fault
-    _, velocity = rig.vehicle.state(time.time_ns())
-    assert np.all(velocity == 0.0)           # the last horizon and its braking tail are over: holding at rest
 
     # a new validator: the mission resumes from the held reference and reaches the goal
     rig.launch_validator()
@@ -246,7 +238,7 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
         position, _ = rig.vehicle.state(time.time_ns())
         done = rig.statuses and rig.planner_status().counters.get("missions_completed", 0) >= 1
         return bool(done) and np.linalg.norm(position - goal.center) <= goal.radius
-    wait_for(arrived, 25.0, "the goal", [planner])
+    wait_for(arrived, "the goal", [planner], 25.0)
     assert len(rig.vehicle.accepted_at_ns) > accepted_before_kill + 10
 
     # every candidate passes; only one that reached the validator too late may be refused as stale (a loaded host)
@@ -261,8 +253,8 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     sources = [c.x0_source for c in rig.candidates]
     assert set(sources[:first + 1]) == {"measured"} and set(sources[first + 1:]) == {"reference"}
     # the planner has counted every accepted plan (a verdict that missed its cycle is counted at a later one)
-    wait_for(lambda: rig.planner_status().counters["accepted"] == len(rig.vehicle.accepted_at_ns), 3.0,
-             "the planner to count every accepted plan", [planner])
+    wait_for(lambda: rig.planner_status().counters["accepted"] == len(rig.vehicle.accepted_at_ns),
+             "the planner to count every accepted plan", [planner], 3.0)
     final = rig.planner_status()
     assert final.counters["rejected"] == len(late) and final.state == "ok"
 
@@ -275,18 +267,18 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     for field_id in ("unserved", "no/key"):
         rig.session.put(f"hfmpc/{VEHICLE}/mission/goal", encode(Goal(
             stamp_ns=time.time_ns(), seq=0, center_m=np.array([1.4, -1.4, 1.0]), radius_m=0.25, field_id=field_id)))
-    wait_for(lambda: any(v.plan_id == 123 and v.failed == ("well_formed",) for v in rig.verdicts), 5.0,
-             "the well_formed rejection", [planner])
+    wait_for(lambda: any(v.plan_id == 123 and v.failed == ("well_formed",) for v in rig.verdicts),
+             "the well_formed rejection", [planner], 5.0)
     # (the bad pose may never be read: the pose channel keeps only the newest sample, and poses come at 100 Hz)
     # (two goals in one cycle: the newer is judged, the older superseded; apart, each is judged)
     wait_for(lambda: rig.planner_status().counters.get("malformed", 0) >= 1
              and rig.planner_status().counters.get("goals_rejected", 0) >= 1
              and rig.planner_status().counters.get("goals_rejected", 0)
              + rig.planner_status().counters.get("goals_superseded", 0) == 2
-             and rig.planner_status().counters.get("unknown_verdicts") == 1, 5.0, "the planner's counts", [planner])
+             and rig.planner_status().counters.get("unknown_verdicts") == 1, "the planner's counts", [planner], 5.0)
     # two candidates, and the pose if it was read (the validator takes the newest pose when a candidate comes)
-    wait_for(lambda: rig.validator_statuses and rig.validator_statuses[-1].counters["malformed"] in (2, 3), 5.0,
-             "the validator's counts", [rig.procs["validator"]])
+    wait_for(lambda: rig.validator_statuses and rig.validator_statuses[-1].counters["malformed"] in (2, 3),
+             "the validator's counts", [rig.procs["validator"]], 5.0)
     assert rig.undecodable == {"Trajectory": 2, "Verdict": 1}
 
     # clean exits
@@ -294,8 +286,8 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     for service in ("validator", "field"):
         rig.procs[service].send_signal(signal.SIGTERM)
     for service, proc in rig.procs.items():
-        code = proc.wait(timeout=10.0)
-        assert code == 0, (service, proc.communicate())
+        code = proc.wait(timeout_s=10.0)
+        assert code == 0, (service, proc.output())
     print(f"start-up {t_alive - t_start:.1f} s, whole run {time.monotonic() - t_start:.1f} s, "
           f"{len(rig.vehicle.accepted_at_ns)} plans accepted, planner counters {final.counters}")
 
@@ -318,7 +310,8 @@ def test_a_planner_whose_field_is_of_the_other_method_exits_2(rig):
     rig.launch("field", "--field", f"{FIELD_ID}={rig.field_file}")
     rig.wait_alive("field")
     planner = rig.launch("planner", "--scene", str(ARENA), "--field-id", FIELD_ID, "--method", "dijkstra")
-    _out, err = planner.communicate(timeout=60)
-    assert planner.returncode == 2, err
+    code = planner.wait(timeout_s=60)
+    err = planner.output()
+    assert code == 2, err
     last = err.strip().splitlines()[-1]
     assert last.startswith("planner: error: field_id=") and FIELD_ID in last and "harmonic field" in last, last

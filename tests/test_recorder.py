@@ -9,14 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove.messages import PoseInFrame, SceneUpdate
 from mcap.reader import make_reader
 
 from hfmpc.common import messages as m
 from hfmpc.common.errors import InputError
 from hfmpc.common.mcap_log import channels, is_complete, read_messages, topic_rates
 from hfmpc.common.scene import load_scene
-from hfmpc.common import foxglove_schemas as fx
 from hfmpc.services.recorder.recorder import MAX_KEYED_COUNTERS, McapRecorder
+from foxglove_decode import decoder, xyz
 from scene_texts import UNIT_SCENE
 
 T0_NS = 1_700_000_000_000_000_000   # a wall-clock epoch for the synthetic flights
@@ -175,21 +176,23 @@ def test_channels_and_schemas_are_the_documented_layout(tmp_path, scene):
                     "hfmpc/cf1/planner/candidate": "hfmpc.Trajectory", "hfmpc/cf1/validator/verdict": "hfmpc.Verdict",
                     "hfmpc/cf1/validator/accepted": "hfmpc.Trajectory", "hfmpc/cf1/planner/status": "hfmpc.Status",
                     "hfmpc/cf1/mission/goal": "hfmpc.Goal", "hfmpc/other/raw": ""}
-    viz_expected = {"viz/scene": fx.SCENE_UPDATE, "viz/cf1/vehicle": fx.POSE_IN_FRAME,
-                    "viz/cf1/executed_path": fx.SCENE_UPDATE, "viz/cf1/planned_path": fx.SCENE_UPDATE,
-                    "viz/cf1/goal": fx.SCENE_UPDATE, "liveliness": "hfmpc.LivelinessChange"}
-    assert set(found) == set(raw_expected) | set(viz_expected)
+    viz_expected = {"viz/scene": SceneUpdate, "viz/cf1/vehicle": PoseInFrame, "viz/cf1/executed_path": SceneUpdate,
+                    "viz/cf1/planned_path": SceneUpdate, "viz/cf1/goal": SceneUpdate}
+    assert set(found) == set(raw_expected) | set(viz_expected) | {"liveliness"}
     for topic, schema in raw_expected.items():
         info = found[topic]
         assert (info.message_encoding, info.schema_name, info.schema_encoding, info.schema_data) == (
             "msgpack", schema, "", b"")
-    for topic, schema in viz_expected.items():
+    for topic, message in viz_expected.items():
         info = found[topic]
-        assert (info.message_encoding, info.schema_name, info.schema_encoding) == ("json", schema, "jsonschema")
-        text = json.loads(info.schema_data)
-        assert text["title"] == schema
-        if schema in fx.SCHEMAS:
-            assert text == fx.SCHEMAS[schema]
+        name = f"foxglove.{message.__name__}"
+        assert (info.message_encoding, info.schema_name, info.schema_encoding) == ("protobuf", name, "protobuf")
+        assert info.schema_data == message.get_schema().data      # the SDK's FileDescriptorSet, as it is
+        assert decoder(name, info.schema_data)(b"").DESCRIPTOR.full_name == name
+    liveliness = found["liveliness"]
+    assert (liveliness.message_encoding, liveliness.schema_name, liveliness.schema_encoding) == (
+        "json", "hfmpc.LivelinessChange", "jsonschema")
+    assert json.loads(liveliness.schema_data)["title"] == "hfmpc.LivelinessChange"
 
 
 def test_the_scene_is_written_once_at_start(tmp_path, scene):
@@ -200,17 +203,16 @@ def test_the_scene_is_written_once_at_start(tmp_path, scene):
     records = list(read_messages(path))
     scene_msgs = [r for r in records if r.topic == "viz/scene"]
     assert len(scene_msgs) == 1 and records[0].topic == "viz/scene" and scene_msgs[0].log_time_ns == T0_NS - 5
-    entities = {e["id"]: e for e in scene_msgs[0].value["entities"]}
+    entities = {e.id: e for e in scene_msgs[0].value.entities}
     assert set(entities) == {"obstacles", "workspace", "goal"}
-    cubes = entities["obstacles"]["cubes"]
+    cubes = entities["obstacles"].cubes
     assert len(cubes) == len(scene.obstacles_lo) == 2
     for cube, lo, hi in zip(cubes, scene.obstacles_lo, scene.obstacles_hi):
-        assert [cube["pose"]["position"][a] for a in "xyz"] == pytest.approx((lo + hi) / 2)
-        assert [cube["size"][a] for a in "xyz"] == pytest.approx(hi - lo)
-    sphere = entities["goal"]["spheres"][0]
-    assert [sphere["pose"]["position"][a] for a in "xyz"] == pytest.approx(scene.goal.center)
-    diameter = 2 * scene.goal.radius
-    assert sphere["size"] == pytest.approx({"x": diameter, "y": diameter, "z": diameter})
+        assert xyz(cube.pose.position) == pytest.approx((lo + hi) / 2)
+        assert xyz(cube.size) == pytest.approx(hi - lo)
+    sphere = entities["goal"].spheres[0]
+    assert xyz(sphere.pose.position) == pytest.approx(scene.goal.center)
+    assert xyz(sphere.size) == pytest.approx([2 * scene.goal.radius] * 3)
     with open(path, "rb") as f:
         meta = list(make_reader(f).iter_metadata())
     assert meta[0].name == "hfmpc.scene" and meta[0].metadata["content_hash"] == scene.content_hash

@@ -17,8 +17,8 @@ from hfmpc.common.runtime import RateLoop
 from scene_texts import UNIT_SCENE as SCENE
 from test_recorder import goal, plan, pose, setpoint, status, verdict
 from loopback import free_endpoint, listening_session
+from service_process import REPO, ServiceProcess, wait_for
 
-REPO = Path(__file__).resolve().parents[1]
 PUBLISHED_HZ = {"hfmpc/cf1/mocap/pose": 100.0, "hfmpc/cf1/crazyflie/setpoint": 100.0,
                 "hfmpc/cf1/planner/candidate": 10.0, "hfmpc/cf1/validator/verdict": 10.0,
                 "hfmpc/cf1/validator/accepted": 10.0, "hfmpc/cf1/planner/status": 2.0}
@@ -36,23 +36,29 @@ class RecorderProcess:
         self._status_sub = self.session.declare_subscriber(
             "hfmpc/cf1/recorder/status",
             lambda s: self.statuses.append(m.decode(s.payload.to_bytes(), m.Status)))
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hfmpc.services.recorder", "--out", str(out), "--connect", endpoint,
-             "--log-level", "warning", *(["--scene", str(scene)] if scene else [])],
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = ServiceProcess(
+            "recorder", ["--out", str(out), "--connect", endpoint, "--log-level", "warning",
+                         *(["--scene", str(scene)] if scene else [])], out.with_suffix(".log"))
 
-    def wait_recording(self, timeout_s: float = 30.0) -> None:
+    def wait_recording(self) -> None:
         """Until the first Status "ok": the recorder has declared its subscribers."""
-        deadline = time.monotonic() + timeout_s
-        while not any(s.state == "ok" for s in self.statuses):
-            assert self.proc.poll() is None, self.proc.communicate()
-            assert time.monotonic() < deadline, "the recorder never reported ok"
-            time.sleep(0.02)
+        self.proc.wait_for(lambda: any(s.state == "ok" for s in self.statuses), "the recorder's first ok Status")
+
+    def wait_recorded(self, sent: list[tuple[str, m.Message | bytes]]) -> None:
+        """Until a Status counts every message of `sent` on its key: the recorder has them all."""
+        expected = {key: sum(k == key for k, _ in sent) for key, _ in sent}
+        self.proc.wait_for(lambda: bool(self.statuses) and all(
+            self.statuses[-1].counters.get(key, 0) == n for key, n in expected.items()),
+            "a Status counting everything sent", timeout_s=10.0)
+
+    def stopping_status(self) -> m.Status:
+        """The last Status, "stopping", once it has come (the process is gone by then, the message maybe not)."""
+        wait_for(lambda: bool(self.statuses) and self.statuses[-1].state == "stopping", "the stopping Status", [],
+                 timeout_s=5.0)
+        return self.statuses[-1]
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.communicate()
+        self.proc.close()
         self.session.close()
 
 
@@ -101,12 +107,11 @@ def test_sigterm_leaves_a_complete_log_of_everything_at_its_rate(tmp_path, scene
     try:
         recorder.wait_recording()
         sent = publish_flight(recorder.session, seconds=2.2)
-        time.sleep(1.2)        # one more 1 Hz status, with the counts of everything sent
-        recorder.proc.send_signal(signal.SIGTERM)
-        code = recorder.proc.wait(timeout=15.0)     # a hang guard, not a performance assertion
-        _out, err = recorder.proc.communicate()
+        recorder.wait_recorded(sent)
+        code = recorder.proc.stop(timeout_s=15.0)     # a hang guard, not a performance assertion
+        err = recorder.proc.output()
         assert code == 0, err
-        last_status = recorder.statuses[-1]
+        last_status = recorder.stopping_status()
     finally:
         recorder.close()
     path = recorder.out
@@ -128,7 +133,6 @@ def test_sigterm_leaves_a_complete_log_of_everything_at_its_rate(tmp_path, scene
     assert {"viz/scene", "viz/cf1/planned_path", "viz/cf1/executed_path", "viz/cf1/goal"} <= set(channels(path))
     # Status reports the counts (the final "stopping" one went out after the subscriber saw everything)
     counters = last_status.counters
-    assert last_status.state == "stopping"
     assert counters["hfmpc/cf1/mocap/pose"] == sum(k == "hfmpc/cf1/mocap/pose" for k, _ in sent)
     assert counters["malformed"] == 1 and counters["hfmpc/cf1/mission/goal"] == 2
     assert counters.get("queue_dropped", 0) == 0
@@ -141,9 +145,8 @@ def test_sigint_finishes_the_file_too(tmp_path):
     try:
         recorder.wait_recording()
         recorder.proc.send_signal(signal.SIGINT)
-        code = recorder.proc.wait(timeout=15.0)
-        _out, err = recorder.proc.communicate()
-        assert code == 0, err
+        code = recorder.proc.wait(timeout_s=15.0)
+        assert code == 0, recorder.proc.output()
     finally:
         recorder.close()
     assert is_complete(recorder.out)
@@ -158,8 +161,8 @@ def test_kill_9_leaves_a_readable_log_missing_at_most_a_second(tmp_path):
         recorder.wait_recording()
         sent = publish_flight(recorder.session, seconds=2.0)
         kill_ns = time.time_ns()
-        recorder.proc.kill()
-        assert recorder.proc.wait(timeout=10.0) == -signal.SIGKILL
+        recorder.proc.send_signal(signal.SIGKILL)
+        assert recorder.proc.wait(timeout_s=10.0) == -signal.SIGKILL
     finally:
         recorder.close()
     path = recorder.out

@@ -1,6 +1,7 @@
 """The executing reference (`hfmpc.common.reference`): `plan_state_at` against the closed-form polynomials, the braking
-tail and then the hold at rest after the horizon, and exactness at stage boundaries; `ReferenceHistory` following each plan until the next
-starts, holding, and forgetting old plans."""
+tail and then the hold at rest after the horizon, and exactness at stage boundaries; `ExecutingReference` following
+each plan until the next starts, braking, holding, cutting spans and forgetting old plans (its streamed modes:
+test_crazyflie_buffer.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,7 +11,7 @@ from hfmpc.common import dynamics
 from hfmpc.common.braking import braking_tail
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import Trajectory
-from hfmpc.common.reference import ReferenceHistory, plan_state_at
+from hfmpc.common.reference import ExecutingReference, plan_state_at
 
 EPOCH_NS = 1_700_000_000_000_000_000
 DT_S = 0.05
@@ -91,39 +92,62 @@ def test_plan_state_at_is_the_rolled_out_state_itself_at_stage_boundaries():
         assert np.array_equal(plan_state_at(trajectory, EPOCH_NS + k * STAGE_NS), state_after(trajectory, k)), k
 
 
-# ---------------------------------------------------------------------------------------------------- ReferenceHistory
+# ------------------------------------------------------------------------------------------------ ExecutingReference
 
-def test_reference_history_segments_follow_each_plan_until_the_next_starts():
+def test_the_reference_follows_each_plan_until_the_next_starts_then_brakes_and_holds():
     def short(plan_id, t0_ns, x0, jerk):
         return plan(plan_id, t0_ns, x0, np.tile(jerk, (4, 1)))
-    history = ReferenceHistory(keep_s=2.0)
+    reference = ExecutingReference(keep_s=2.0)
     a = short(1, EPOCH_NS, at_rest([0.0, 0.0, 1.0]), [1.0, 0.0, 0.0])
-    history.accept(a)
+    reference.accept(a)
+    assert reference.epoch_ns == EPOCH_NS                           # the epoch of the first plan
     b = short(2, EPOCH_NS + 2 * STAGE_NS, state_after(a, 2), [-1.0, 0.0, 0.0])
-    history.accept(b)
+    reference.accept(b)
+    assert reference.latest is b
     tail = braking_tail(state_after(b, 4))
     assert 2 * tail.stage_s < 0.1                                   # b ends slow: the tail is over before 0.4 s
-    segments = history.segments(EPOCH_NS, EPOCH_NS + 8 * STAGE_NS, EPOCH_NS)
+    segments = reference.segments(0.0, 0.4)
     assert np.allclose(segments.jerk[:, 0], [1.0, 1.0, -1.0, -1.0, -1.0, -1.0, *tail.jerks[:, 0], 0.0])
     assert segments.start_s == 0.0 and segments.end_s == pytest.approx(0.4, abs=1e-12)   # a, b, brake, hold
     assert segments.is_continuous(1e-12)
     assert np.array_equal(segments.x0[-1], at_rest(tail.rest_position_m))
-    assert np.array_equal(history.jerk_before(EPOCH_NS + STAGE_NS), [1.0, 0.0, 0.0])
-    assert np.array_equal(history.jerk_before(EPOCH_NS + 3 * STAGE_NS), [-1.0, 0.0, 0.0])
-    assert np.array_equal(history.jerk_before(EPOCH_NS + 6 * STAGE_NS + round(tail.stage_s * 5e8)), tail.jerks[0])
-    assert np.array_equal(history.jerk_before(EPOCH_NS + 8 * STAGE_NS), np.zeros(3))
-    assert np.array_equal(history.state_at(EPOCH_NS - 1), at_rest([0.0, 0.0, 1.0]))   # before: the start
+    whole_stages = np.concatenate([dynamics.rollout(a.x0, a.jerk_mps3, DT_S)[:2],
+                                   dynamics.rollout(b.x0, b.jerk_mps3, DT_S)[:4]])
+    assert np.array_equal(segments.x0[:6], whole_stages) and np.array_equal(segments.dt_s[:6], np.full(6, DT_S))
+    assert np.array_equal(reference.jerk_before(0.05), [1.0, 0.0, 0.0])
+    assert np.array_equal(reference.jerk_before(0.15), [-1.0, 0.0, 0.0])
+    assert np.array_equal(reference.jerk_before(0.3 + 0.5 * tail.stage_s), tail.jerks[0])
+    assert np.array_equal(reference.jerk_before(0.4), np.zeros(3))
+    assert np.array_equal(reference.plan_future(0.2), b.jerk_mps3[2:])
+    assert len(reference.plan_future(0.4)) == 0
+    assert np.array_equal(reference.state_at(-0.01), at_rest([0.0, 0.0, 1.0]))   # before: the start at rest
     with pytest.raises(InputError):
-        history.accept(short(3, EPOCH_NS + STAGE_NS, state_after(a, 1), [0.0, 0.0, 0.0]))
+        reference.accept(short(3, EPOCH_NS + STAGE_NS, state_after(a, 1), [0.0, 0.0, 0.0]))
     for k in range(3, 50):        # the oldest plans are dropped once 2 s of newer ones exist
-        history.accept(short(k, EPOCH_NS + 2 * k * STAGE_NS, at_rest([0.0, 0.0, 1.0]), [0.0, 0.0, 0.0]))
-    assert history.start_ns > EPOCH_NS
+        newer = short(k, EPOCH_NS + 2 * k * STAGE_NS, at_rest([0.0, 0.0, 1.0]), [0.0, 0.0, 0.0])
+        reference.accept(newer)
+        reference.prune(reference.seconds(newer.t0_ns))
+    assert reference.start_s > 0.0
     with pytest.raises(InputError) as raised:
-        history.state_at(EPOCH_NS)
+        reference.state_at(0.0)
     assert "older than the kept reference" in str(raised.value)
 
 
-def test_reference_history_refuses_a_bad_keep():
+def test_a_span_cut_inside_a_stage_starts_in_the_reference_state_there():
+    trajectory = plan(1, EPOCH_NS, [0.1, -0.2, 1.0, 0.3, 0.0, -0.1, 0.5, 0.2, 0.0], gentle_jerks())
+    reference = ExecutingReference(EPOCH_NS)
+    reference.accept(trajectory)
+    span = reference.segments(0.07, 0.23)
+    assert span.start_s == 0.07 and span.end_s == pytest.approx(0.23, abs=1e-15) and len(span) == 4
+    for t_s in (0.07, 0.1, 0.2, 0.23):
+        assert np.allclose(np.concatenate(span.sample(t_s)[:3]), analytic_state(trajectory.x0, gentle_jerks(), t_s),
+                           rtol=0.0, atol=1e-12), t_s
+
+
+def test_the_reference_refuses_bad_settings():
     with pytest.raises(InputError) as raised:
-        ReferenceHistory(keep_s=0.0)
+        ExecutingReference(keep_s=0.0)
     assert raised.value.field == "keep_s"
+    with pytest.raises(InputError) as raised:
+        ExecutingReference(EPOCH_NS).state_at(0.0)          # nothing accepted, no hold given
+    assert raised.value.field == "reference"

@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from hfmpc.common.topics import alive_key, field_info_key, render, status_key
-from router_rig import SETTLE_S, Inbox, open_client, open_router, wait_for
+from router_rig import PROBE_VEHICLE, QUIET_S, Inbox, knows_subscriber, open_client, open_router, routed, wait_for
 from loopback import free_endpoint
 
 V = "cf1"
@@ -53,14 +53,16 @@ def test_a_viz_put_on_command_keys_never_reaches_subscribers(clients):
     accepted_pub = clients("validator").declare_publisher(ACCEPTED)
     setpoint_pub = clients("crazyflie").declare_publisher(SETPOINT)
     viz = clients("viz")
-    time.sleep(SETTLE_S)
+    assert routed(accepted_pub.put, (recorder, ACCEPTED), (streamer, ACCEPTED))
+    assert routed(setpoint_pub.put, (recorder, SETPOINT))
+    assert knows_subscriber(viz, ACCEPTED) and knows_subscriber(viz, SETPOINT)
     viz.put(ACCEPTED, b"forged plan")
     viz.put(SETPOINT, b"forged setpoint")
     viz.declare_publisher(ACCEPTED).put(b"forged plan via a publisher")
     accepted_pub.put(b"validated plan")
     setpoint_pub.put(b"streamed setpoint")
     assert wait_for(lambda: recorder.get(ACCEPTED) and recorder.get(SETPOINT) and streamer.get(ACCEPTED))
-    time.sleep(SETTLE_S)
+    time.sleep(QUIET_S)     # a forged message would have arrived by now
     assert recorder.get(ACCEPTED) == [b"validated plan"]
     assert recorder.get(SETPOINT) == [b"streamed setpoint"]
     assert streamer.get(ACCEPTED) == [b"validated plan"]
@@ -71,17 +73,19 @@ def test_a_viz_put_on_command_keys_never_reaches_subscribers(clients):
 def test_services_put_only_their_own_keys(clients):
     recorder = Inbox()
     sub = clients("recorder").declare_subscriber("hfmpc/**", recorder)
-    time.sleep(SETTLE_S)
     planner, validator = clients("planner"), clients("validator")
+    candidate = render("candidate", vehicle=V)
+    assert routed(lambda payload: planner.put(candidate, payload), (recorder, candidate))
+    assert routed(lambda payload: validator.put(ACCEPTED, payload), (recorder, ACCEPTED))
     planner.put(ACCEPTED, b"planner bypassing the validator")
     planner.put(status_key(V, "validator"), b"planner posing as the validator")
     planner.put(GOAL, b"planner sending itself a goal")
-    planner.put(render("candidate", vehicle=V), b"candidate")
+    planner.put(candidate, b"candidate")
     planner.put(status_key(V, "planner"), b"planner status")
     validator.put(ACCEPTED, b"validated")
     assert wait_for(lambda: len(recorder.received) >= 3)
-    time.sleep(SETTLE_S)
-    assert recorder.received == {render("candidate", vehicle=V): [b"candidate"],
+    time.sleep(QUIET_S)     # a denied put would have arrived by now
+    assert recorder.received == {candidate: [b"candidate"],
                                  status_key(V, "planner"): [b"planner status"], ACCEPTED: [b"validated"]}
     sub.undeclare()
 
@@ -89,12 +93,13 @@ def test_services_put_only_their_own_keys(clients):
 def test_only_the_operator_sends_goals(clients):
     goals = Inbox()
     sub = clients("planner").declare_subscriber(GOAL, goals)
-    time.sleep(SETTLE_S)
+    assert routed(lambda payload: clients("operator").put(GOAL, payload), (goals, GOAL))
+    assert knows_subscriber(clients("viz"), GOAL) and knows_subscriber(clients("crazyflie"), GOAL)
     clients("viz").put(GOAL, b"viz goal")
     clients("crazyflie").put(GOAL, b"streamer goal")
     clients("operator").put(GOAL, b"operator goal")
     assert wait_for(lambda: goals.get(GOAL))
-    time.sleep(SETTLE_S)
+    time.sleep(QUIET_S)     # a denied goal would have arrived by now
     assert goals.get(GOAL) == [b"operator goal"]
     sub.undeclare()
 
@@ -106,8 +111,7 @@ def _replies(session: zenoh.Session, key: str) -> list[bytes]:
 def test_field_queries_by_the_planner_and_viz_but_not_by_the_validator(clients):
     key = field_info_key("main")
     queryable = clients("field").declare_queryable(key, lambda q: q.reply(key, b"info"))
-    time.sleep(SETTLE_S)
-    assert _replies(clients("planner"), key) == [b"info"]
+    assert wait_for(lambda: _replies(clients("planner"), key) == [b"info"])     # asked again until the route exists
     assert _replies(clients("viz"), key) == [b"info"]
     assert _replies(clients("validator"), key) == []
     queryable.undeclare()
@@ -116,12 +120,15 @@ def test_field_queries_by_the_planner_and_viz_but_not_by_the_validator(clients):
 def test_liveliness_tokens_of_services_are_seen_and_a_viz_token_is_not(clients):
     seen = Inbox()
     sub = clients("operator").liveliness().declare_subscriber("hfmpc/**", seen, history=True)
-    time.sleep(SETTLE_S)
+    probe = alive_key(PROBE_VEHICLE, "recorder")
+    probe_token = clients("recorder").liveliness().declare_token(probe)
+    assert wait_for(lambda: seen.probed(probe))     # the subscriber is live: the tokens below arrive as news
+    probe_token.undeclare()
     tokens = [clients("planner").liveliness().declare_token(alive_key(V, "planner")),
               clients("viz").liveliness().declare_token(alive_key(V, "viz")),
               clients("planner").liveliness().declare_token(alive_key(V, "validator"))]
     assert wait_for(lambda: seen.get(alive_key(V, "planner")))
-    time.sleep(SETTLE_S)
+    time.sleep(QUIET_S)     # a denied token would have arrived by now
     assert set(seen.received) == {alive_key(V, "planner")}
     late = Inbox()      # history: a subscriber declared after the token still learns of it
     late_sub = clients("recorder").liveliness().declare_subscriber("hfmpc/**", late, history=True)

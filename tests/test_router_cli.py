@@ -3,16 +3,14 @@ process listens (ready file), lets a client of a role in, and exits 0 on SIGTERM
 from __future__ import annotations
 
 import argparse
-import signal
-import subprocess
-import sys
 
 import pytest
 import zenoh
 
 from hfmpc.common.errors import InputError
 from loopback import free_endpoint
-from router_rig import DEPLOY, REPO, open_client, wait_for
+from router_rig import DEPLOY, open_client
+from service_process import ServiceProcess
 from hfmpc.services.router.cli import add_arguments, run
 from hfmpc.services.router.router import DICTIONARY_KEY, router_config
 
@@ -51,19 +49,11 @@ def test_the_dictionary_is_found_next_to_the_profile_and_can_be_replaced(tmp_pat
 def test_router_process_serves_clients_and_stops_cleanly_on_sigterm(tmp_path):
     at = free_endpoint()
     ready = tmp_path / "ready"
-    proc = subprocess.Popen([sys.executable, "-m", "hfmpc.services.router", "--listen", at, "--ready-file", str(ready)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        assert wait_for(lambda: ready.exists() or proc.poll() is not None, 30.0), "the router never got ready"
-        assert proc.poll() is None, proc.communicate()[0]
+    with ServiceProcess("router", ["--listen", at, "--ready-file", str(ready)], tmp_path / "router.log") as router:
+        router.wait_for(ready.exists, "the ready file")
         client = open_client("operator", at)
         assert [str(z) for z in client.info.routers_zid()] == ["6866706d6367726e"]
         client.close()
         with pytest.raises(zenoh.ZError):
             open_client("operator", at, password="wrong")
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        assert router.stop() == 0, router.output()

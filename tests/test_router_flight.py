@@ -30,7 +30,7 @@ def flight(tmp_path_factory):
             for _ in range(FORGERIES):
                 viz.put(render("accepted", vehicle=V), FORGED)
                 viz.put(render("setpoint", vehicle=V), FORGED)
-                time.sleep(0.02)
+                time.sleep(0.02)        # pacing: the forgeries span many plan cycles
         finally:
             viz.close()
         log.notes["forged_until_accepted"] = watch.accepted_after(0)

@@ -1,5 +1,6 @@
-"""Shared service runtime: flags, Zenoh config, the rate loop's deadline arithmetic (injected clock), counters,
-and the service session / sample and query hand-off against real in-process Zenoh sessions on loopback."""
+"""Shared service runtime: flags, Zenoh config, the rate loop's deadline arithmetic (injected clock), guarded
+handlers, and the service session against real in-process Zenoh sessions on loopback (counters, real-time
+scheduling and the service kit have files of their own)."""
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,8 @@ from hypothesis import strategies as st
 
 from hfmpc.common import runtime as rt
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig, InboundGate
-from hfmpc.common.messages import Goal, Status, decode, encode, wall_clock_ns
+from hfmpc.common.messages import Status, decode
+from hfmpc.services.stack import wait_until
 from loopback import free_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,20 +36,12 @@ def peer(listen: str | None = None, connect: str | None = None) -> zenoh.Session
                                             *(["--connect", connect] if connect else []))))
 
 
-def wait_for(predicate, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
+WAIT_S = 3.0        # for a delivery on loopback, or a session's peer to show up
 
 
 # ---------------------------------------------------------------------------------------------------- flags, config
 
-def test_flag_defaults_and_values():
-    args = parse()
-    assert (args.vehicle, args.connect, args.listen, args.config, args.log_level) == ("cf1", [], [], None, "info")
+def test_flag_values():
     args = parse("--vehicle", "cf2", "--connect", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2",
                  "--listen", "tcp/127.0.0.1:3", "--log-level", "debug")
     assert args.vehicle == "cf2" and args.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
@@ -242,29 +235,7 @@ def test_rate_loop_refuses_bad_periods(period):
     assert info.value.field == "period_s"
 
 
-# ---------------------------------------------------------------------------------------------------- counters
-
-def test_counters_count_and_rate_limit_logging(caplog):
-    log = logging.getLogger("hfmpc.test-counters")
-    counters = rt.Counters(log)
-    with caplog.at_level(logging.WARNING, logger=log.name):
-        for i in range(2500):
-            counters.malformed("hfmpc/cf1/mocap/pose", InputError("Pose.seq", i, "bad"))
-    assert counters.get("malformed") == 2500
-    logged = [r for r in caplog.records if "malformed" in r.getMessage()]
-    assert len(logged) == rt.Counters.LOG_FIRST + 2      # first five, then #1000 and #2000
-    assert counters.increment("replies", 3) == 3 and counters.snapshot() == {"malformed": 2500, "replies": 3}
-
-
-def test_counters_are_thread_safe():
-    counters = rt.Counters(logging.getLogger("hfmpc.test"))
-    threads = [threading.Thread(target=lambda: [counters.increment("n") for _ in range(5000)]) for _ in range(4)]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    assert counters.get("n") == 20000
-
+# ---------------------------------------------------------------------------------------------------- guarded
 
 def test_guarded_counts_an_exception_and_goes_on():
     counters = rt.Counters(logging.getLogger("hfmpc.test"))
@@ -297,18 +268,18 @@ def test_service_session_liveliness_status_signals_and_close():
             assert ctx.key("status") == "hfmpc/cf9/planner/status"
             assert ctx.key("pose") == "hfmpc/cf9/mocap/pose"
             assert ctx.key("field_query", field="f1") == "hfmpc/field/f1/query"
-            assert wait_for(lambda: ("hfmpc/cf9/planner/alive", "SampleKind.PUT") in alive_events)
+            assert wait_until(lambda: ("hfmpc/cf9/planner/alive", "SampleKind.PUT") in alive_events, WAIT_S)
             tokens = list(observer.liveliness().get("hfmpc/cf9/**", timeout=1.0))
             assert [str(r.ok.key_expr) for r in tokens if r.ok] == ["hfmpc/cf9/planner/alive"]
             ctx.counters.increment("cycles", 7)
-            assert wait_for(lambda: _published(ctx, statuses))
+            assert wait_until(lambda: _published(ctx, statuses), WAIT_S)
             assert not ctx.stop.is_set()
             os.kill(os.getpid(), signal.SIGTERM)
             assert ctx.stop.wait(2.0)
             session = ctx.session
         assert session.is_closed()
         assert signal.getsignal(signal.SIGTERM) is before
-        assert wait_for(lambda: ("hfmpc/cf9/planner/alive", "SampleKind.DELETE") in alive_events)
+        assert wait_until(lambda: ("hfmpc/cf9/planner/alive", "SampleKind.DELETE") in alive_events, WAIT_S)
     finally:
         observer.close()
 
@@ -335,12 +306,12 @@ def test_service_session_can_defer_liveliness_until_ready():
 
         args = parse("--vehicle", "cf3", "--connect", endpoint, "--log-level", "warning")
         with rt.service_session("field", args, alive=False) as ctx:
-            assert wait_for(lambda: ctx.session.info.peers_zid() != [])
+            assert wait_until(lambda: ctx.session.info.peers_zid() != [], WAIT_S)
             assert tokens() == []
             ctx.declare_alive()
             ctx.declare_alive()
-            assert wait_for(lambda: tokens() == ["hfmpc/cf3/field/alive"])
-        assert wait_for(lambda: tokens() == [])
+            assert wait_until(lambda: tokens() == ["hfmpc/cf3/field/alive"], WAIT_S)
+        assert wait_until(lambda: tokens() == [], WAIT_S)
 
 
 def test_service_session_closes_on_exception():
@@ -366,91 +337,6 @@ def test_service_session_refuses_busy_listen_port_and_unknown_service():
         with rt.service_session("plannr", parse()):
             pass
     assert info.value.field == "service"
-
-
-def test_an_inbox_admits_through_the_gate_and_keeps_the_newest():
-    endpoint = free_endpoint()
-    log = logging.getLogger("hfmpc.test")
-    counters = rt.Counters(log)
-    ctx = argparse.Namespace(counters=counters, log=log, gate=InboundGate(EnvelopeConfig(), counters, log))
-    inbox = rt.Inbox(ctx, "goals", capacity=2)
-    key = "hfmpc/cf1/mission/goal"
-
-    def goal(seq: int) -> Goal:
-        return Goal(stamp_ns=wall_clock_ns(), seq=seq, center_m=[1, 2, 3], radius_m=0.3, field_id="f")
-
-    with peer(listen=endpoint) as sub_side, peer(connect=endpoint) as pub_side:
-        sub_side.declare_subscriber(key, inbox.callback(Goal))
-        # until the subscription has reached the publisher, puts go nowhere: probe first
-        assert wait_for(lambda: pub_side.put(key, encode(goal(0))) or inbox.get() is not None)
-        time.sleep(0.05)
-        inbox.take_all()
-        first = goal(1)
-        for payload in (encode(first), b"\x93hostile", encode(first), encode(goal(2)), encode(goal(3))):
-            pub_side.put(key, payload)
-        assert wait_for(lambda: counters.get("dropped_goals") >= 1)
-        assert [g.seq for g in inbox.take_all()] == [2, 3]     # full: the oldest went
-        assert counters.get("malformed") == 1 and counters.get("refused_replay") == 1
-        assert inbox.get() is None
-
-
-# ---------------------------------------------------------------------------------------------------- query worker
-
-def test_query_worker_answers_off_the_callback_thread():
-    endpoint = free_endpoint()
-    log = logging.getLogger("hfmpc.test-worker")
-    counters = rt.Counters(log)
-    threads = []
-
-    def answer(payload: bytes) -> bytes:
-        threads.append(threading.current_thread().name)
-        if payload == b"fail":
-            raise ValueError("bad luck")
-        return payload[::-1]
-
-    with peer(listen=endpoint) as server, peer(connect=endpoint) as client:
-        worker = rt.QueryWorker(counters, log)
-        server.declare_queryable("t/echo", worker.callback("t/echo", answer))
-        assert wait_for(lambda: bool(list(client.get("t/echo", payload=b"ping", timeout=0.5))))
-        replies = list(client.get("t/echo", payload=b"abc", timeout=1.0))
-        assert [r.ok.payload.to_bytes() for r in replies] == [b"cba"]
-        failed = list(client.get("t/echo", payload=b"fail", timeout=1.0))
-        assert failed[0].ok is None and b"internal error: ValueError: bad luck" in failed[0].err.payload.to_bytes()
-        empty = list(client.get("t/echo", timeout=1.0))
-        assert empty[0].ok.payload.to_bytes() == b""
-        worker.close()
-    assert set(threads) == {"query-worker"}
-    assert counters.get("internal_errors") == 1 and counters.get("replies") >= 3
-
-
-def test_query_worker_drops_when_full_instead_of_blocking():
-    endpoint = free_endpoint()
-    log = logging.getLogger("hfmpc.test-worker")
-    counters = rt.Counters(log)
-    release = threading.Event()
-    started = threading.Event()
-
-    def slow(payload: bytes) -> bytes:
-        started.set()
-        release.wait(5.0)
-        return payload
-
-    with peer(listen=endpoint) as server, peer(connect=endpoint) as client:
-        worker = rt.QueryWorker(counters, log, capacity=1)
-        server.declare_queryable("t/slow", worker.callback("t/slow", slow))
-        time.sleep(0.2)
-        first = client.get("t/slow", payload=b"1", timeout=5.0)        # taken by the worker, which then blocks
-        assert started.wait(2.0)
-        second = client.get("t/slow", payload=b"2", timeout=5.0)       # waits in the queue
-        assert wait_for(lambda: worker._queue.full())
-        t0 = time.monotonic()
-        third = list(client.get("t/slow", payload=b"3", timeout=5.0))  # queue full: dropped at once
-        assert third == [] and time.monotonic() - t0 < 2.0
-        assert counters.get("queries_dropped") == 1
-        release.set()
-        assert [r.ok.payload.to_bytes() for r in first] == [b"1"]
-        assert [r.ok.payload.to_bytes() for r in second] == [b"2"]
-        worker.close()
 
 
 # ------------------------------------------------------------------------------------------------ reconnecting
@@ -489,64 +375,3 @@ def test_rate_loop_refuses_bad_spin(spin_s):
     with pytest.raises(InputError) as info:
         rt.RateLoop(0.01, spin_s=spin_s)
     assert info.value.field == "spin_s"
-
-
-REALTIME_PROBE = """
-import logging, os, sys
-logging.basicConfig(stream=sys.stderr, format="%(message)s")
-from hfmpc.common.runtime import apply_realtime
-applied = apply_realtime(sys.argv[1], int(sys.argv[2]), logging.getLogger("probe"))
-print(applied, os.sched_getscheduler(0) == os.SCHED_FIFO, os.sched_getparam(0).sched_priority,
-      os.getpriority(os.PRIO_PROCESS, 0))
-"""
-
-
-def realtime_probe(mode: str, priority: int, *wrapper: str) -> tuple[list[str], str]:
-    """apply_realtime in a fresh process (never in the test runner: it would keep the scheduling)."""
-    import subprocess
-    import sys
-    done = subprocess.run([*wrapper, sys.executable, "-c", REALTIME_PROBE, mode, str(priority)],
-                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stderr
-    return done.stdout.split(), done.stderr
-
-
-def test_realtime_fifo_nice_and_off_where_permitted():
-    if os.sched_getscheduler(0) != os.SCHED_OTHER or os.getpriority(os.PRIO_PROCESS, 0) != 0:
-        pytest.skip("the test runner itself is not an ordinary process (its children inherit that)")
-    fifo = realtime_probe("fifo", 20)
-    if fifo[0][0] != "fifo":
-        pytest.skip(f"SCHED_FIFO is not permitted here: {fifo[1].strip()}")
-    assert fifo == (["fifo", "True", "20", "0"], "")
-    assert realtime_probe("nice", 20) == (["nice", "False", "0", str(rt.NICE_LEVEL)], "")
-    assert realtime_probe("off", 20) == (["off", "False", "0", "0"], "")
-
-
-def test_realtime_falls_back_with_one_log_line_when_not_permitted():
-    import shutil
-    if shutil.which("setpriv") is None or os.geteuid() != 0:
-        pytest.skip("needs root and setpriv to take CAP_SYS_NICE away")
-    out, err = realtime_probe("fifo", 20, "setpriv", "--bounding-set", "-sys_nice")
-    if out[0] == "fifo":
-        pytest.skip("SCHED_FIFO permitted without CAP_SYS_NICE (RLIMIT_RTPRIO)")
-    assert out[:3] == ["off", "False", "0"]
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "SCHED_FIFO 20" in lines[0] and "normal priority" in lines[0]
-
-
-@pytest.mark.parametrize("mode, priority, field", [("rt", 20, "--realtime"), ("fifo", 0, "fifo_priority"),
-                                                   ("fifo", 100, "fifo_priority"), ("fifo", True, "fifo_priority")])
-def test_realtime_refuses_bad_input(mode, priority, field):
-    with pytest.raises(InputError) as info:
-        rt.apply_realtime(mode, priority, logging.getLogger("hfmpc.test-runtime"))
-    assert info.value.field == field
-
-
-def test_realtime_flag_defaults_per_service():
-    for service, default in (("crazyflie", "fifo"), ("planner", "fifo"), ("recorder", "fifo"), ("viz", "off")):
-        parser = argparse.ArgumentParser()
-        rt.add_realtime_flag(parser, service)
-        assert parser.parse_args([]).realtime == default
-        assert parser.parse_args(["--realtime", "nice"]).realtime == "nice"
-    assert rt.FIFO_PRIORITIES["crazyflie"] > rt.FIFO_PRIORITIES["mocap_sim"] > rt.FIFO_PRIORITIES["planner"] \
-        > rt.FIFO_PRIORITIES["recorder"]

@@ -11,11 +11,9 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.grid import build_domain
 from hfmpc.common.png import write_png
 from hfmpc.common.scene import load_scene
-from scene_texts import UNIT_SCENE
+from scene_texts import UNIT, UNIT_BLOCK, UNIT_LOW_BOX, UNIT_SCENE, scene_text
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
-
-BASE = UNIT_SCENE
 
 
 def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
@@ -35,7 +33,7 @@ def error_of(tmp_path: Path, text: str) -> InputError:
 
 
 def test_base_scene_loads_every_field(tmp_path):
-    path = write(tmp_path, BASE)
+    path = write(tmp_path, UNIT_SCENE)
     s = load_scene(path)
     assert s.name == "unit" and s.resolution == 0.1 and s.timeout_s == 60.0
     np.testing.assert_array_equal(s.workspace_min, [0, -1, 0])
@@ -57,58 +55,64 @@ def test_base_scene_loads_every_field(tmp_path):
 
 
 def test_episode_timeout_and_integer_numbers(tmp_path):
-    s = load_text(tmp_path, BASE.replace("resolution = 0.1", "resolution = 1") + "[episode]\ntimeout_s = 400\n")
+    s = load_text(tmp_path, scene_text(grid={"resolution": 1}, episode={"timeout_s": 400}))
     assert s.timeout_s == 400.0 and s.resolution == 1.0 and isinstance(s.resolution, float)
 
 
 def test_content_hash_changes_with_the_text(tmp_path):
-    a = load_text(tmp_path, BASE)
-    b = load_text(tmp_path, BASE + "# comment\n")
+    a = load_text(tmp_path, UNIT_SCENE)
+    b = load_text(tmp_path, UNIT_SCENE + "# comment\n")
     assert a.content_hash != b.content_hash
+
+
+def low_box(**changes) -> list[dict]:
+    """The unit scene's obstacles with its second (the low box) changed."""
+    return [UNIT_BLOCK, {**UNIT_LOW_BOX, **changes}]
+
+
+INF, NAN = float("inf"), float("nan")
+GAP = UNIT["passages"][0]
 
 
 @pytest.mark.parametrize("text, field, reason", [
     ("schema = 1\nname = [", "scene", "malformed TOML"),
-    (BASE + "[workspace]\nmin = [0.0, 0.0, 0.0]\n", "scene", "malformed TOML"),
-    (BASE.replace('name = "block"\n', 'name = "block"\nmni = [0, 0, 0]\n'), "obstacle[0].mni", "unknown key"),
-    (BASE.replace("min = [2.5, 0.4, 0.0]", "min = [2.5, 0.4, 0.0]\nmni = 1"), "obstacle[1].mni", "unknown key"),
-    ("colour = 3\n" + BASE, "colour", "unknown key"),
-    (BASE + "colour = 3\n", "passage[0].colour", "unknown key"),
-    (BASE.replace("radius = 0.3", "radius = 0.3\nradious = 1"), "goal.radious", "unknown key"),
-    (BASE.replace("schema = 1", "schema = 2"), "schema", "integer 1"),
-    (BASE.replace("schema = 1", "schema = true"), "schema", "integer 1"),
-    (BASE.replace("schema = 1", "schema = 1.0"), "schema", "integer 1"),
-    (BASE.replace("schema = 1\n", ""), "schema", "integer 1"),
-    (BASE.replace('name = "unit"', "name = 3"), "name", "string"),
-    (BASE.replace("resolution = 0.1", 'resolution = "0.1"'), "grid.resolution", "number"),
-    (BASE.replace("resolution = 0.1", "resolution = true"), "grid.resolution", "number"),
-    (BASE.replace("resolution = 0.1", "resolution = nan"), "grid.resolution", "finite"),
-    (BASE.replace("resolution = 0.1", "resolution = -0.1"), "grid.resolution", "> 0"),
-    (BASE.replace("resolution = 0.1", "resolution = 0"), "grid.resolution", "> 0"),
-    (BASE.replace("safety_margin = 0.05", "safety_margin = -0.05"), "vehicle.safety_margin", ">= 0"),
-    (BASE.replace("body_radius = 0.1", "body_radius = inf"), "vehicle.body_radius", "finite"),
-    (BASE.replace("body_radius = 0.1\n", ""), "vehicle.body_radius", "missing"),
-    (BASE.replace("center = [3.5, 0.0, 1.0]", "center = [3.5, 0.0]"), "goal.center", "3 numbers"),
-    (BASE.replace("center = [3.5, 0.0, 1.0]", 'center = [3.5, 0.0, "1"]'), "goal.center", "3 numbers"),
-    (BASE.replace("center = [3.5, 0.0, 1.0]", "center = 3.5"), "goal.center", "3 numbers"),
-    (BASE.replace("min = [2.5, 0.4, 0.0]", "min = [2.5, nan, 0.0]"), "obstacle[1].min", "finite"),
-    (BASE.replace("max = [2.8, 1.0, 1.2]", "max = [2.8, 1.0, -inf]"), "obstacle[1].max", "finite"),
-    (BASE.replace("max = [2.8, 1.0, 1.2]", "max = [2.8, 0.4, 1.2]"), "obstacle[1].max", "min < max"),
-    (BASE.replace("max = [4.0, 1.0, 2.0]", "max = [4.0, 1.0, 0.0]"), "workspace.max", "min < max"),
-    (BASE.replace("[[obstacle]]\nmin", "[obstacle]\nmin").replace('[[obstacle]]\nname = "block"', "").replace(
-        'min = [1.5, -1.0, 0.0]\nmax = [2.0, 0.2, 2.0]\n', ''), "obstacle", "array of tables"),
-    (BASE.replace("[workspace]\nmin = [0.0, -1.0, 0.0]\nmax = [4.0, 1.0, 2.0]\n", ""), "workspace", "missing"),
-    ("vehicle = 3\n" + BASE.replace("[vehicle]\nbody_radius = 0.1\nsafety_margin = 0.05\n", ""), "vehicle",
-     "table"),
-    (BASE + '[[passage]]\nname = "gap"\nbox_min = [0.0, 0.0, 0.0]\nbox_max = [1.0, 1.0, 1.0]\n',
+    (UNIT_SCENE + "[workspace]\nmin = [0.0, 0.0, 0.0]\n", "scene", "malformed TOML"),
+    (scene_text(obstacles=[{**UNIT_BLOCK, "mni": [0, 0, 0]}, UNIT_LOW_BOX]), "obstacle[0].mni", "unknown key"),
+    (scene_text(obstacles=low_box(mni=1)), "obstacle[1].mni", "unknown key"),
+    (scene_text(colour=3), "colour", "unknown key"),
+    (scene_text(passages=[{**GAP, "colour": 3}]), "passage[0].colour", "unknown key"),
+    (scene_text(goal={"radious": 1}), "goal.radious", "unknown key"),
+    (scene_text(schema=2), "schema", "integer 1"),
+    (scene_text(schema=True), "schema", "integer 1"),
+    (scene_text(schema=1.0), "schema", "integer 1"),
+    (scene_text(schema=None), "schema", "integer 1"),
+    (scene_text(name=3), "name", "string"),
+    (scene_text(grid={"resolution": "0.1"}), "grid.resolution", "number"),
+    (scene_text(grid={"resolution": True}), "grid.resolution", "number"),
+    (scene_text(grid={"resolution": NAN}), "grid.resolution", "finite"),
+    (scene_text(grid={"resolution": -0.1}), "grid.resolution", "> 0"),
+    (scene_text(grid={"resolution": 0}), "grid.resolution", "> 0"),
+    (scene_text(vehicle={"safety_margin": -0.05}), "vehicle.safety_margin", ">= 0"),
+    (scene_text(vehicle={"body_radius": INF}), "vehicle.body_radius", "finite"),
+    (scene_text(vehicle={"body_radius": None}), "vehicle.body_radius", "missing"),
+    (scene_text(goal={"center": [3.5, 0.0]}), "goal.center", "3 numbers"),
+    (scene_text(goal={"center": [3.5, 0.0, "1"]}), "goal.center", "3 numbers"),
+    (scene_text(goal={"center": 3.5}), "goal.center", "3 numbers"),
+    (scene_text(obstacles=low_box(min=[2.5, NAN, 0.0])), "obstacle[1].min", "finite"),
+    (scene_text(obstacles=low_box(max=[2.8, 1.0, -INF])), "obstacle[1].max", "finite"),
+    (scene_text(obstacles=low_box(max=[2.8, 0.4, 1.2])), "obstacle[1].max", "min < max"),
+    (scene_text(workspace={"max": [4.0, 1.0, 0.0]}), "workspace.max", "min < max"),
+    (scene_text(obstacles=UNIT_LOW_BOX), "obstacle", "array of tables"),
+    (scene_text(workspace=None), "workspace", "missing"),
+    (scene_text(vehicle=3), "vehicle", "table"),
+    (scene_text(passages=[GAP, {"name": "gap", "box_min": [0.0, 0.0, 0.0], "box_max": [1.0, 1.0, 1.0]}]),
      "passage[1].name", "duplicate"),
-    (BASE.replace("center = [3.5, 0.0, 1.0]", "center = [4.5, 0.0, 1.0]"), "goal.center", "outside the workspace"),
-    (BASE.replace("center = [3.5, 0.0, 1.0]", "center = [1.8, -0.5, 1.0]"), "goal.center", "'block'"),
-    (BASE.replace("center = [3.5, 0.0, 1.0]", "center = [2.1, -0.5, 1.0]"), "goal.center", "inflated obstacle"),
-    (BASE.replace("position = [0.5, 0.5, 0.5]", "position = [0.5, 1.5, 0.5]"), "start[1].position",
-     "outside the workspace"),
-    (BASE.replace("position = [0.5, 0.5, 0.5]", "position = [0.5, 0.5]"), "start[1].position", "3 numbers"),
-    (BASE.replace("position = [0.5, 0.5, 0.5]", "pos = [0.5, 0.5, 0.5]"), "start[1].pos", "unknown key"),
+    (scene_text(goal={"center": [4.5, 0.0, 1.0]}), "goal.center", "outside the workspace"),
+    (scene_text(goal={"center": [1.8, -0.5, 1.0]}), "goal.center", "'block'"),
+    (scene_text(goal={"center": [2.1, -0.5, 1.0]}), "goal.center", "inflated obstacle"),
+    (scene_text(starts=[[0.5, 0.0, 1.0], [0.5, 1.5, 0.5]]), "start[1].position", "outside the workspace"),
+    (scene_text(starts=[[0.5, 0.0, 1.0], [0.5, 0.5]]), "start[1].position", "3 numbers"),
+    (scene_text(starts=[[0.5, 0.0, 1.0], {"pos": [0.5, 0.5, 0.5]}]), "start[1].pos", "unknown key"),
 ])
 def test_invalid_scenes_name_the_key(tmp_path, text, field, reason):
     err = error_of(tmp_path, text)
@@ -117,7 +121,7 @@ def test_invalid_scenes_name_the_key(tmp_path, text, field, reason):
 
 
 def test_goal_error_names_the_goal_point(tmp_path):
-    err = error_of(tmp_path, BASE.replace("center = [3.5, 0.0, 1.0]", "center = [2.1, -0.5, 1.0]"))
+    err = error_of(tmp_path, scene_text(goal={"center": [2.1, -0.5, 1.0]}))
     assert err.value == [2.1, -0.5, 1.0] and "block" in err.reason
 
 
@@ -134,25 +138,16 @@ def test_unreadable_files_are_input_errors(tmp_path):
 
 # --------------------------------------------------------------------------------------------------- image maps
 
-IMAGE_SCENE = """\
-schema = 1
-name = "img"
-[vehicle]
-body_radius = 0.1
-safety_margin = 0.05
-[grid]
-resolution = 0.1
-[goal]
-center = [2.25, 0.45, 1.0]
-radius = 0.2
-[image]
-path = "map.png"
-meters_per_pixel = 0.3
-origin = [0.0, -0.6]
-z = [0.0, 2.0]
-[[start]]
-position = [0.45, -0.15, 1.0]
-"""
+IMAGE = {
+    "schema": 1,
+    "name": "img",
+    "vehicle": {"body_radius": 0.1, "safety_margin": 0.05},
+    "grid": {"resolution": 0.1},
+    "goal": {"center": [2.25, 0.45, 1.0], "radius": 0.2},
+    "image": {"path": "map.png", "meters_per_pixel": 0.3, "origin": [0.0, -0.6], "z": [0.0, 2.0]},
+    "starts": [[0.45, -0.15, 1.0]],
+}
+IMAGE_SCENE = scene_text(IMAGE)
 
 
 def _map() -> np.ndarray:
@@ -206,24 +201,23 @@ def test_colour_image_converts_to_grey(tmp_path):
 
 def test_image_workspace_is_intersected_with_the_given_workspace(tmp_path):
     write_png(tmp_path / "map.png", _map())
-    s = load_text(tmp_path, IMAGE_SCENE + "[workspace]\nmin = [-5.0, -0.3, 0.5]\nmax = [2.6, 5.0, 1.8]\n")
+    s = load_text(tmp_path, scene_text(IMAGE, workspace={"min": [-5.0, -0.3, 0.5], "max": [2.6, 5.0, 1.8]}))
     np.testing.assert_allclose(s.workspace_min, [0.0, -0.3, 0.5])
     np.testing.assert_allclose(s.workspace_max, [2.6, 1.2, 1.8])
-    err = error_of(tmp_path, IMAGE_SCENE + "[workspace]\nmin = [5.0, 0.0, 0.0]\nmax = [6.0, 1.0, 1.0]\n")
+    err = error_of(tmp_path, scene_text(IMAGE, workspace={"min": [5.0, 0.0, 0.0], "max": [6.0, 1.0, 1.0]}))
     assert err.field == "workspace" and "image extent" in err.reason
 
 
-@pytest.mark.parametrize("edit, field, reason", [
-    (lambda t: t.replace('path = "map.png"', 'path = "none.png"'), "image.path", "cannot read"),
-    (lambda t: t.replace("z = [0.0, 2.0]", "z = [2.0, 0.0]"), "image.z", "z_min < z_max"),
-    (lambda t: t.replace("meters_per_pixel = 0.3", "meters_per_pixel = 0"), "image.meters_per_pixel", "> 0"),
-    (lambda t: t.replace("origin = [0.0, -0.6]", "origin = [0.0, -0.6, 0.0]"), "image.origin", "2 numbers"),
-    (lambda t: t.replace("center = [2.25, 0.45, 1.0]", "center = [0.95, 0.45, 1.0]"), "goal.center",
-     "image-box"),
+@pytest.mark.parametrize("changes, field, reason", [
+    ({"image": {"path": "none.png"}}, "image.path", "cannot read"),
+    ({"image": {"z": [2.0, 0.0]}}, "image.z", "z_min < z_max"),
+    ({"image": {"meters_per_pixel": 0}}, "image.meters_per_pixel", "> 0"),
+    ({"image": {"origin": [0.0, -0.6, 0.0]}}, "image.origin", "2 numbers"),
+    ({"goal": {"center": [0.95, 0.45, 1.0]}}, "goal.center", "image-box"),
 ])
-def test_image_map_errors(tmp_path, edit, field, reason):
+def test_image_map_errors(tmp_path, changes, field, reason):
     write_png(tmp_path / "map.png", _map())
-    err = error_of(tmp_path, edit(IMAGE_SCENE))
+    err = error_of(tmp_path, scene_text(IMAGE, **changes))
     assert err.field == field and reason in str(err), str(err)
 
 

@@ -1,5 +1,8 @@
-"""The topic table: keys exactly as docs/architecture.md, id validation, parsing keys back to topics."""
+"""The topic table: the keys and payloads of docs/architecture.md, id validation, parsing keys back to topics."""
 from __future__ import annotations
+
+import re
+from pathlib import Path
 
 import pytest
 
@@ -7,40 +10,59 @@ from hfmpc.common import messages as m
 from hfmpc.common import topics as t
 from hfmpc.common.errors import InputError
 
-DOCUMENTED_KEYS = {   # docs/architecture.md, literally, with <v> = cf1, <service> = planner, <f> = maze
-    "pose": ("hfmpc/cf1/mocap/pose", m.Pose),
-    "candidate": ("hfmpc/cf1/planner/candidate", m.Trajectory),
-    "verdict": ("hfmpc/cf1/validator/verdict", m.Verdict),
-    "accepted": ("hfmpc/cf1/validator/accepted", m.Trajectory),
-    "setpoint": ("hfmpc/cf1/crazyflie/setpoint", m.Setpoint),
-    "goal": ("hfmpc/cf1/mission/goal", m.Goal),
-    "status": ("hfmpc/cf1/planner/status", m.Status),
-    "field_query": ("hfmpc/field/maze/query", m.DirectionQuery),
-    "field_info": ("hfmpc/field/maze/info", None),
-    "alive": ("hfmpc/cf1/planner/alive", None),
-}
+ARCHITECTURE = Path(__file__).resolve().parents[1] / "docs" / "architecture.md"
+DOC_PLACEHOLDERS = {"<v>": "{vehicle}", "<service>": "{service}", "<f>": "{field}"}
+IDS = {"vehicle": "cf1", "service": "planner", "field": "maze"}
+
+
+def documented_keys() -> dict[str, str]:
+    """Key template → payload column of the key table in docs/architecture.md (`…/info` continues the key before
+    it)."""
+    rows = {}
+    for line in ARCHITECTURE.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 3 or "`hfmpc/" not in cells[0]:
+            continue
+        previous = ""
+        for key in re.findall(r"`([^`]+)`", cells[0]):
+            key = previous.rsplit("/", 1)[0] + key[1:] if key.startswith("…/") else key
+            previous = key
+            for doc, ours in DOC_PLACEHOLDERS.items():
+                key = key.replace(doc, ours)
+            rows[key] = cells[-1]
+    return rows
 
 
 def ids_for(topic: t.Topic) -> dict[str, str]:
-    return {name: {"vehicle": "cf1", "service": "planner", "field": "maze"}[name] for name in topic.placeholders}
+    return {name: IDS[name] for name in topic.placeholders}
 
 
-def test_table_renders_the_spec_keys():
-    assert set(t.TOPICS) == set(DOCUMENTED_KEYS)
-    for name, (key, payload) in DOCUMENTED_KEYS.items():
-        topic = t.TOPICS[name]
-        assert t.render(name, **ids_for(topic)) == key
-        assert topic.message is payload
+def test_the_table_has_exactly_the_documented_keys_and_payloads():
+    documented = documented_keys()
+    assert {topic.key_template for topic in t.TOPICS.values()} == set(documented)
+    for topic in t.TOPICS.values():
+        payload = documented[topic.key_template]
+        named = set(re.findall(r"\b[A-Z][A-Za-z]+\b", payload))
+        used = {kind.__name__ for kind in (topic.message, topic.reply) if kind is not None}
+        assert used <= named, (topic.name, used, payload)
+        if topic.kind == "publish":
+            assert payload.split()[0] == topic.message.__name__, (topic.name, payload)
 
 
-def test_table_metadata():
-    assert t.TOPICS["field_query"].reply is m.DirectionReply and t.TOPICS["field_info"].reply is m.FieldInfo
-    assert t.TOPICS["setpoint"].rate_hz == 100.0 and t.TOPICS["pose"].rate_hz == 120.0
-    assert t.TOPICS["status"].rate_hz == 1.0 and t.TOPICS["goal"].rate_hz is None
-    logged = {name for name, topic in t.TOPICS.items() if topic.logged}
-    assert logged == {"pose", "candidate", "verdict", "accepted", "setpoint", "goal", "status"}
-    assert all(topic.kind == "publish" for name, topic in t.TOPICS.items() if topic.logged)
-    assert {topic.kind for topic in t.TOPICS.values()} == {"publish", "query", "liveliness"}
+def test_every_payload_type_is_a_message_the_decoder_knows():
+    for topic in t.TOPICS.values():
+        for kind in (topic.message, topic.reply):
+            assert kind is None or issubclass(kind, m.Message), (topic.name, kind)
+    for topic in t.TOPICS.values():
+        assert (topic.kind == "query") == (topic.reply is not None), topic.name     # only queryables reply
+        if topic.kind == "publish":
+            assert topic.message is not None, topic.name
+
+
+def test_the_recorder_logs_exactly_the_published_samples():
+    """A `hfmpc/**` subscriber sees samples only: queries and liveliness tokens are not logged as messages."""
+    assert {name for name, topic in t.TOPICS.items() if topic.logged} == \
+        {name for name, topic in t.TOPICS.items() if topic.kind == "publish"}
 
 
 def test_shortcuts():
@@ -79,10 +101,11 @@ def test_reserved_and_unknown_names():
 
 
 def test_parse_inverts_render():
-    for name, (key, _payload) in DOCUMENTED_KEYS.items():
-        topic, ids = t.parse(key)
-        assert topic.name == name and ids == ids_for(topic)
-        assert t.render(name, **ids) == key
+    for name, topic in t.TOPICS.items():
+        key = t.render(name, **ids_for(topic))
+        assert "{" not in key
+        parsed, ids = t.parse(key)
+        assert parsed is topic and ids == ids_for(topic)
     topic, ids = t.parse("hfmpc/cf7/mocap_sim/status")
     assert topic.name == "status" and ids == {"vehicle": "cf7", "service": "mocap_sim"}
 

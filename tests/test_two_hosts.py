@@ -11,19 +11,16 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
-from hfmpc.common.messages import Status, decode, wall_clock_ns
-from hfmpc.common.topics import status_key
+from hfmpc.common.messages import wall_clock_ns
 from fault_rig import (HORIZON_S, HOVER_SETTLE_S, HOVER_TOLERANCE_M, SETPOINT_GAP_MAX_S, Fault, Recording,
-                        assert_flight_succeeded, fly)
-from router_rig import DEPLOY, REPO
+                       WitnessRecorder, assert_flight_succeeded, fly)
+from router_rig import DEPLOY
 from hfmpc.services.stack import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
 
 pytestmark = pytest.mark.process
@@ -85,40 +82,12 @@ def two_host_routing() -> Routing:
     return Routing((ground, vehicle), DEPLOY / "clients", monitor_endpoint=f"tcp/{OPERATOR_NET}.2:{PORT}")
 
 
-class VehicleRecorder:
+def vehicle_recorder(stack, out) -> WitnessRecorder:
     """The vehicle side's black-box recorder: `hfmpc.services.recorder` in the vehicle namespace, a client of the
     vehicle router with the recorder role."""
-
-    def __init__(self, stack, out):
-        self.out = out
-        log = open(stack.config.log_dir / "blackbox.log", "ab")
-        try:
-            self.proc = subprocess.Popen(
-                [*_in(VEHICLE_NS), sys.executable, "-m", "hfmpc.services.recorder", "--vehicle", WITNESS_VEHICLE,
-                 "--out", str(out), "--scene", str(stack.config.scene_path),
-                 "--config", str(DEPLOY / "clients" / "recorder.json5"), "--connect", f"tcp/127.0.0.1:{PORT}"],
-                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO)
-        finally:
-            log.close()
-
-    def wait_recording(self, watch) -> None:
-        states: list[str] = []
-        sub = watch.session.declare_subscriber(status_key(WITNESS_VEHICLE, "recorder"),
-                                               lambda s: states.append(decode(s.payload.to_bytes(), Status).state))
-        try:
-            watch.wait(lambda: "ok" in states or self.proc.poll() is not None, "the vehicle's recorder")
-        finally:
-            sub.undeclare()
-        assert self.proc.poll() is None, f"the vehicle's recorder exited with {self.proc.returncode}"
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
+    return WitnessRecorder(stack.config, out, vehicle=WITNESS_VEHICLE, prefix=_in(VEHICLE_NS), log_name="blackbox.log",
+                           zenoh_args=["--config", str(DEPLOY / "clients" / "recorder.json5"),
+                                       "--connect", f"tcp/127.0.0.1:{PORT}"])
 
 
 @pytest.fixture(scope="module")
@@ -126,21 +95,21 @@ def flight(hosts, tmp_path_factory):
     log_dir = tmp_path_factory.mktemp("two_hosts")
 
     def uplink_outage(stack, watch, log) -> None:
-        blackbox = VehicleRecorder(stack, log_dir / "vehicle.mcap")
+        blackbox = vehicle_recorder(stack, log_dir / "vehicle.mcap")
         try:
             blackbox.wait_recording(watch)
             watch.flying_on_plans(wall_clock_ns(), 5)
             start_ns = wall_clock_ns()
             _ip("link", "set", UPLINK_VEHICLE, "down", ns=VEHICLE_NS)
             try:
-                time.sleep(LINK_DOWN_S)
+                time.sleep(LINK_DOWN_S)     # the outage itself
             finally:
                 end_ns = wall_clock_ns()
                 _ip("link", "set", UPLINK_VEHICLE, "up", ns=VEHICLE_NS)
             log.faults.append(Fault("uplink", "link_down", start_ns, end_ns))
             (log_dir / "outage.json").write_text(json.dumps({"start_ns": start_ns, "end_ns": end_ns}) + "\n")
             watch.wait(lambda: watch.counter("planner", "missions_completed") > 0, "the mission's end")
-            time.sleep(0.5)         # the blackbox sees the goal hover too
+            time.sleep(0.5)         # a span of the goal hover for the blackbox to record (no event marks its end)
         finally:
             log.notes["blackbox_exit"] = blackbox.stop()
 

@@ -1,5 +1,6 @@
-"""The live view's payloads (hfmpc.services.viz.payloads) and state (hfmpc.services.viz.live): shapes, frames, units, schemas,
-the arrow geometry against an independent rotation, the slice grid, and which outputs are latched."""
+"""The live view's payloads (hfmpc.services.viz.payloads, read back as a Foxglove client decodes them) and state
+(hfmpc.services.viz.live): shapes, frames, units, schemas, the arrow geometry against an independent rotation, the
+slice grid, and which outputs are latched."""
 from __future__ import annotations
 
 import json
@@ -11,15 +12,13 @@ from scipy.spatial.transform import Rotation
 from hfmpc.common import messages as m
 from hfmpc.common.errors import InputError
 from hfmpc.common.scene import load_scene
-from hfmpc.common import foxglove_schemas as fx
 from hfmpc.common import viz_scene as viz
 from hfmpc.services.viz import payloads
 from hfmpc.services.viz.live import LiveView, Problem
+from foxglove_decode import decoded, meta, points, stamp_ns, xyz, xyzw
 from scene_texts import UNIT_SCENE
-from test_recorder_foxglove import schema_errors
 
 T0_NS = 1_800_000_000_123_456_789
-ROUNDING_M = 5.01e-5
 
 
 def pose(i: int, z: float = 1.0) -> m.Pose:
@@ -56,10 +55,6 @@ def scene(tmp_path):
     return load_scene(path)
 
 
-def meta(entity: dict) -> dict[str, str]:
-    return {kv["key"]: kv["value"] for kv in entity["metadata"]}
-
-
 # ------------------------------------------------------------------------------------------------ channels
 
 def test_topics_match_the_log_and_every_stream_has_a_schema():
@@ -67,15 +62,16 @@ def test_topics_match_the_log_and_every_stream_has_a_schema():
     assert payloads.topic("cf1", "planned_path") == "viz/cf1/planned_path"
     assert payloads.topic("cf2", "scene") == "viz/scene"
     assert payloads.topic("cf2", "field_slice") == "viz/cf2/field_slice"
-    for stream, name in payloads.STREAM_SCHEMAS.items():
-        schema = payloads.schema(name)
-        assert schema["title"] == name and schema["type"] == "object", stream
+    assert {s: payloads.schema_name(s) for s in ("vehicle", "setpoint", "scene", "field_slice", "status")} == {
+        "vehicle": "foxglove.PoseInFrame", "setpoint": "foxglove.PoseInFrame", "scene": "foxglove.SceneUpdate",
+        "field_slice": "foxglove.SceneUpdate", "status": payloads.STATUS_SCHEMA_NAME}
+    assert payloads.STATUS_SCHEMA["title"] == payloads.STATUS_SCHEMA_NAME
     for bad, field in ((("cf1", "lidar"), "stream"), (("a/b", "candidate"), "vehicle")):
         with pytest.raises(InputError) as info:
             payloads.topic(*bad)
         assert info.value.field == field
     with pytest.raises(InputError):
-        payloads.schema("foxglove.Grid")
+        payloads.schema_name("lidar")
 
 
 # --------------------------------------------------------------------------------------------- candidate
@@ -88,19 +84,18 @@ def test_topics_match_the_log_and_every_stream_has_a_schema():
 def test_a_candidate_is_the_planned_line_coloured_by_its_verdict(judged, rgba, state):
     p = plan(7)
     v = None if judged is None else verdict(7, judged)
-    entity = payloads.candidate_entity(p, v, viz.VizConfig())
-    accepted_line = viz.planned_path_entity(p, viz.VizConfig())["lines"][0]
-    (line,) = entity["lines"]
-    assert entity["id"] == "candidate" and entity["frame_id"] == "world"
-    assert line["points"] == accepted_line["points"] and len(line["points"]) == 12 * 4 + 1
-    assert line["color"] == dict(zip("rgba", rgba))
+    entity = decoded(payloads.candidate_entity(p, v, viz.VizConfig()))
+    accepted_line = decoded(viz.planned_path_entity(p, viz.VizConfig())).lines[0]
+    (line,) = entity.lines
+    assert entity.id == "candidate" and entity.frame_id == "world"
+    assert line.points == accepted_line.points and len(line.points) == 12 * 4 + 1
+    assert [line.color.r, line.color.g, line.color.b, line.color.a] == pytest.approx(rgba)
     info = meta(entity)
     assert info["verdict"] == state and info["plan_id"] == "7" and info["x0_source"] == "measured"
     assert info.get("failed") == (None if judged is not False else "speed,obstacles")
-    assert schema_errors(viz.scene_update([entity]), fx.SCENE_UPDATE_SCHEMA) == []
-    # constant jerk 1 m/s³ along x from rest: x(t) = x0 + t³/6, exactly sampled (then rounded)
-    end = line["points"][-1]
-    assert end["x"] == pytest.approx(0.5 + 0.6 ** 3 / 6, abs=ROUNDING_M) and end["z"] == 1.0
+    # constant jerk 1 m/s³ along x from rest: x(t) = x0 + t³/6, exactly sampled
+    end = xyz(line.points[-1])
+    assert end[0] == pytest.approx(0.5 + 0.6 ** 3 / 6, abs=1e-12) and end[2] == 1.0
     with pytest.raises(InputError) as info_err:
         payloads.candidate_entity(p, verdict(8, True), viz.VizConfig())
     assert info_err.value.field == "verdict.plan_id"
@@ -112,12 +107,11 @@ def test_setpoint_pose_carries_position_and_yaw_at_its_reference_time():
     sp = m.Setpoint(stamp_ns=T0_NS, seq=1, t_ns=T0_NS + 5, plan_id=3, mode="track", position_m=[1.0, 2.0, 0.5],
                     velocity_mps=[0.0, 0.0, 0.0], acceleration_mps2=[0.0, 0.0, 0.0], yaw_rad=np.pi / 2,
                     body_rate_radps=[0.0, 0.0, 0.0])
-    out = payloads.setpoint_pose(sp)
-    assert out["timestamp"] == {"sec": (T0_NS + 5) // 10**9, "nsec": (T0_NS + 5) % 10**9}
-    assert out["frame_id"] == "world" and out["pose"]["position"] == {"x": 1.0, "y": 2.0, "z": 0.5}
-    q = [out["pose"]["orientation"][k] for k in "xyzw"]
+    out = decoded(payloads.setpoint_pose(sp))
+    assert out.DESCRIPTOR.full_name == "foxglove.PoseInFrame" and stamp_ns(out.timestamp) == T0_NS + 5
+    assert out.frame_id == "world" and xyz(out.pose.position) == [1.0, 2.0, 0.5]
+    q = xyzw(out.pose.orientation)
     np.testing.assert_allclose(Rotation.from_quat(q).apply([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-12)
-    assert schema_errors(out, fx.POSE_IN_FRAME_SCHEMA) == []
 
 
 # ------------------------------------------------------------------------------------------- field slice
@@ -159,20 +153,19 @@ def test_slice_grid_covers_the_domain_evenly_at_the_vehicle_height():
 
 
 def test_field_slice_entity_draws_an_arrow_per_guided_point():
-    points = np.array([[0.5, 0.5, 1.0], [1.0, 0.5, 1.0], [1.5, 0.5, 1.0]])
+    tails = np.array([[0.5, 0.5, 1.0], [1.0, 0.5, 1.0], [1.5, 0.5, 1.0]])
     directions = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.6, 0.8]])
-    entity = payloads.field_slice_entity(points, directions, 0.2, T0_NS, "main")
-    assert entity["id"] == "field_slice" and entity["frame_id"] == "world"
+    entity = decoded(payloads.field_slice_entity(tails, directions, 0.2, T0_NS, "main"))
+    assert entity.id == "field_slice" and entity.frame_id == "world"
     assert meta(entity) == {"field_id": "main", "z_m": "1.000", "points": "3", "unguided": "1"}
-    first, second = entity["arrows"]
-    assert first["pose"]["position"] == {"x": 0.5, "y": 0.5, "z": 1.0}
-    assert first["shaft_length"] + first["head_length"] == pytest.approx(0.2)
-    q = [second["pose"]["orientation"][k] for k in "xyzw"]
-    np.testing.assert_allclose(Rotation.from_quat(q).apply([1.0, 0.0, 0.0]), [0.0, 0.6, 0.8], atol=1e-5)
-    assert second["color"]["r"] > second["color"]["b"]        # climbing
-    assert schema_errors(viz.scene_update([entity]), fx.SCENE_UPDATE_SCHEMA) == []
+    first, second = entity.arrows
+    assert xyz(first.pose.position) == [0.5, 0.5, 1.0]
+    assert first.shaft_length + first.head_length == pytest.approx(0.2)
+    q = xyzw(second.pose.orientation)
+    np.testing.assert_allclose(Rotation.from_quat(q).apply([1.0, 0.0, 0.0]), [0.0, 0.6, 0.8], atol=1e-12)
+    assert second.color.r > second.color.b        # climbing
     with pytest.raises(InputError) as info:
-        payloads.field_slice_entity(points, directions[:2], 0.2, T0_NS, "main")
+        payloads.field_slice_entity(tails, directions[:2], 0.2, T0_NS, "main")
     assert info.value.field == "directions"
 
 
@@ -188,17 +181,16 @@ def test_status_json_names_the_publishing_service():
 def test_live_view_latches_the_picture_and_streams_the_pose(scene):
     view = LiveView("cf1", "main", scene)
     (scene_out,) = view.scene_outputs(T0_NS)
-    assert scene_out.latched and [e["id"] for e in scene_out.payload["entities"]] == ["obstacles", "workspace",
-                                                                                       "goal"]
+    assert scene_out.latched and [e.id for e in decoded(scene_out.payload).entities] == ["obstacles", "workspace",
+                                                                                          "goal"]
     outs = view.on_message("pose", None, pose(0), T0_NS)
     assert [(o.stream, o.latched) for o in outs] == [("vehicle", False), ("executed_path", True)]
-    assert outs[0].payload == viz.pose_in_frame(pose(0)) and outs[0].log_time_ns == T0_NS
+    assert decoded(outs[0].payload) == decoded(viz.pose_in_frame(pose(0))) and outs[0].log_time_ns == T0_NS
     # the executed path is re-sent at most every executed_period_s (0.5 s)
     assert [o.stream for o in view.on_message("pose", None, pose(1), T0_NS + 10**8)] == ["vehicle"]
     later = view.on_message("pose", None, pose(60), T0_NS + 6 * 10**8)
     assert [o.stream for o in later] == ["vehicle", "executed_path"]
-    points = later[1].payload["entities"][0]["lines"][0]["points"]
-    assert [p["x"] for p in points] == [0.5, 0.51, 1.1]
+    assert points(decoded(later[1].payload).entities[0].lines[0])[:, 0] == pytest.approx([0.5, 0.51, 1.1])
     (accepted,) = view.on_message("accepted", None, plan(3), T0_NS)
     assert accepted.stream == "planned_path" and accepted.latched and accepted.key == "planned"
     assert LiveView("cf1", "main").scene_outputs(T0_NS) == []
@@ -207,12 +199,12 @@ def test_live_view_latches_the_picture_and_streams_the_pose(scene):
 def test_a_verdict_recolours_its_candidate_even_when_it_came_first():
     view = LiveView("cf1", "main")
     (pending,) = view.on_message("candidate", None, plan(5), T0_NS)
-    assert meta(pending.payload["entities"][0])["verdict"] == "pending"
+    assert meta(decoded(pending.payload).entities[0])["verdict"] == "pending"
     (judged,) = view.on_message("verdict", None, verdict(5, False), T0_NS + 1)
-    assert meta(judged.payload["entities"][0])["verdict"] == "rejected" and judged.key == "candidate"
+    assert meta(decoded(judged.payload).entities[0])["verdict"] == "rejected" and judged.key == "candidate"
     assert view.on_message("verdict", None, verdict(9, True), T0_NS + 2) == []     # overtakes its candidate
     (arrived,) = view.on_message("candidate", None, plan(9), T0_NS + 3)
-    assert meta(arrived.payload["entities"][0])["verdict"] == "accepted"
+    assert meta(decoded(arrived.payload).entities[0])["verdict"] == "accepted"
 
 
 def test_status_outputs_and_problems():
@@ -240,7 +232,7 @@ def test_the_slice_needs_a_pose_and_the_fields_extent_and_follows_the_goals_fiel
     assert request.arrow_length_m == pytest.approx(0.4)
     directions = np.tile([1.0, 0.0, 0.0], (len(request.points_m), 1))
     out = view.on_slice(request, directions, T0_NS)
-    assert out.stream == "field_slice" and len(out.payload["entities"][0]["arrows"]) == 32
+    assert out.stream == "field_slice" and len(decoded(out.payload).entities[0].arrows) == 32
     goal = m.Goal(stamp_ns=T0_NS, seq=0, center_m=[3.0, 0.0, 1.0], radius_m=0.3, field_id="other")
     (goal_out,) = view.on_message("goal", None, goal, T0_NS)
     assert goal_out.stream == "goal" and goal_out.latched
@@ -251,5 +243,5 @@ def test_the_slice_needs_a_pose_and_the_fields_extent_and_follows_the_goals_fiel
     # a goal whose field id cannot name a key is still drawn, but the slice stays on the current field
     hostile = m.Goal(stamp_ns=T0_NS, seq=1, center_m=[3.0, 0.0, 1.0], radius_m=0.3, field_id="**/x")
     (drawn,) = view.on_message("goal", None, hostile, T0_NS)
-    assert drawn.payload["entities"][0]["metadata"] == [{"key": "field_id", "value": "**/x"}]
+    assert meta(decoded(drawn.payload).entities[0]) == {"field_id": "**/x"}
     assert view.field_id == "other"

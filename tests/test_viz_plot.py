@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +16,12 @@ from matplotlib.colors import to_rgb
 from hfmpc.common import messages as m
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances
+from hfmpc.common.resources import shipped_scene
 from hfmpc.common.scene import load_scene
 from hfmpc.common.topics import render
 from hfmpc.services.recorder.recorder import McapRecorder
 from hfmpc.services.viz import plot, plot_cli
+from scene_texts import scene_text
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_MCAP = REPO / "tests" / "data" / "arena_short.mcap"
@@ -105,7 +108,8 @@ def test_the_recorded_scene_is_found_by_name_when_its_source_is_gone(tmp_path):
 
 def test_a_scene_with_another_hash_is_refused(tmp_path):
     changed = tmp_path / "arena.toml"
-    changed.write_text(ARENA.read_text().replace("safety_margin = 0.05", "safety_margin = 0.07"))
+    arena = tomllib.loads(shipped_scene("arena").read_text())
+    changed.write_text(scene_text(base=arena, vehicle={"safety_margin": 0.07}))
     write_flight(tmp_path / "flight.mcap", load_scene(ARENA))
     with pytest.raises(InputError) as info:
         plot.load_flight(tmp_path / "flight.mcap", scene_path=changed)

@@ -1,17 +1,16 @@
 """`python -m hfmpc.services.viz` as a real process: real Zenoh on loopback (explicit endpoints, scouting off), a real
 field service, and a real WebSocket client speaking the Foxglove protocol (`foxglove.sdk.v1`, the name foxglove-sdk
-0.30 gives the `foxglove.websocket.v1` protocol): what the test publishes on the real keys comes back as decoded
-Foxglove JSON payloads; the slice arrows come from the field service; malformed input is counted; SIGTERM and
-SIGINT exit 0; bad flags exit 2 with one line."""
+0.30 gives the `foxglove.websocket.v1` protocol): what the test publishes on the real keys comes back as Foxglove
+payloads (protobuf decoded with the schemas the server advertises; the status in JSON); the slice arrows come from
+the field service; malformed input is counted; SIGTERM and SIGINT exit 0; bad flags exit 2 with one line."""
 from __future__ import annotations
 
 import asyncio
 import itertools
 import json
+import re
 import signal
 import struct
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -30,13 +29,15 @@ from hfmpc.services.field.fieldfile import load_field, save_field
 from hfmpc.common import viz_scene as viz
 from hfmpc.services.viz.__main__ import main as viz_main
 from hfmpc.services.viz.server import SUBPROTOCOL
+from foxglove_decode import advertised_decoder, decoded, meta, stamp_ns, xyz, xyzw
+from service_process import REPO, ServiceProcess
 
-REPO = Path(__file__).resolve().parents[1]
 ARENA = REPO / "scenes" / "arena.toml"
 SHORT_MCAP = REPO / "tests" / "data" / "arena_short.mcap"
 OP_MESSAGE_DATA = 1
 POSE_KEY = render("pose", vehicle="cf1")
 ACCEPTED_KEY = render("accepted", vehicle="cf1")
+SERVING = re.compile(r"^viz: serving ws://\S+:(\d+)\n", re.MULTILINE)
 
 
 def pose(i: int) -> m.Pose:
@@ -53,30 +54,6 @@ def accepted(i: int) -> m.Trajectory:
                         committed_stages=2, method="hf", solve_ms=0.5, x0_source="reference")
 
 
-class Processes:
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, *args: str) -> subprocess.Popen:
-        proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
-        self.procs.append(proc)
-        return proc
-
-    def close(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.kill()
-            proc.communicate()
-
-
-@pytest.fixture
-def processes():
-    procs = Processes()
-    yield procs
-    procs.close()
-
-
 @pytest.fixture
 def field_file(tmp_path) -> Path:
     path = tmp_path / "arena.dijkstra.npz"
@@ -84,11 +61,10 @@ def field_file(tmp_path) -> Path:
     return path
 
 
-def serving_port(proc: subprocess.Popen) -> int:
+def serving_port(viz_process: ServiceProcess) -> int:
     """The port of the `viz: serving ws://HOST:PORT` line (the viz has subscribed by then)."""
-    line = proc.stdout.readline()
-    assert line.startswith("viz: serving ws://"), (line, proc.poll(), proc.stderr.read() if proc.poll() else "")
-    return int(line.rsplit(":", 1)[1])
+    viz_process.wait_for(lambda: SERVING.search(viz_process.output()), "the viz's serving line")
+    return int(SERVING.search(viz_process.output()).group(1))
 
 
 async def collect(port: int, wanted: set[str], publish, enough, timeout_s: float = 20.0) -> dict[str, list]:
@@ -106,6 +82,8 @@ async def collect(port: int, wanted: set[str], publish, enough, timeout_s: float
             assert message["op"] == "advertise"
             advertised.update({c["topic"]: c for c in message["channels"]})
         subscriptions = {i: topic for i, topic in enumerate(sorted(wanted), start=1)}
+        decoders = {i: json.loads if advertised[topic]["encoding"] == "json" else advertised_decoder(advertised[topic])
+                    for i, topic in subscriptions.items()}
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": advertised[topic]["id"]} for i, topic in subscriptions.items()]}))
         deadline = time.monotonic() + timeout_s
@@ -116,7 +94,7 @@ async def collect(port: int, wanted: set[str], publish, enough, timeout_s: float
                     frame = await asyncio.wait_for(ws.recv(), 0.02)
                     if isinstance(frame, bytes) and frame[0] == OP_MESSAGE_DATA:
                         sub_id, log_time_ns = struct.unpack_from("<IQ", frame, 1)
-                        received[subscriptions[sub_id]].append((log_time_ns, json.loads(frame[13:])))
+                        received[subscriptions[sub_id]].append((log_time_ns, decoders[sub_id](frame[13:])))
             except asyncio.TimeoutError:
                 pass
     return received
@@ -141,22 +119,20 @@ def _enough(topic: str, payloads: list) -> bool:
     if topic == "viz/cf1/status":   # the viz's own status once it has counted the malformed pose
         return any(p["service"] == "viz" and p["counters"].get("malformed", 0) >= 1 for _t, p in payloads)
     if topic == "viz/cf1/field_slice":
-        return any(p["entities"][0]["arrows"] for _t, p in payloads)
+        return any(p.entities[0].arrows for _t, p in payloads)
     return len(payloads) >= 3 if topic == "viz/cf1/vehicle" else len(payloads) >= 1
 
 
 @pytest.mark.process
-def test_published_traffic_reaches_a_foxglove_client(processes, field_file):
-    endpoint = free_endpoint()
-    session = listening_session(endpoint)
-    try:
-        # The topology is exactly the flags (no gossip): the viz dials the field it queries as well as the test.
-        field_endpoint = free_endpoint()
-        processes.start("hfmpc.services.field", "--connect", endpoint, "--listen", field_endpoint,
-                        "--field", f"main={field_file}", "--log-level", "warning")
-        proc = processes.start("hfmpc.services.viz", "--connect", endpoint, "--connect", field_endpoint,
-                               "--host", "127.0.0.1", "--port", "0",
-                               "--scene", str(ARENA), "--slice-period", "0.2", "--log-level", "warning")
+def test_published_traffic_reaches_a_foxglove_client(tmp_path, field_file):
+    # The topology is exactly the flags (no gossip): the viz dials the field it queries as well as the test.
+    endpoint, field_endpoint = free_endpoint(), free_endpoint()
+    with listening_session(endpoint) as session, \
+            ServiceProcess("field", ["--connect", endpoint, "--listen", field_endpoint, "--field", f"main={field_file}",
+                                     "--log-level", "warning"], tmp_path / "field.log"), \
+            ServiceProcess("viz", ["--connect", endpoint, "--connect", field_endpoint, "--host", "127.0.0.1",
+                                   "--port", "0", "--scene", str(ARENA), "--slice-period", "0.2",
+                                   "--log-level", "warning"], tmp_path / "viz.log") as proc:
         port = serving_port(proc)
         wanted = {"viz/cf1/vehicle", "viz/cf1/planned_path", "viz/scene", "viz/cf1/field_slice", "viz/cf1/status",
                   "viz/cf1/executed_path"}
@@ -165,42 +141,36 @@ def test_published_traffic_reaches_a_foxglove_client(processes, field_file):
         missing = {t for t in wanted if not _enough(t, received[t])}
         assert not missing, (missing, {t: len(v) for t, v in received.items()})
 
-        by_capture = {(p.capture_ns // 10**9, p.capture_ns % 10**9): p for p in published["pose"]}
+        by_capture = {p.capture_ns: p for p in published["pose"]}
         for _log_ns, payload in received["viz/cf1/vehicle"]:
-            stamp = payload["timestamp"]
-            sent = by_capture[(stamp["sec"], stamp["nsec"])]
-            assert payload == viz.pose_in_frame(sent)
-            got = [payload["pose"]["position"][axis] for axis in "xyz"]
-            np.testing.assert_allclose(got, sent.position_m, atol=5.01e-5)
-            assert payload["frame_id"] == "world"
+            sent = by_capture[stamp_ns(payload.timestamp)]
+            assert payload.SerializeToString() == decoded(viz.pose_in_frame(sent)).SerializeToString()
+            assert xyz(payload.pose.position) == list(sent.position_m) and payload.frame_id == "world"
 
         plans = {p.plan_id: p for p in published["accepted"]}
         for _log_ns, payload in received["viz/cf1/planned_path"]:
-            (entity,) = payload["entities"]
-            meta = {kv["key"]: kv["value"] for kv in entity["metadata"]}
-            plan = plans[int(meta["plan_id"])]
-            assert entity == viz.planned_path_entity(plan, viz.VizConfig())
+            (entity,) = payload.entities
+            plan = plans[int(meta(entity)["plan_id"])]
+            expected = decoded(viz.scene_update([viz.planned_path_entity(plan, viz.VizConfig())]))
+            assert payload.SerializeToString() == expected.SerializeToString()
 
-        (scene_update,) = {json.dumps(p) for _t, p in received["viz/scene"]}    # replayed: the latched scene
-        obstacles = json.loads(scene_update)["entities"][0]
-        assert obstacles["id"] == "obstacles" and len(obstacles["cubes"]) == len(load_scene(ARENA).obstacles_lo)
+        (_scene,) = {p.SerializeToString() for _t, p in received["viz/scene"]}    # replayed: the latched scene
+        obstacles = received["viz/scene"][0][1].entities[0]
+        assert obstacles.id == "obstacles" and len(obstacles.cubes) == len(load_scene(ARENA).obstacles_lo)
 
-        slices = [p["entities"][0] for _t, p in received["viz/cf1/field_slice"] if p["entities"][0]["arrows"]]
-        meta = {kv["key"]: kv["value"] for kv in slices[-1]["metadata"]}
-        assert meta["field_id"] == "main" and abs(float(meta["z_m"]) - 1.0) < 0.05    # through the vehicle
-        arrows = slices[-1]["arrows"]
-        assert 20 <= len(arrows) <= int(meta["points"])
+        slices = [p.entities[0] for _t, p in received["viz/cf1/field_slice"] if p.entities[0].arrows]
+        info = meta(slices[-1])
+        assert info["field_id"] == "main" and abs(float(info["z_m"]) - 1.0) < 0.05    # through the vehicle
+        arrows = slices[-1].arrows
+        assert 20 <= len(arrows) <= int(info["points"])
         # each arrow points along the field's own direction at its tail (the served file, queried here)
-        tails = np.array([[a["pose"]["position"][k] for k in "xyz"] for a in arrows])
-        quats = np.array([[a["pose"]["orientation"][k] for k in "xyzw"] for a in arrows])
+        tails = np.array([xyz(a.pose.position) for a in arrows])
+        quats = np.array([xyzw(a.pose.orientation) for a in arrows])
         np.testing.assert_allclose(Rotation.from_quat(quats).apply([1.0, 0.0, 0.0]),
                                    load_field(field_file).directions(tails), atol=1e-5)
 
-        assert proc.poll() is None
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0
-    finally:
-        session.close()
+        assert proc.alive()
+        assert proc.stop() == 0, proc.output()      # SIGTERM
 
 
 def recorded_traffic(session, mcap: Path, batch: int = 40):
@@ -215,12 +185,11 @@ def recorded_traffic(session, mcap: Path, batch: int = 40):
 
 
 @pytest.mark.process
-def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(processes):
+def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(tmp_path):
     endpoint = free_endpoint()
-    session = listening_session(endpoint)
-    try:
-        proc = processes.start("hfmpc.services.viz", "--connect", endpoint, "--host", "127.0.0.1", "--port", "0",
-                               "--log-level", "warning", "--replay")
+    with listening_session(endpoint) as session, \
+            ServiceProcess("viz", ["--connect", endpoint, "--host", "127.0.0.1", "--port", "0", "--log-level",
+                                   "warning", "--replay"], tmp_path / "viz.log") as proc:
         port = serving_port(proc)
         streams = ("vehicle", "setpoint", "candidate", "planned_path", "executed_path", "status")
         wanted = {f"viz/cf1/{s}" for s in streams}
@@ -234,26 +203,23 @@ def test_a_recorded_flight_replayed_on_its_keys_shows_every_stream(processes):
 
         received = asyncio.run(collect(port, wanted, recorded_traffic(session, SHORT_MCAP), enough))
         assert all(enough(t, received[t]) for t in wanted), {t: len(v) for t, v in received.items()}
-        verdicts = {kv["value"] for _t, p in received["viz/cf1/candidate"]
-                    for kv in p["entities"][0]["metadata"] if kv["key"] == "verdict"}
+        verdicts = {meta(p.entities[0]).get("verdict") for _t, p in received["viz/cf1/candidate"]}
         assert "accepted" in verdicts                   # candidates recoloured by the recorded verdicts
         (own,) = [p for _t, p in received["viz/cf1/status"] if p["service"] == "viz"][-1:]
         assert own["counters"].get("malformed", 0) == 0 and own["counters"].get("unknown_key", 0) == 0
         setpoint = received["viz/cf1/setpoint"][-1][1]
-        assert setpoint["frame_id"] == "world" and set(setpoint["pose"]["position"]) == {"x", "y", "z"}
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0
-    finally:
-        session.close()
+        assert setpoint.DESCRIPTOR.full_name == "foxglove.PoseInFrame" and setpoint.frame_id == "world"
+        assert np.isfinite(xyz(setpoint.pose.position)).all()
+        assert proc.stop() == 0, proc.output()      # SIGTERM
 
 
 @pytest.mark.process
-def test_sigint_exits_0_without_any_peer(processes):
-    proc = processes.start("hfmpc.services.viz", "--connect", free_endpoint(), "--host", "127.0.0.1", "--port", "0",
-                           "--log-level", "warning")
-    serving_port(proc)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=10) == 0
+def test_sigint_exits_0_without_any_peer(tmp_path):
+    with ServiceProcess("viz", ["--connect", free_endpoint(), "--host", "127.0.0.1", "--port", "0",
+                                "--log-level", "warning"], tmp_path / "viz.log") as proc:
+        serving_port(proc)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout_s=10) == 0, proc.output()
 
 
 @pytest.mark.parametrize("flags, named", [

@@ -1,19 +1,24 @@
 """VizServer (foxglove-sdk WebSocket server, no Zenoh) with a real WebSocket client: every stream advertised with
-its JSON schema, messageData frames carrying the log time and the JSON payload, latched outputs replayed to a
-late subscriber (streamed ones not), problems as protocol status messages, bind errors as InputError."""
+its schema (protobuf FileDescriptorSet of the SDK's message, or the status JSON schema), messageData frames carrying
+the log time and the payload, latched outputs replayed to a late subscriber (streamed ones not), problems as
+protocol status messages, bind errors as InputError."""
 from __future__ import annotations
 
 import asyncio
 import json
 import struct
+import time
 
 import pytest
 import websockets
 
+from hfmpc.common import messages as m
+from hfmpc.common import viz_scene as viz
 from hfmpc.common.errors import InputError
 from hfmpc.services.viz import payloads
 from hfmpc.services.viz.live import Output, Problem
 from hfmpc.services.viz.server import SUBPROTOCOL, VizServer
+from foxglove_decode import advertised_decoder, decoded
 
 OP_MESSAGE_DATA = 1
 
@@ -45,10 +50,28 @@ async def _frames(ws, wait_s: float) -> list:
         return out
 
 
-def _data(frames: list) -> list[tuple[int, int, dict]]:
-    """(subscription id, log time ns, payload) of the messageData frames."""
-    return [(*struct.unpack_from("<IQ", f, 1), json.loads(f[13:])) for f in frames
-            if isinstance(f, bytes) and f[0] == OP_MESSAGE_DATA]
+async def _noted(server: VizServer, subscriptions: int, timeout_s: float = 5.0) -> None:
+    """Until the server's listener has noted `subscriptions` subscribed channels (the SDK calls it once a channel's
+    subscription is in place, and the replay reads what it noted)."""
+    deadline = time.monotonic() + timeout_s
+    while server._listener.subscribed.qsize() < subscriptions:
+        assert time.monotonic() < deadline, f"{server._listener.subscribed.qsize()} of {subscriptions} subscriptions"
+        await asyncio.sleep(0.005)
+
+
+def _data(frames: list, decoders: dict) -> list[tuple[int, int, object]]:
+    """(subscription id, log time ns, decoded payload) of the messageData frames; `decoders` by subscription id."""
+    out = []
+    for frame in frames:
+        if isinstance(frame, bytes) and frame[0] == OP_MESSAGE_DATA:
+            sub_id, log_time_ns = struct.unpack_from("<IQ", frame, 1)
+            out.append((sub_id, log_time_ns, decoders[sub_id](frame[13:])))
+    return out
+
+
+def _pose(x: float) -> m.Pose:
+    return m.Pose(stamp_ns=10 ** 18, seq=1, capture_ns=10 ** 18, position_m=[x, 0.0, 1.0],
+                  orientation_xyzw=[0.0, 0.0, 0.0, 1.0], velocity_mps=[0.0, 0.0, 0.0])
 
 
 def test_every_stream_is_advertised_with_its_schema(server):
@@ -61,14 +84,18 @@ def test_every_stream_is_advertised_with_its_schema(server):
     assert set(advertised) == {payloads.topic("cf1", s) for s in payloads.STREAMS}
     for stream in payloads.STREAMS:
         channel = advertised[payloads.topic("cf1", stream)]
-        name = payloads.STREAM_SCHEMAS[stream]
-        assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
-        assert channel["schemaName"] == name and json.loads(channel["schema"]) == payloads.schema(name)
+        name = payloads.schema_name(stream)
+        assert channel["schemaName"] == name
+        if payloads.STREAM_MESSAGES[stream] is None:
+            assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
+            assert json.loads(channel["schema"]) == payloads.STATUS_SCHEMA
+        else:
+            assert advertised_decoder(channel)(b"").DESCRIPTOR.full_name == name
 
 
 def test_late_subscribers_get_the_latched_picture_but_not_old_stream_messages(server):
-    scene = Output("scene", "scene", {"deletions": [], "entities": []}, 111, True)
-    old_pose = Output("vehicle", "vehicle", {"n": 1}, 222, False)
+    scene = Output("scene", "scene", viz.scene_update([viz.entity("obstacles", 7)]), 111, True)
+    old_pose = Output("vehicle", "vehicle", viz.pose_in_frame(_pose(1.0)), 222, False)
     status_a = Output("status", "planner", {"service": "planner", "n": 1}, 333, True)
     status_b = Output("status", "planner", {"service": "planner", "n": 2}, 444, True)   # replaces status_a
     status_c = Output("status", "field", {"service": "field", "n": 3}, 555, True)
@@ -81,16 +108,20 @@ def test_late_subscribers_get_the_latched_picture_but_not_old_stream_messages(se
                3: payloads.topic("cf1", "status")}
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": advertised[t]["id"]} for i, t in ids.items()]}))
-        await asyncio.sleep(0.3)
+        await _noted(server, len(ids))
         replayed = server.replay_to_new_subscribers()
-        server.publish(Output("vehicle", "vehicle", {"n": 2}, 666, False))
+        new_pose = viz.pose_in_frame(_pose(2.0))
+        server.publish(Output("vehicle", "vehicle", new_pose, 666, False))
         frames = await _frames(ws, 0.5)
         await ws.close()
-        return replayed, _data(frames)
-    replayed, data = asyncio.run(scenario())
+        decoders = {i: json.loads if t == payloads.topic("cf1", "status") else advertised_decoder(advertised[t])
+                    for i, t in ids.items()}
+        return replayed, _data(frames, decoders), new_pose
+    replayed, data, new_pose = asyncio.run(scenario())
     assert replayed == 3
     assert sorted(data, key=lambda d: d[1]) == [
-        (1, 111, scene.payload), (3, 444, status_b.payload), (3, 555, status_c.payload), (2, 666, {"n": 2})]
+        (1, 111, decoded(scene.payload)), (3, 444, status_b.payload), (3, 555, status_c.payload),
+        (2, 666, decoded(new_pose))]
     assert server.replay_to_new_subscribers() == 0     # nobody new
 
 

@@ -30,19 +30,19 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.landing import certify_landing, column_clearance
 from hfmpc.common.messages import Pose, Setpoint, Trajectory
-from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem, predicted_position
-from hfmpc.common.inbound import PACKET_LIMIT_M
-from hfmpc.common.landing import LandingConfig, certify_landing, column_clearance
+from hfmpc.common.pose_gate import PoseGate, measured_start_problem, predicted_position
 from hfmpc.common.validate import ValidatorGeometry, validate
 from hfmpc.services.crazyflie.backends import Backend
-from hfmpc.services.crazyflie.buffer import BufferConfig, Decision, TrajectoryBuffer
+from hfmpc.services.crazyflie.buffer import Decision, TrajectoryBuffer
+from hfmpc.services.crazyflie.flight_config import FlightConfig
+from hfmpc.services.crazyflie.sample_clock import SampleClock
 from hfmpc.services.crazyflie.setpoints import make_setpoint
 
 PHASES = ("wait_pose", "wait_estimator", "takeoff", "streaming", "settling", "landing_leg", "landing", "holding",
@@ -53,105 +53,6 @@ NOT_STREAMING = "not_streaming"     # the streamer's own reasons to refuse a pla
 MEASURED_START = "measured_start"
 UNCERTIFIED = "uncertified"
 _LOG_FIRST, _LOG_EVERY = 5, 100     # rejected plans: log the first few, then every n-th
-
-
-@dataclass(frozen=True)
-class FlightConfig:
-    start_m: tuple[float, float, float]
-    yaw_rad: float = 0.0
-    takeoff_duration_s: float = 2.0
-    land_duration_s: float = 2.0
-    floor_z_m: float = 0.0
-    start_xy_tolerance_m: float = 0.3       # how far from below the start the vehicle may stand to take off
-    airborne_above_m: float = 0.10          # a first pose this far above the floor: already flying
-    pose_timeout_s: float = 0.25            # mocap older than this is stale
-    buffer: BufferConfig = field(default_factory=BufferConfig)
-    pose_gate: PoseGateConfig = field(default_factory=lambda: PoseGateConfig((-PACKET_LIMIT_M,) * 3,
-                                                                             (PACKET_LIMIT_M,) * 3))
-    measured_start_tol_m: float = 0.15      # a replan from the measured state must start this close to the pose
-    step_margin_m: float = 0.005            # setpoint steps: what v_max allows in the elapsed time, plus this
-    clock_slew: float = 0.05                # the sample clock follows the wall clock at most this fast (s/s)
-    mocap_loss_land_s: float = 1.0          # poses stale this long (beyond pose_timeout_s) while streaming: land
-    landing: LandingConfig = field(default_factory=LandingConfig)
-
-    def __post_init__(self) -> None:
-        start = np.asarray(self.start_m, dtype=float) if _numeric_sequence(self.start_m) else None
-        if start is None or start.shape != (3,) or not np.isfinite(start).all():
-            raise InputError("start_m", self.start_m, "must be 3 finite numbers")
-        object.__setattr__(self, "start_m", tuple(float(v) for v in start))
-        for name in ("yaw_rad", "floor_z_m"):
-            _finite(name, getattr(self, name))
-        for name in ("takeoff_duration_s", "land_duration_s", "start_xy_tolerance_m", "airborne_above_m",
-                     "pose_timeout_s", "measured_start_tol_m", "step_margin_m", "clock_slew", "mocap_loss_land_s"):
-            if _finite(name, getattr(self, name)) <= 0.0:
-                raise InputError(name, getattr(self, name), "must be > 0")
-        if self.start_m[2] <= self.floor_z_m + self.airborne_above_m:
-            raise InputError("start_m", self.start_m, f"z must be above floor + {self.airborne_above_m} m")
-        if not isinstance(self.buffer, BufferConfig):
-            raise InputError("buffer", self.buffer, "must be a BufferConfig")
-        if not isinstance(self.pose_gate, PoseGateConfig):
-            raise InputError("pose_gate", self.pose_gate, "must be a PoseGateConfig")
-        if not isinstance(self.landing, LandingConfig):
-            raise InputError("landing", self.landing, "must be a LandingConfig")
-
-
-def _numeric_sequence(value: object) -> bool:
-    return isinstance(value, (tuple, list, np.ndarray)) and all(
-        isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) for v in value)
-
-
-def _finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(name, value, "must be a finite number")
-    return float(value)
-
-
-class SampleClock:
-    """The wall-clock instant the reference is sampled at: monotonic time plus an offset that follows the wall
-    clock at most `slew` seconds per second. A small step of the wall clock (NTP) therefore never steps the
-    setpoints: it is absorbed gradually, and while the two disagree by more than `STEP_S` plans stamped by the
-    stepped clock are refused as stale or early by the buffer, so the vehicle brakes and holds. A step beyond
-    `REANCHOR_S` (a clock set by hand, a host that booted with a wrong clock) would take hours to absorb, a hold
-    for hours: the offset takes it at once instead, and says so (`take_reanchor`), so that the streamer can brake
-    from its last setpoint in the new time base and take the plans stamped in it."""
-
-    STEP_S = 0.05
-    REANCHOR_S = 1.0
-
-    def __init__(self, slew: float):
-        self._slew = slew
-        self._offset_ns: int | None = None
-        self._last_s = -math.inf
-        self._now_ns = 0
-        self.stepped = False        # the wall clock is further than STEP_S from the sample clock
-        self._reanchored_ns = 0     # the last step taken at once, not yet taken by the streamer
-
-    def latest(self, now_wall_ns: int) -> int:
-        return now_wall_ns if self._offset_ns is None else self._now_ns
-
-    def take_reanchor(self) -> int:
-        """The step (ns) the offset took at once since the last call (0: none)."""
-        step, self._reanchored_ns = self._reanchored_ns, 0
-        return step
-
-    def at(self, now_s: float, now_wall_ns: int) -> int:
-        """The sample instant (wall clock ns) of monotonic `now_s`; the offset moves only when time advances."""
-        mono_ns = round(now_s * 1e9)
-        if self._offset_ns is None:
-            self._offset_ns = now_wall_ns - mono_ns
-        elif now_s > self._last_s:
-            error_ns = now_wall_ns - (mono_ns + self._offset_ns)
-            if abs(error_ns) > self.REANCHOR_S * 1e9:
-                self._offset_ns += error_ns
-                self._reanchored_ns += error_ns
-                error_ns = 0
-            limit_ns = round(self._slew * (now_s - self._last_s) * 1e9)
-            self._offset_ns += max(-limit_ns, min(limit_ns, error_ns))
-            self.stepped = abs(error_ns) > self.STEP_S * 1e9
-        if now_s >= self._last_s:
-            self._last_s = now_s
-            self._now_ns = mono_ns + self._offset_ns
-        return self._now_ns
 
 
 class Streamer:

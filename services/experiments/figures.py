@@ -182,8 +182,8 @@ def maze_figures(out_dir: Path, scene: Scene, summary: dict) -> dict[str, str]:
 
 
 def flight_figures(out_dir: Path, scene: Scene, folders: list[Path]) -> dict[str, str]:
-    from hfmpc.common.mcap_log import accepted_plans, poses
-    from hfmpc.common.reference import ReferenceHistory
+    from hfmpc.common.log_arrays import accepted_plans, poses
+    from hfmpc.common.reference import reference_of
 
     if not folders:
         return {"flight": "skipped: no flight"}
@@ -192,13 +192,11 @@ def flight_figures(out_dir: Path, scene: Scene, folders: list[Path]) -> dict[str
     if len(plans) == 0 or len(pose_log) == 0:
         return {"flight": f"skipped: {mcap} holds no accepted plan or no pose"}
     # The planned reference is what the streamer flies: each accepted plan until the next one starts.
-    reference = ReferenceHistory(keep_s=1e9)
-    for plan in sorted(plans.messages, key=lambda p: p.t0_ns):
-        reference.accept(plan)
     epoch_ns = int(plans.messages[0].epoch_ns)
+    reference = reference_of(plans.messages, epoch_ns)
     t_first = int(plans.t0_ns.min())
     t_last = int(max(p.t0_ns + round(p.stages * p.dt_s * 1e9) for p in plans.messages))
-    ref = reference.segments(t_first, t_last, epoch_ns)
+    ref = reference.segments(reference.seconds(t_first), reference.seconds(t_last))
     planned_t = np.append(np.arange(ref.start_s, ref.end_s, SAMPLE_STEP_S), ref.end_s)
     inside = (pose_log.capture_ns >= t_first) & (pose_log.capture_ns <= t_last)
     measured_t = (pose_log.capture_ns[inside] - epoch_ns) * 1e-9

@@ -7,15 +7,14 @@ on SIGINT/SIGTERM. Bad flags or field files: one line on stderr, exit 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
-from hfmpc.common.errors import InputError
-from hfmpc.common.runtime import QueryWorker, RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags
+from hfmpc.common.service_kit import STATUS_PERIOD_S, QueryWorker, run_service
 from hfmpc.common.topics import field_info_key, field_query_key
 from hfmpc.services.field.fieldfile import Field
 from hfmpc.services.field.service import FieldServer, load_fields, warm_up
-
-STATUS_PERIOD_S = 1.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,17 +54,15 @@ def serve(ctx: ServiceContext, fields: dict[str, Field]) -> None:
         worker.close()
 
 
+def _loaded(args: argparse.Namespace, _closing: contextlib.ExitStack) -> dict[str, Field]:
+    fields = load_fields(args.field)
+    warm_up(fields)     # before going alive: the first query must not wait for kernel compilation
+    return fields
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        fields = load_fields(args.field)
-        warm_up(fields)     # before going alive: the first query must not wait for kernel compilation
-        with service_session("field", args, alive=False) as ctx:
-            serve(ctx, fields)
-    except InputError as exc:
-        print(f"field: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_service("field", build_parser(), argv, lambda ctx, _args, fields: serve(ctx, fields),
+                       prepare=_loaded, alive=False)
 
 
 if __name__ == "__main__":

@@ -14,21 +14,25 @@ from numba import njit
 ZERO_GUIDANCE_NORM = 1e-12
 
 
+@njit(cache=True, inline="always")
+def _cell(origin, h, points, k):
+    """Base node (bx, by, bz) of the cell holding points[k] and its local coordinates (tx, ty, tz) in [0, 1)."""
+    sx = (points[k, 0] - origin[0]) / h - 0.5
+    sy = (points[k, 1] - origin[1]) / h - 0.5
+    sz = (points[k, 2] - origin[2]) / h - 0.5
+    bx = math.floor(sx)
+    by = math.floor(sy)
+    bz = math.floor(sz)
+    return bx, by, bz, sx - bx, sy - by, sz - bz
+
+
 @njit(cache=True)
 def _harmonic_directions(u, origin, h, points):
     nx, ny, nz = u.shape
     out = np.zeros((points.shape[0], 3))
     w = np.empty((2, 2, 2))
     for k in range(points.shape[0]):
-        sx = (points[k, 0] - origin[0]) / h - 0.5
-        sy = (points[k, 1] - origin[1]) / h - 0.5
-        sz = (points[k, 2] - origin[2]) / h - 0.5
-        bx = math.floor(sx)
-        by = math.floor(sy)
-        bz = math.floor(sz)
-        tx = sx - bx
-        ty = sy - by
-        tz = sz - bz
+        bx, by, bz, tx, ty, tz = _cell(origin, h, points, k)
         top = -np.inf
         for a in range(2):
             for b in range(2):
@@ -67,15 +71,7 @@ def _dijkstra_directions(direction, origin, h, points):
     nx, ny, nz = direction.shape[0], direction.shape[1], direction.shape[2]
     out = np.zeros((points.shape[0], 3))
     for k in range(points.shape[0]):
-        sx = (points[k, 0] - origin[0]) / h - 0.5
-        sy = (points[k, 1] - origin[1]) / h - 0.5
-        sz = (points[k, 2] - origin[2]) / h - 0.5
-        bx = math.floor(sx)
-        by = math.floor(sy)
-        bz = math.floor(sz)
-        tx = sx - bx
-        ty = sy - by
-        tz = sz - bz
+        bx, by, bz, tx, ty, tz = _cell(origin, h, points, k)
         total = 0.0
         vx = 0.0
         vy = 0.0

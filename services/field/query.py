@@ -11,8 +11,6 @@ count as unsafe). Points must lie in the grid box [origin, origin + h·shape] an
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from hfmpc.common.errors import InputError, describe

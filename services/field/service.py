@@ -6,22 +6,14 @@ from __future__ import annotations
 import itertools
 import json
 from collections.abc import Mapping
-from typing import Protocol
 
 import numpy as np
 
+from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import DirectionQuery, DirectionReply, FieldInfo, decode, encode, wall_clock_ns
 from hfmpc.common.topics import field_query_key, validate_id
 from hfmpc.services.field.fieldfile import Field, load_field
-
-
-class EventCounter(Protocol):
-    """What the server reports to (hfmpc.common.runtime.Counters satisfies it)."""
-
-    def increment(self, name: str, n: int = 1) -> int: ...
-
-    def malformed(self, key: str, error: InputError) -> int: ...
 
 
 def parse_field_spec(spec: str) -> tuple[str, str]:

@@ -9,21 +9,20 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import sys
 import time
-from typing import TextIO
+from typing import NamedTuple, TextIO
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.flags import parse_xyz
 from hfmpc.common.messages import encode, wall_clock_ns
-from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags, service_session
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags
+from hfmpc.common.service_kit import StatusReporter, run_service
 from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
 from hfmpc.services.mocap_sim.service import LinkEvent, VehicleSim
 from hfmpc.services.mocap_sim.simulator import SimConfig, Simulator
 from hfmpc.services.mocap_sim.udp import DatagramReceiver, parse_host_port
 
-STATUS_PERIOD_S = 1.0
 LINK_LOG_HEADER = "kind,arrival_wall_ns,pose_seq,pose_stamp_ns"
 
 
@@ -86,7 +85,7 @@ def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, per
     publisher = ctx.session.declare_publisher(ctx.key("pose"))
     try:
         loop = RateLoop(period_s, stop=ctx.stop)
-        last_status_s, last_health, reported_missed, reported_overflow = -math.inf, None, 0, 0
+        status, reported_overflow = StatusReporter(ctx, loop), 0
         while loop.wait():
             datagrams = receiver.drain()
             now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
@@ -96,53 +95,54 @@ def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, per
             events = vsim.take_link_events()
             if link_log is not None:
                 write_link_events(link_log, events)
-            if loop.missed > reported_missed:
-                ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
-                reported_missed = loop.missed
             if receiver.overflowed > reported_overflow:
                 ctx.counters.increment("datagrams_overflowed", receiver.overflowed - reported_overflow)
                 reported_overflow = receiver.overflowed
-            health = vsim.health()
-            if health != last_health or now_s - last_status_s >= STATUS_PERIOD_S:
-                if health != last_health and health[1]:
-                    ctx.log.warning("%s", health[1])
-                ctx.publish_status(*health)
-                last_status_s, last_health = now_s, health
-        ctx.publish_status("stopping")
+            status.update(*vsim.health())
+        status.publish("stopping")
     finally:
         publisher.undeclare()
 
 
+class Prepared(NamedTuple):
+    """What start-up made of the flags, before the session opens."""
+    simulator: Simulator
+    initial_m: list[float]
+    mocap: MocapConfig
+    udp: tuple[str, int]
+    start_s: float
+    link_log: TextIO | None
+
+
+def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> Prepared:
+    sim_config, mocap_config = configs(args)
+    initial = parse_xyz("--initial", args.initial)
+    udp = parse_host_port("--udp", args.udp)
+    start_s = time.monotonic()
+    simulator = Simulator(initial, start_s, hovering=args.hovering, config=sim_config)
+    simulator.advance_to(start_s + sim_config.step_s)   # compiles (or loads) the physics kernel before serving
+    link_log = None
+    if args.link_log:
+        try:
+            link_log = closing.enter_context(open(args.link_log, "w", encoding="ascii"))
+        except OSError as exc:
+            raise InputError("--link-log", args.link_log, exc.strerror or str(exc)) from None
+        link_log.write(LINK_LOG_HEADER + "\n")
+    return Prepared(simulator, initial.tolist(), mocap_config, udp, start_s, link_log)
+
+
+def _serve(ctx: ServiceContext, args: argparse.Namespace, prepared: Prepared) -> None:
+    # after the session applied --realtime: the receiver's thread stamps arrivals, it inherits it
+    with contextlib.closing(DatagramReceiver(*prepared.udp)) as receiver:
+        ctx.declare_alive()     # only now: alive means the vehicle's link is open
+        vsim = VehicleSim(prepared.simulator, MotionCapture(prepared.mocap), ctx.counters, prepared.start_s)
+        ctx.log.info("simulated Crazyflie on udp://%s:%d at %s%s", *prepared.udp, prepared.initial_m,
+                     " (hovering)" if args.hovering else "")
+        serve(ctx, vsim, receiver, prepared.mocap.period_s, prepared.link_log)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        sim_config, mocap_config = configs(args)
-        initial = parse_xyz("--initial", args.initial)
-        host, port = parse_host_port("--udp", args.udp)
-        start_s = time.monotonic()
-        simulator = Simulator(initial, start_s, hovering=args.hovering, config=sim_config)
-        simulator.advance_to(start_s + sim_config.step_s)   # compiles (or loads) the physics kernel before serving
-        with contextlib.ExitStack() as closing:
-            link_log = None
-            if args.link_log:
-                try:
-                    link_log = closing.enter_context(open(args.link_log, "w", encoding="ascii"))
-                except OSError as exc:
-                    raise InputError("--link-log", args.link_log, exc.strerror or str(exc)) from None
-                link_log.write(LINK_LOG_HEADER + "\n")
-            with service_session("mocap_sim", args, alive=False) as ctx:
-                # after the session applied --realtime: the receiver's thread stamps arrivals, it inherits it
-                receiver = DatagramReceiver(host, port)
-                closing.callback(receiver.close)
-                ctx.declare_alive()     # only now: alive means the vehicle's link is open
-                vsim = VehicleSim(simulator, MotionCapture(mocap_config), ctx.counters, start_s)
-                ctx.log.info("simulated Crazyflie on udp://%s:%d at %s%s", host, port, initial.tolist(),
-                             " (hovering)" if args.hovering else "")
-                serve(ctx, vsim, receiver, mocap_config.period_s, link_log)
-    except InputError as exc:
-        print(f"mocap_sim: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_service("mocap_sim", build_parser(), argv, _serve, prepare=_prepare, alive=False)
 
 
 if __name__ == "__main__":

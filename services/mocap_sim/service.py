@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import Pose
 from hfmpc.services.mocap_sim.crtp import (ExternalPose, FullStateSetpoint, HighLevelLand, HighLevelStop,
@@ -48,10 +49,10 @@ def _frame_key(position_m: np.ndarray) -> tuple[float, ...]:
 class VehicleSim:
     """Simulator + motion capture, driven by the service loop (or a test) with explicit times.
 
-    `counters` needs `increment(name)` and `malformed(source, error)` (hfmpc.common.runtime.Counters).
+    `counters` is where it counts packets, frames and malformed datagrams.
     """
 
-    def __init__(self, simulator: Simulator, mocap: MotionCapture, counters, start_s: float):
+    def __init__(self, simulator: Simulator, mocap: MotionCapture, counters: EventCounter, start_s: float):
         self.simulator = simulator
         self.mocap = mocap
         self._counters = counters

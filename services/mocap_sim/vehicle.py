@@ -163,7 +163,7 @@ def _step(state, integral, target, prm, dt):
     `prm` the packed VehicleParams and ControllerGains of Quadrotor.__init__."""
     g = _G
     tau_att, tau_yaw, tau_thrust, drag, thrust_max, floor_z = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
-    max_tilt, feedforward = prm[18], prm[19]
+    feedforward = prm[19]
     zx, zy, zz = state[6], state[7], state[8]
     yaw = state[9]
     # body frame: y_B = z_B x x_C / |.|, x_B = y_B x z_B
@@ -191,21 +191,7 @@ def _step(state, integral, target, prm, dt):
         thrust_cmd = min(max(a_z / max(zz, _MIN_VERTICAL_MPS2), 0.0), thrust_max)
         yaw_cmd = target[10]
     else:                                            # track position, velocity, acceleration, yaw
-        a_des = np.empty(3)
-        for i in range(3):
-            e = target[1 + i] - state[i]
-            integral[i] = min(max(integral[i] + e * dt, -prm[15 + i]), prm[15 + i])
-            a_des[i] = (target[7 + i] + prm[6 + i] * e + prm[9 + i] * (target[4 + i] - state[3 + i])
-                        + prm[12 + i] * integral[i])
-        a_des[2] = max(a_des[2] + g, _MIN_VERTICAL_MPS2)
-        horizontal = np.sqrt(a_des[0] * a_des[0] + a_des[1] * a_des[1])
-        max_horizontal = a_des[2] * np.tan(max_tilt)
-        if horizontal > max_horizontal:
-            a_des[0] *= max_horizontal / horizontal
-            a_des[1] *= max_horizontal / horizontal
-        norm = np.sqrt(a_des[0] ** 2 + a_des[1] ** 2 + a_des[2] ** 2)
-        ax_cmd, ay_cmd, az_cmd = a_des[0] / norm, a_des[1] / norm, a_des[2] / norm
-        thrust_cmd = min(max(a_des[0] * zx + a_des[1] * zy + a_des[2] * zz, 0.0), thrust_max)
+        ax_cmd, ay_cmd, az_cmd, thrust_cmd = _track(state, integral, target, prm, dt, zx, zy, zz)
         yaw_cmd = target[10]
         if feedforward != 0.0:
             rate_p, rate_q = target[11], target[12]
@@ -243,3 +229,24 @@ def _step(state, integral, target, prm, dt):
             state[3 + i] = 0.0
         state[6], state[7], state[8] = 0.0, 0.0, 1.0
         state[11] = 1.0
+
+
+@numba.njit(cache=True, inline="always")
+def _track(state, integral, target, prm, dt, zx, zy, zz):
+    """The tracking controller of _step: (commanded thrust axis x, y, z, mass-normalised thrust) from the PID on
+    position and velocity with acceleration feed-forward, the tilt limited to max_tilt; updates `integral`."""
+    a_des = np.empty(3)
+    for i in range(3):
+        e = target[1 + i] - state[i]
+        integral[i] = min(max(integral[i] + e * dt, -prm[15 + i]), prm[15 + i])
+        a_des[i] = (target[7 + i] + prm[6 + i] * e + prm[9 + i] * (target[4 + i] - state[3 + i])
+                    + prm[12 + i] * integral[i])
+    a_des[2] = max(a_des[2] + _G, _MIN_VERTICAL_MPS2)
+    horizontal = np.sqrt(a_des[0] * a_des[0] + a_des[1] * a_des[1])
+    max_horizontal = a_des[2] * np.tan(prm[18])
+    if horizontal > max_horizontal:
+        a_des[0] *= max_horizontal / horizontal
+        a_des[1] *= max_horizontal / horizontal
+    norm = np.sqrt(a_des[0] ** 2 + a_des[1] ** 2 + a_des[2] ** 2)
+    thrust = min(max(a_des[0] * zx + a_des[1] * zy + a_des[2] * zz, 0.0), prm[4])
+    return a_des[0] / norm, a_des[1] / norm, a_des[2] / norm, thrust

@@ -16,22 +16,17 @@ import argparse
 import sys
 import time
 
-import numpy as np
 import zenoh
 
-from hfmpc.common.errors import InputError
 from hfmpc.common.inbound import EnvelopeConfig
 from hfmpc.common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
-from hfmpc.common.runtime import (Inbox, RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags,
-                            service_session)
-from hfmpc.common.scene import load_scene
-from hfmpc.common.field_client import FieldClient, FieldQueryError
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.service_kit import Inbox, StatusReporter, run_service
+from hfmpc.common.field_client import FieldQueryError
+from hfmpc.services.planner.fields import PlannerFields
 from hfmpc.services.planner.node import FIELD_METHOD, PlannerNode
 
-STATUS_PERIOD_S = 1.0
-FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
-GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
-FIELD_CHECK_TIMEOUT_S = 1.0     # the start-up check of the planner's own field (start-up may take a little)
 # After publishing a candidate the loop waits this long for its whole answer, then prepares the next cycle from
 # what it has. The next cycle takes what has come since without waiting: an answer later than a period is the
 # validator's stall, and a second wait there would only delay every cycle while the validator is gone.
@@ -70,26 +65,6 @@ def _take_answers(node: PlannerNode, answers: Inbox, grace_s: float) -> None:
             node.on_verdict(message)
 
 
-def _take_goals(ctx: ServiceContext, node: PlannerNode, goals: Inbox) -> None:
-    """The newest goal that came since the last cycle (each asks the field service once: a flood of goals must
-    cost one query per cycle, and an older goal is overridden by a newer one anyway)."""
-    waiting = goals.take_all()
-    if waiting:
-        ctx.counters.increment("goals_superseded", len(waiting) - 1)
-    for goal in waiting[-1:]:
-        try:
-            info = FieldClient(ctx.session, goal.field_id).info(timeout_s=GOAL_INFO_TIMEOUT_S)
-        except (FieldQueryError, InputError) as exc:    # no answer, or an id that is no key: the node refuses it
-            ctx.log.warning("goal field %r: %s", goal.field_id, exc)
-            info = None
-        try:
-            node.on_goal(goal, info)
-        except InputError as exc:
-            ctx.log.warning("goal refused: %s", exc)
-            continue
-        ctx.log.info("new goal %s r=%.2f guided by field %r", goal.center_m.tolist(), goal.radius_m, goal.field_id)
-
-
 def _prepare(ctx: ServiceContext, node: PlannerNode, directions, next_cycle_ns: int) -> None:
     try:
         node.prepare(next_cycle_ns, directions)
@@ -100,35 +75,11 @@ def _prepare(ctx: ServiceContext, node: PlannerNode, directions, next_cycle_ns: 
         ctx.log.exception("preparing the next plan failed")
 
 
-def _check_field(ctx: ServiceContext, node: PlannerNode, client: FieldClient) -> None:
-    """Before the first cycle, ask the field service about the planner's field: one of the other method or leading
-    to another goal is refused (InputError, exit 2), as a goal naming it would be; one that does not answer yet is
-    only logged (the cycles count its failures until it does). A directions query follows, so that the first
-    cycle's is not the session's first (measured: ~10 ms instead of ~2)."""
-    try:
-        info = client.info(timeout_s=FIELD_CHECK_TIMEOUT_S)
-    except FieldQueryError as exc:
-        ctx.log.warning("field %r not confirmed before the first cycle: %s", node.field_id, exc)
-        return
-    node.check_field(info)
-    try:
-        client.directions(np.tile(node.goal.center, (node.config.planner.horizon_stages, 1)),
-                          timeout_s=FIELD_CHECK_TIMEOUT_S)
-    except FieldQueryError as exc:
-        ctx.log.warning("field %r: %s", node.field_id, exc)
-
-
 def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> None:
     for name in REPORTED_COUNTERS:
         ctx.counters.increment(name, 0)
-    clients = {node.field_id: FieldClient(ctx.session, node.field_id)}
-    _check_field(ctx, node, clients[node.field_id])
-
-    def directions(points):
-        if node.field_id not in clients:
-            clients[node.field_id] = FieldClient(ctx.session, node.field_id)
-        return clients[node.field_id].directions(points, timeout_s=FIELD_TIMEOUT_S)
-
+    fields = PlannerFields(ctx.session, node, ctx.counters, ctx.log)
+    fields.check_own_field()
     answers, goals = Inbox(ctx, "answers", 64), Inbox(ctx, "goals", 4)
     # Poses come at 120 Hz and a cycle needs the newest: Zenoh keeps it without waking Python for each.
     poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
@@ -139,9 +90,9 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
     publisher = ctx.session.declare_publisher(ctx.key("candidate"))
     try:
         ctx.declare_alive()
-        ctx.publish_status(*node.health)
         loop = RateLoop(node.config.planner.period_s, stop=ctx.stop)
-        last_status_s, last_health, reported_missed = time.monotonic(), node.health, 0
+        status = StatusReporter(ctx, loop)
+        status.publish(*node.health)
         while loop.wait():
             cycle_start_ns = wall_clock_ns()
             candidate = None
@@ -149,9 +100,9 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
                 pose = admit_latest(ctx.gate, poses, Pose)
                 if pose is not None:
                     node.on_pose(pose)
-                _take_goals(ctx, node, goals)
+                fields.take_goals(goals.take_all())
                 _take_answers(node, answers, 0.0)
-                candidate = node.cycle(cycle_start_ns, directions)
+                candidate = node.cycle(cycle_start_ns, fields.directions)
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling
                 ctx.counters.increment("internal_errors")
                 ctx.log.exception("planning cycle failed")
@@ -165,37 +116,26 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
                     ctx.counters.increment("internal_errors")
                     ctx.log.exception("taking the validator's answer failed")
                 if prepare:
-                    _prepare(ctx, node, directions, cycle_start_ns + node.config.period_ns)
-            if loop.missed > reported_missed:
-                ctx.counters.increment("missed_deadlines", loop.missed - reported_missed)
-                reported_missed = loop.missed
-            now_s = time.monotonic()
-            if node.health != last_health or now_s - last_status_s >= STATUS_PERIOD_S:
-                if node.health != last_health and node.health[1]:
-                    ctx.log.warning("%s", node.health[1])
-                ctx.publish_status(*node.health)
-                last_status_s, last_health = now_s, node.health
-        ctx.publish_status("stopping")
+                    _prepare(ctx, node, fields.directions, cycle_start_ns + node.config.period_ns)
+            status.update(*node.health)
+        status.publish("stopping")
     finally:
         publisher.undeclare()
         for subscriber in declared:
             subscriber.undeclare()
 
 
+def _serve(ctx: ServiceContext, args: argparse.Namespace, scene: Scene) -> None:
+    node = PlannerNode(scene, ctx.counters, field_id=args.field_id, method=args.method)
+    node.warm_up()
+    ctx.log.info("planning %s on %s toward %s, guided by field %r", args.method, scene.name,
+                 node.goal.center.tolist(), node.field_id)
+    serve(ctx, node, prepare=not args.no_prepare)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        scene = load_scene(args.scene)
-        with service_session("planner", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
-            node = PlannerNode(scene, ctx.counters, field_id=args.field_id, method=args.method)
-            node.warm_up()
-            ctx.log.info("planning %s on %s toward %s, guided by field %r", args.method, scene.name,
-                         node.goal.center.tolist(), node.field_id)
-            serve(ctx, node, prepare=not args.no_prepare)
-    except InputError as exc:
-        print(f"planner: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_service("planner", build_parser(), argv, _serve, prepare=lambda args, _closing: load_scene(args.scene),
+                       envelope=lambda _args, scene: EnvelopeConfig.for_scene(scene), alive=False)
 
 
 if __name__ == "__main__":

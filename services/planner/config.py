@@ -1,11 +1,10 @@
 """HF-MPC planner parameters: paper Table I, the defaults docs/methods.md fixes, and the QP/OSQP settings we chose."""
 from __future__ import annotations
 
-import math
-import numbers
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from hfmpc.common.errors import InputError
+from hfmpc.services.planner.numeric_fields import normalise_numeric_fields
 
 _INTEGER_FIELDS = ("horizon_stages", "committed_stages", "obstacle_slots", "osqp_max_iter", "osqp_check_interval",
                    "screen_rounds")
@@ -61,25 +60,7 @@ class PlannerConfig:
     screen_rounds: int = 4
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in _INTEGER_FIELDS:
-                if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-                    raise InputError(f.name, value, "must be an integer")
-                if value < 1:
-                    raise InputError(f.name, value, "must be >= 1")
-                object.__setattr__(self, f.name, int(value))
-                continue
-            if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                raise InputError(f.name, value, "must be a number")
-            if not math.isfinite(value):
-                raise InputError(f.name, value, "must be finite")
-            if f.name in _NONNEGATIVE_FIELDS:
-                if value < 0.0:
-                    raise InputError(f.name, value, "must be >= 0")
-            elif value <= 0.0:
-                raise InputError(f.name, value, "must be > 0")
-            object.__setattr__(self, f.name, float(value))
+        normalise_numeric_fields(self, integers=_INTEGER_FIELDS, nonnegative=_NONNEGATIVE_FIELDS)
         if self.committed_stages >= self.horizon_stages:
             raise InputError("committed_stages", self.committed_stages,
                              f"must be < horizon_stages ({self.horizon_stages})")

@@ -1,11 +1,12 @@
 """One in-process episode (docs/reference.md): plan → validate → commit two stages, at the 10 Hz cycle, until the vehicle
 succeeds, collides or times out.
 
-The executed trajectory is the committed reference itself (perfect tracking, as in the paper's simulations): it
-is made of the same constant-jerk stages the planner produced and the validator accepted, so every metric is
-computed exactly on what the validator certified. When a candidate is rejected (or the QP fails) the vehicle
-keeps executing the future of the last accepted plan and, once that runs out, its certified braking tail and then
-the hold where the tail ends — the streamer's behaviour (`hfmpc.common.braking`); planning goes on from there.
+The executed trajectory is the executing reference itself (perfect tracking, as in the paper's simulations,
+`hfmpc.common.reference.ExecutingReference`: the rule the streamer flies): it is made of the same constant-jerk
+stages the planner produced and the validator accepted, so every metric is computed exactly on what the validator
+certified. When a candidate is rejected (or the QP fails) the vehicle keeps executing the future of the last
+accepted plan and, once that runs out, its braking tail and then the hold where the tail ends; planning goes on
+from there.
 """
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ from typing import Callable
 
 import numpy as np
 
-from hfmpc.common.braking import BrakingConfig, braking_tail
+from hfmpc.common.braking import BrakingConfig
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
 from hfmpc.common.passage import passages_crossed
+from hfmpc.common.reference import ExecutingReference
 from hfmpc.common.scene import Scene
 from hfmpc.common.trajectory import Segments
 from hfmpc.services.planner.config import PlannerConfig
@@ -51,16 +53,6 @@ class EpisodeResult:
     cycle_log: dict             # per cycle: qp_ms, cycle_ms, iterations, accepted (numpy arrays, for benchmarks)
 
 
-@dataclass
-class _Executing:
-    """The validated plan being executed: its jerks and how many of its stages are already committed."""
-    jerks: np.ndarray
-    used: int = 0
-
-    def future(self) -> np.ndarray:
-        return self.jerks[self.used:]
-
-
 def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *, method: str,
                 start_index: int | None = None, config: EpisodeConfig = EpisodeConfig(),
                 progress: Callable[[float], None] | None = None) -> EpisodeResult:
@@ -75,55 +67,37 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     clearance_geometry = dict(obstacles_lo=scene.obstacles_lo, obstacles_hi=scene.obstacles_hi,
                               workspace_min=scene.workspace_min, workspace_max=scene.workspace_max,
                               body_radius_m=scene.vehicle.body_radius)
-
-    x = np.concatenate([start, np.zeros(6)])
-    t = 0.0
-    executing: _Executing | None = None
+    reference = ExecutingReference(braking=BrakingConfig(config.limits))     # in episode seconds
+    x, t = np.concatenate([start, np.zeros(6)]), 0.0
     applied_jerk = np.zeros(3)
     segments: list[Segments] = []
-    qp_ms: list[float] = []
-    cycle_ms: list[float] = []
-    iterations: list[int] = []
-    accepted: list[bool] = []
-    rejected = failed_solves = cycles = fallback_cycles = 0
-    fallback: Segments | None = None
+    log = CycleLog()
+    counts = dict(cycles=0, rejected=0, failed_solves=0, fallback_cycles=0)
     outcome = "timeout"
-    max_cycles = int(math.ceil(timeout_s / cycle_s))
-
-    while cycles < max_cycles:
-        cycles += 1
+    for cycle in range(1, int(math.ceil(timeout_s / cycle_s)) + 1):
+        counts["cycles"] = cycle
         tic = time.perf_counter()
         # The nominal is the executing plan's future aligned so that the core's shift by `commit` lands on x.
         # An executing plan used up exactly to its end leaves no future to shift: plan from a cold nominal.
-        future = None if executing is None else executing.future()
+        future = reference.plan_future(t)
         prev = None if future is None or len(future) == 0 else aligned_previous(future, n, commit)
         result = core.plan(x, prev, applied_jerk, directions_fn)
-        qp_ms.append(result.update_solve_ms)
-        iterations.append(result.iterations)
-        verdict = None
-        if result.ok:
-            verdict = validate((x, t, dt, result.jerks), geometry, reference_state_at_t0=x, now_s=t,
-                               config=config.validator)
-            if verdict.accepted:
-                executing = _Executing(np.array(result.jerks))
-                fallback = _fallback(Segments.from_plan(x, t, dt, result.jerks), BrakingConfig(config.limits))
-            else:
-                rejected += 1
+        accepted = result.ok and validate((x, t, dt, result.jerks), geometry, reference_state_at_t0=x, now_s=t,
+                                          config=config.validator).accepted
+        if accepted:
+            reference.follow(Segments.from_plan(x, t, dt, result.jerks), cycle)
+        elif result.ok:
+            counts["rejected"] += 1
         else:
-            failed_solves += 1
-        cycle_ms.append(1e3 * (time.perf_counter() - tic))
-        accepted.append(verdict is not None and verdict.accepted)
+            counts["failed_solves"] += 1
+        log.record(result.update_solve_ms, 1e3 * (time.perf_counter() - tic), result.iterations, accepted)
 
-        if executing is None:
+        if not reference.has_plan:
             outcome = "no_plan"
             break
-        if len(executing.future()) >= commit:
-            stage_jerks = executing.future()[:commit]
-            executing.used += commit
-            piece = Segments.from_plan(x, t, dt, stage_jerks)
-        else:       # the streamer's fallback: the last plan's braking tail, then the hold where it ends
-            piece = fallback.slice(t, t + cycle_s)
-            fallback_cycles += 1
+        # past the plan's horizon, what the streamer flies: its braking tail, then the hold where it ends
+        counts["fallback_cycles"] += reference.exhausted(t + cycle_s)
+        piece = reference.segments(t, t + cycle_s)
         segments.append(piece)
         x, t = piece.end_state(), piece.end_s
         applied_jerk = piece.jerk[-1]
@@ -139,9 +113,37 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     if not segments:
         raise InputError("start", start.tolist(), f"no plan could be made from it ({outcome})")
     traj = Segments.concatenate(segments)
-    metrics = episode_metrics(traj, scene, config.success)
+    report = episode_report(scene, traj, config.success, method=method, start_index=start_index, start=start,
+                            outcome=outcome, counts=counts, log=log)
+    return EpisodeResult(report, traj, {**log.arrays(), "accepted": np.array(log.accepted)})
+
+
+@dataclass
+class CycleLog:
+    """Per cycle of an episode: QP solve time, whole cycle time, QP iterations, whether the plan was taken."""
+    qp_ms: list[float] = field(default_factory=list)
+    cycle_ms: list[float] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+    accepted: list[bool] = field(default_factory=list)
+
+    def record(self, qp_ms: float, cycle_ms: float, iterations: int, accepted: bool) -> None:
+        self.qp_ms.append(qp_ms)
+        self.cycle_ms.append(cycle_ms)
+        self.iterations.append(iterations)
+        self.accepted.append(bool(accepted))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"qp_ms": np.array(self.qp_ms), "cycle_ms": np.array(self.cycle_ms),
+                "iterations": np.array(self.iterations)}
+
+
+def episode_report(scene: Scene, traj: Segments, rule: SuccessRule, *, method: str, start_index: int | None,
+                   start: np.ndarray, outcome: str, counts: dict[str, int], log: CycleLog) -> dict:
+    """The docs/reference.md `--json` object of an episode that flew `traj` and ended in `outcome`; `counts`:
+    cycles, rejected, failed_solves, fallback_cycles."""
+    metrics = episode_metrics(traj, scene, rule)
     covered = traj if metrics["success_time_s"] is None else traj.truncate(metrics["success_time_s"])
-    report = {
+    return {
         "scene": scene.name,
         "method": method,
         "start_index": start_index,
@@ -155,27 +157,15 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         "path_length_m": float(metrics["path_length_m"]),
         "min_clearance_m": float(metrics["min_clearance_m"]),
         "rms_jerk": float(metrics["rms_jerk"]),
-        "cycles": cycles,
-        "rejected": rejected,
-        "failed_solves": failed_solves,
-        "fallback_cycles": fallback_cycles,
-        "qp_ms": stats_ms(qp_ms),
-        "cycle_ms": stats_ms(cycle_ms),
-        "qp_iterations": {"median": float(np.median(iterations)), "max": int(max(iterations))},
+        "cycles": counts["cycles"],
+        "rejected": counts["rejected"],
+        "failed_solves": counts["failed_solves"],
+        "fallback_cycles": counts["fallback_cycles"],
+        "qp_ms": stats_ms(log.qp_ms),
+        "cycle_ms": stats_ms(log.cycle_ms),
+        "qp_iterations": {"median": float(np.median(log.iterations)), "max": int(max(log.iterations))},
         "passage": passage_class(covered, scene),
     }
-    log = {"qp_ms": np.array(qp_ms), "cycle_ms": np.array(cycle_ms), "iterations": np.array(iterations),
-           "accepted": np.array(accepted)}
-    return EpisodeResult(report, traj, log)
-
-
-def _fallback(plan: Segments, braking: BrakingConfig) -> Segments:
-    """What the streamer flies after `plan`'s horizon: its braking tail, then a long hold where it ends."""
-    tail = braking_tail(plan.end_state(), braking)
-    parts = [] if tail.empty else [tail.trajectory(plan.end_s)]
-    rest = np.concatenate([tail.rest_position_m, np.zeros(6)])
-    parts.append(Segments(np.array([plan.end_s + tail.duration_s]), np.array([1e4]), rest[None], np.zeros((1, 3))))
-    return Segments.concatenate(parts)
 
 
 def _dwell_possible(x: np.ndarray, scene: Scene) -> bool:

@@ -7,12 +7,13 @@ starts on the stage grid epoch_ns + k·dt, so committed stages of successive pla
 plans the horizon from t0 = T + one period rounded to that grid: where the stages committed so far end, so the plan
 has a full period to be made, validated and delivered, and the streamer always holds a validated future.
 
-Reference. The streamer flies each accepted plan from its t0 until the next accepted plan starts and holds a plan's
-end position at rest once its horizon is over; `hfmpc.common.reference.ReferenceHistory` rebuilds that reference from the
-accepted plans. x0 is the reference at t0 (docs/methods.md step 1) unless the latest pose deviates from the reference at its
-capture time by more than the replan threshold: then the measured state, carried forward to t0 at the measured
-velocity (x0_source = "measured"). The first plan starts at the pose, at rest. The nominal is the executing plan's
-future.
+Reference. The streamer flies each accepted plan from its t0 until the next accepted plan starts; once a plan's
+horizon is over it brakes along the braking tail of the plan's end state, then holds where the tail ends.
+`hfmpc.common.reference.ExecutingReference` is that reference, rebuilt from the accepted plans (in seconds since
+the mission epoch). x0 is the reference at t0 (docs/methods.md step 1) unless the latest pose deviates from the
+reference at its capture time by more than the replan threshold: then the measured state, carried forward to t0 at
+the measured velocity (x0_source = "measured"). The first plan starts at the pose, at rest. The nominal is the
+executing plan's future.
 
 Executing plan. The authoritative record is `validator/accepted`: the plan the validator handed to the streamer
 (`on_accepted`). The validator publishes it before the verdict, so a validator killed between the two still leaves
@@ -35,106 +36,32 @@ validated plan.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import itertools
-import json
-import math
-import numbers
-from collections import OrderedDict
-from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Callable
 
 import numpy as np
 
+from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
-from hfmpc.common.geometry import box_distances
-from hfmpc.common.limits import VehicleLimits
+from hfmpc.common.field_client import FieldQueryError, FieldTimeout
 from hfmpc.common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
-from hfmpc.common.metrics import SuccessRule, goal_dwell_end_s
+from hfmpc.common.metrics import goal_dwell_end_s
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
-from hfmpc.common.reference import ReferenceHistory, at_rest
-from hfmpc.common.scene import GoalRegion
-from hfmpc.common.scene import Scene
+from hfmpc.common.reference import ExecutingReference, at_rest
+from hfmpc.common.scene import GoalRegion, Scene
 from hfmpc.common.topics import validate_id
 from hfmpc.common.trajectory import Segments
-from hfmpc.common.field_client import FieldQueryError, FieldTimeout
-from hfmpc.services.planner.config import PlannerConfig
-from hfmpc.services.planner.core import PlannerCore, PlanResult, aligned_previous, select_initial_state
+from hfmpc.services.planner.candidates import CandidateLedger
+from hfmpc.services.planner.core import PlannerCore, aligned_previous, select_initial_state
+from hfmpc.services.planner.goals import FIELD_METHOD, check_field_info, checked_goal, dwell_complete
+from hfmpc.services.planner.node_config import PlannerNodeConfig
+from hfmpc.services.planner.prepared import PreparedPlan
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
-FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}   # planner method -> the field it is guided by
 # Plan ids are the epoch truncated to the millisecond (in ns) plus a counter: unique across planner restarts.
 _PLAN_IDS_PER_EPOCH = 10 ** 6
 # One unanswered candidate can be a slow verdict; two in a row mean the validator is gone or stalled.
 SILENT_VALIDATOR_CYCLES = 2
-_GOAL_MATCH_TOL_M = 1e-9
-
-
-class EventCounter(Protocol):
-    """What the node reports to (hfmpc.common.runtime.Counters satisfies it)."""
-
-    def increment(self, name: str, n: int = 1) -> int: ...
-
-
-@dataclass(frozen=True)
-class PlannerNodeConfig:
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    limits: VehicleLimits = field(default_factory=VehicleLimits)
-    success: SuccessRule = field(default_factory=SuccessRule)   # mission complete: this rule on the reference
-    mocap_stale_s: float = 0.25         # no candidates while the latest pose is older than this (docs/architecture.md)
-    history_s: float = 2.0              # reference kept behind the newest accepted plan's start
-    candidates_kept: int = 8            # candidates a late answer is still matched to (bookkeeping)
-
-    def __post_init__(self) -> None:
-        for name, kind in (("planner", PlannerConfig), ("limits", VehicleLimits), ("success", SuccessRule)):
-            if not isinstance(getattr(self, name), kind):
-                raise InputError(name, getattr(self, name), f"must be a {kind.__name__}")
-        for name in ("mocap_stale_s", "history_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
-                    or value <= 0.0:
-                raise InputError(name, value, "must be a finite number > 0")
-            object.__setattr__(self, name, float(value))
-        # Poses up to mocap_stale_s old are compared with the reference at their capture time: it must be kept.
-        needed_s = self.mocap_stale_s + self.planner.period_s
-        if self.history_s <= needed_s:
-            raise InputError("history_s", self.history_s, f"must exceed mocap_stale_s + one period = {needed_s} s")
-        if isinstance(self.candidates_kept, bool) or not isinstance(self.candidates_kept, numbers.Integral) \
-                or self.candidates_kept < 1:
-            raise InputError("candidates_kept", self.candidates_kept, "must be an integer >= 1")
-        for name, value, seconds in (("planner.dt_s", self.planner.dt_s, self.planner.dt_s),
-                                     ("planner.rate_hz", self.planner.rate_hz, self.planner.period_s)):
-            if abs(round(seconds * 1e9) - seconds * 1e9) > 1e-3:
-                raise InputError(name, value, f"{seconds} s is not a whole number of nanoseconds (plans start on a "
-                                              f"ns grid)")
-
-    @property
-    def dt_ns(self) -> int:
-        return round(self.planner.dt_s * 1e9)
-
-    @property
-    def period_ns(self) -> int:
-        return round(self.planner.period_s * 1e9)
-
-
-@dataclass(frozen=True)
-class _Prepared:
-    """A plan made ahead for the cycle whose inputs are these (see the module docstring)."""
-    core: PlannerCore                   # the goal and field it is for (a new goal makes a new core)
-    t0_ns: int
-    x0: np.ndarray
-    prev_jerks: np.ndarray | None
-    applied_jerk: np.ndarray | None
-    result: PlanResult
-
-    def serves(self, core: PlannerCore, t0_ns: int, x0: np.ndarray, prev_jerks: np.ndarray | None,
-               applied_jerk: np.ndarray | None) -> bool:
-        return (core is self.core and t0_ns == self.t0_ns and np.array_equal(x0, self.x0)
-                and _same(prev_jerks, self.prev_jerks) and _same(applied_jerk, self.applied_jerk))
-
-
-def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
-    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
 
 def _wall_ns(name: str, value: object) -> int:
@@ -143,21 +70,10 @@ def _wall_ns(name: str, value: object) -> int:
     return int(value)
 
 
-SENT_KEPT = 256         # candidates remembered for checking accepted records (25 s at 10 Hz)
 # After this many of our candidates in a row refused as discontinuous, the next starts from the measured state: the
 # validator's executing plan is not ours (a restarted validator, or a plan we refused as not ours), and a measured
 # start needs no continuity with it.
 RESYNC_AFTER_DISCONTINUOUS = 2
-
-
-def plan_digest(plan: Trajectory) -> bytes:
-    """What makes a plan the plan it is (not its stamp, seq or solve time)."""
-    h = hashlib.blake2b(digest_size=16)
-    h.update(f"{plan.plan_id}|{plan.epoch_ns}|{plan.t0_ns}|{plan.dt_s!r}|{plan.committed_stages}|{plan.method}|"
-             f"{plan.x0_source}|".encode())
-    h.update(np.ascontiguousarray(plan.x0, dtype="<f8").tobytes())
-    h.update(np.ascontiguousarray(plan.jerk_mps3, dtype="<f8").tobytes())
-    return h.digest()
 
 
 class PlannerNode:
@@ -185,15 +101,11 @@ class PlannerNode:
         self._scene = scene
         self._core = PlannerCore(config.planner, config.limits, scene)
         self._counters = counters
-        self.reference = ReferenceHistory(config.history_s)
+        self.reference = ExecutingReference(keep_s=config.history_s)   # the mission epoch: its first plan's
         self._pose_gate = PoseGate(PoseGateConfig.for_scene(scene))
-        # recent candidates by plan_id, until both answers are in: "sent"; "plan" (the accepted record came, its
-        # verdict is pending) or "verdict" (an accepted verdict came, the plan is pending)
-        self._candidates: OrderedDict[int, str] = OrderedDict()
-        self._made_at: dict[int, int] = {}           # plan_id → its index among the plans made
-        # what each recent candidate was (plan_id → content digest): an accepted record must be one of them, byte
-        # for byte, whoever holds the validator's key
-        self._sent: OrderedDict[int, bytes] = OrderedDict()
+        # what each recent candidate was (an accepted record must be one of them, byte for byte, whoever holds the
+        # validator's key) and how far its answers have come
+        self._ledger = CandidateLedger(config.candidates_kept)
         self.awaiting_verdict: int | None = None     # the last cycle's candidate, until its accepted record or verdict
         self._last_candidate: int | None = None
         self._silent_cycles = 0                      # consecutive cycles whose previous candidate got no verdict
@@ -203,7 +115,7 @@ class PlannerNode:
         self._seq = itertools.count()
         self.mission_complete = False
         self.health: tuple[str, str] = ("starting", "")      # (Status.state, Status.fault)
-        self._prepared: _Prepared | None = None
+        self._prepared: PreparedPlan | None = None
         # (t0_ns, executing plan, goal) → the success rule's answer: the exact check costs milliseconds
         self._goal_checked: tuple[int, Trajectory, GoalRegion, bool] | None = None
 
@@ -228,43 +140,16 @@ class PlannerNode:
         self._counters.increment("goals")
 
     def _checked_goal(self, goal: Goal, field_info: FieldInfo | None) -> GoalRegion:
-        if not isinstance(goal, Goal):
-            raise InputError("goal", type(goal).__name__, "must be a hfmpc.common.messages.Goal")
-        validate_id("goal.field_id", goal.field_id)
-        center = np.array(goal.center_m)
-        r = self._scene.vehicle.inflation
-        lo, hi = self._scene.workspace_min + r, self._scene.workspace_max - r
-        if np.any(center < lo) or np.any(center > hi):
-            raise InputError("goal.center_m", center.tolist(),
-                             f"outside the workspace shrunk by the inflation ({lo.tolist()} .. {hi.tolist()})")
-        if len(self._scene.obstacles_lo) and box_distances(center[None, :], self._scene.obstacles_lo,
-                                                           self._scene.obstacles_hi).min() <= r:
-            raise InputError("goal.center_m", center.tolist(), "inside an inflated obstacle")
-        self._check_field_info("goal.field_id", goal.field_id, field_info, center, goal.radius_m)
-        return GoalRegion(center=center, radius=goal.radius_m)
+        region = checked_goal(self._scene, goal)
+        check_field_info("goal.field_id", goal.field_id, field_info, self.method, region)
+        return region
 
     def check_field(self, field_info: FieldInfo) -> None:
         """Raise InputError (naming `field_id`) unless `field_info` is the FieldInfo of this planner's own field,
         of its method's kind and leading to its goal: what the process confirms before it plans."""
         if not isinstance(field_info, FieldInfo):
             raise InputError("field_info", type(field_info).__name__, "must be a hfmpc.common.messages.FieldInfo")
-        goal = self._scene.goal
-        self._check_field_info("field_id", self.field_id, field_info, np.asarray(goal.center), float(goal.radius))
-
-    def _check_field_info(self, name: str, field_id: str, field_info: FieldInfo | None, center: np.ndarray,
-                          radius_m: float) -> None:
-        if field_info is None or field_info.field_id != field_id:
-            raise InputError(name, field_id, "no field service serves this field")
-        wanted = FIELD_METHOD[self.method]
-        if field_info.method != wanted:
-            raise InputError(name, field_id, f"is a {field_info.method} field; --method {self.method} needs {wanted}")
-        meta = json.loads(field_info.meta_json)
-        field_center, field_radius = meta.get("goal_center"), meta.get("goal_radius")
-        if field_center is None or field_radius is None \
-                or not np.allclose(field_center, center, rtol=0.0, atol=_GOAL_MATCH_TOL_M) \
-                or abs(field_radius - radius_m) > _GOAL_MATCH_TOL_M:
-            raise InputError(name, field_id, f"guides to the goal {field_center} r={field_radius}, not to "
-                                             f"{center.tolist()} r={radius_m}")
+        check_field_info("field_id", self.field_id, field_info, self.method, self._scene.goal)
 
     # --- inputs -------------------------------------------------------------------------------------------------
     @property
@@ -286,7 +171,7 @@ class PlannerNode:
         if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
             self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
             return
-        if self._sent.get(plan.plan_id) != plan_digest(plan):
+        if not self._ledger.is_ours(plan):
             # not what we sent under that id (or an id we never sent): taken, our reference would no longer be the
             # validator's, and every later candidate would be refused as discontinuous
             self._counters.increment("foreign_accepted")
@@ -295,14 +180,15 @@ class PlannerNode:
         if latest is not None and latest.plan_id == plan.plan_id:
             self._counters.increment("repeated_accepted")   # the validator said again which plan it holds
             return
-        state = self._candidates.get(plan.plan_id)
+        state = self._ledger.state(plan.plan_id)
         if state == "sent":
-            self._candidates[plan.plan_id] = "plan"
+            self._ledger.mark(plan.plan_id, "plan")
             self._answered(plan.plan_id)
         elif state == "verdict":                            # its verdict came first: both are in
-            self._forget(plan.plan_id)
+            self._ledger.forget(plan.plan_id)
         try:
             self.reference.accept(plan)
+            self.reference.prune(self.reference.seconds(plan.t0_ns))
         except InputError:  # older than the executing plan: the validator broke the order
             self._counters.increment("out_of_order_verdicts")
             return
@@ -314,16 +200,16 @@ class PlannerNode:
         accepted plan and its verdict come on two keys, so either may be handed over first."""
         if not isinstance(verdict, Verdict):
             raise InputError("verdict", type(verdict).__name__, "must be a hfmpc.common.messages.Verdict")
-        state = self._candidates.get(verdict.plan_id)
+        state = self._ledger.state(verdict.plan_id)
         if state is None or state == "verdict":
             self._counters.increment("unknown_verdicts")
             return
         if state == "sent":
             self._answered(verdict.plan_id)
         if verdict.accepted and state == "sent":
-            self._candidates[verdict.plan_id] = "verdict"   # its plan still to come (or lost: see _forget_old)
+            self._ledger.mark(verdict.plan_id, "verdict")   # its plan still to come (or lost: CandidateLedger.add)
         else:
-            self._forget(verdict.plan_id)
+            self._ledger.forget(verdict.plan_id)
         if not verdict.accepted:
             self._counters.increment("rejected")
             if "continuity" in verdict.failed:
@@ -334,7 +220,7 @@ class PlannerNode:
         """The answer to the last candidate is not complete: nothing came yet, or an accepted verdict whose plan
         has not (the verdict and the plan travel on two keys, so the verdict may come first). Once it is, the
         reference is what the streamer flies, and the next cycle can be prepared."""
-        return self._last_candidate is not None and self._candidates.get(self._last_candidate) in ("sent", "verdict")
+        return self._last_candidate is not None and self._ledger.state(self._last_candidate) in ("sent", "verdict")
 
     def _answered(self, plan_id: int) -> None:
         self._silent_cycles = 0
@@ -342,20 +228,6 @@ class PlannerNode:
             self.awaiting_verdict = None
         else:
             self._counters.increment("late_verdicts")
-
-    def _forget(self, plan_id: int) -> None:
-        del self._candidates[plan_id]
-        del self._made_at[plan_id]
-
-    def _forget_old(self) -> None:
-        """Candidates made `candidates_kept` plans ago or earlier are not waited for any more."""
-        while self._candidates:
-            plan_id, state = next(iter(self._candidates.items()))
-            if self._made_at[plan_id] > self._plans_made - self.config.candidates_kept:
-                return
-            self._forget(plan_id)
-            if state == "verdict":      # accepted, but the plan never reached us: nor, then, the streamer
-                self._counters.increment("accepted_verdicts_without_plan")
 
     # --- one cycle ----------------------------------------------------------------------------------------------
     def cycle(self, now_ns: int, directions_fn: DirectionsFn) -> Trajectory | None:
@@ -411,12 +283,8 @@ class PlannerNode:
             self._counters.increment("measured_resyncs")
         if source == "measured":
             self._discontinuous_in_a_row = 0
-        self._candidates[candidate.plan_id] = "sent"
-        self._made_at[candidate.plan_id] = self._plans_made
-        self._sent[candidate.plan_id] = plan_digest(candidate)
-        while len(self._sent) > SENT_KEPT:
-            self._sent.popitem(last=False)
-        self._forget_old()
+        for _ in range(self._ledger.add(candidate, self._plans_made)):
+            self._counters.increment("accepted_verdicts_without_plan")
         self.awaiting_verdict = self._last_candidate = candidate.plan_id
         self._counters.increment("candidates")
         if self._silent_cycles >= SILENT_VALIDATOR_CYCLES:
@@ -444,7 +312,7 @@ class PlannerNode:
             return False
         core = self._core
         result = core.plan(x0, prev_jerks, applied_jerk, directions_fn)
-        self._prepared = _Prepared(core, t0_ns, x0, prev_jerks, applied_jerk, result)
+        self._prepared = PreparedPlan(core, t0_ns, x0, prev_jerks, applied_jerk, result)
         return True
 
     def _mocap_problem(self, now_ns: int) -> str:
@@ -479,44 +347,35 @@ class PlannerNode:
         checked = self._goal_checked
         if checked is not None and checked[0] == t0_ns and checked[1] is executing and checked[2] is goal:
             return checked[3]
-        reached = self._dwell_complete(t0_ns, goal)
+        reached = dwell_complete(self.reference, self.reference.seconds(t0_ns), goal, self.config.success)
         self._goal_checked = (t0_ns, executing, goal, reached)
         return reached
-
-    def _dwell_complete(self, t0_ns: int, goal: GoalRegion) -> bool:
-        rule = self.config.success
-        state = self.reference.state_at(t0_ns)
-        if np.linalg.norm(state[0:3] - goal.center) > goal.radius or np.linalg.norm(state[3:6]) > rule.speed_max_mps \
-                or np.linalg.norm(state[6:9]) > rule.accel_max_mps2:
-            return False
-        window_ns = round((rule.dwell_s + 0.5) * 1e9)
-        start_ns = max(self.reference.start_ns, t0_ns - window_ns)
-        if start_ns >= t0_ns:
-            return False
-        recent = self.reference.segments(start_ns, t0_ns, self.epoch_ns)
-        return goal_dwell_end_s(recent, goal_center=goal.center, goal_radius_m=goal.radius, rule=rule) is not None
 
     def _initial_state(self, t0_ns: int) -> tuple[np.ndarray, str, np.ndarray | None, np.ndarray | None]:
         """(x0, x0_source, previous jerks for the core's nominal, jerk applied just before t0)."""
         pose = self._pose
-        executing = self.reference.latest
-        if executing is None:
+        if self.reference.latest is None:
             return at_rest(pose.position_m), "measured", None, None
         measured = np.concatenate([pose.position_m, pose.velocity_mps, np.zeros(3)])
-        choice = select_initial_state(self.reference.state_at(pose.capture_ns), measured,
+        choice = select_initial_state(self.reference_state_at(pose.capture_ns), measured,
                                       self.config.planner.replan_threshold_m)
         resync = self._discontinuous_in_a_row >= RESYNC_AFTER_DISCONTINUOUS
         if choice.source == "measured" or resync:
             lead_s = (t0_ns - pose.capture_ns) * 1e-9
             x0 = np.concatenate([pose.position_m + lead_s * pose.velocity_mps, pose.velocity_mps, np.zeros(3)])
         else:
-            x0 = self.reference.state_at(t0_ns)
+            x0 = self.reference_state_at(t0_ns)
         pc = self.config.planner
-        stage = round((t0_ns - executing.t0_ns) * 1e-9 / executing.dt_s)
+        t0_s = self.reference.seconds(t0_ns)
+        future = self.reference.plan_future(t0_s)
         prev_jerks = None       # past the executing horizon the reference rests: so does the nominal
-        if stage < executing.stages:
-            prev_jerks = aligned_previous(executing.jerk_mps3[stage:], pc.horizon_stages, pc.committed_stages)
-        return x0, "measured" if resync else choice.source, prev_jerks, self.reference.jerk_before(t0_ns)
+        if len(future):
+            prev_jerks = aligned_previous(future, pc.horizon_stages, pc.committed_stages)
+        return x0, "measured" if resync else choice.source, prev_jerks, self.reference.jerk_before(t0_s)
+
+    def reference_state_at(self, t_ns: int) -> np.ndarray:
+        """The executing reference's state [p, v, a] (9,) at wall time `t_ns` (after the first accepted plan)."""
+        return self.reference.state_at(self.reference.seconds(t_ns))
 
     def warm_up(self) -> None:
         """Load the kernels the success check uses (compiled or from the cache) on a throwaway trajectory, without

@@ -26,6 +26,9 @@ re-checked on the exact rollout (`hfmpc.common.dynamics`): its control points in
 side of every half-space, and — those the QP controls — inside the untightened polytopes (hence within the limit
 balls over the whole stage). An inaccurate optimum that passes is a usable, slightly suboptimal plan (the validator
 certifies it again). Anything else (infeasible, iteration cap, time limit, a failed re-check) yields no candidate.
+
+The fixed structure (sensitivities, row pattern and scaling, fixed Hessian parts) is built by `qp_structure.py`; the
+objective's parameters and its slow term-by-term reference are in `objective.py`.
 """
 from __future__ import annotations
 
@@ -36,38 +39,17 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from hfmpc.common.dynamics import discrete_matrices, rollout, stage_control_points
+from hfmpc.common.dynamics import rollout, stage_control_points
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.services.planner.config import PlannerConfig
-from hfmpc.services.planner.polytope import inscribed_ball_polytope
+from hfmpc.services.planner.objective import ZERO_DIRECTION_NORM
+from hfmpc.services.planner.qp_structure import QpStructure
 
-_ZERO_DIRECTION_NORM = 1e-12      # a direction row at or below this norm means "no guidance"
 _UNIT_TOLERANCE = 1e-6            # |‖d‖ − 1| allowed for a guidance direction (as the wire messages)
 _RECHECK_TOLERANCE = 1e-9         # rounding slack of the exact re-check (the margins are >= 1e-3)
 _ACCEPTED_OSQP = {osqp.SolverStatus.OSQP_SOLVED: "solved",
                   osqp.SolverStatus.OSQP_SOLVED_INACCURATE: "solved_inaccurate"}
-
-
-# ------------------------------------------------------------------------------------------------------------------
-# Objective parameters (docs/methods.md step 4)
-
-def goal_distances(points: np.ndarray, goal_center: np.ndarray, goal_radius_m: float) -> np.ndarray:
-    """d_G: distance from each point to the goal ball (0 inside): shape (...)."""
-    return np.maximum(np.linalg.norm(np.asarray(points, dtype=np.float64) - goal_center, axis=-1) - goal_radius_m,
-                      0.0)
-
-
-def speed_targets(goal_distance_m: np.ndarray, config: PlannerConfig, a_max_mps2: float) -> np.ndarray:
-    """s_k = 0 inside the goal region, else max(floor, min(cruise, sqrt(2 a_max d_G,k)))."""
-    d = np.asarray(goal_distance_m, dtype=np.float64)
-    s = np.maximum(config.speed_floor_mps, np.minimum(config.cruise_speed_mps, np.sqrt(2.0 * a_max_mps2 * d)))
-    return np.where(d > 0.0, s, 0.0)
-
-
-def terminal_position_weight(goal_distance_m: float, config: PlannerConfig) -> float:
-    """w: 0 at terminal_ramp_m from the goal region or farther, rising linearly to 1 inside it."""
-    return float(np.clip(1.0 - goal_distance_m / config.terminal_ramp_m, 0.0, 1.0))
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -105,7 +87,7 @@ class QpInputs:
                 raise InputError(name, value, "must be finite")
             object.__setattr__(self, name, value)
         norms = np.linalg.norm(self.directions, axis=1)
-        bad = ~((norms <= _ZERO_DIRECTION_NORM) | (np.abs(norms - 1.0) <= _UNIT_TOLERANCE))
+        bad = ~((norms <= ZERO_DIRECTION_NORM) | (np.abs(norms - 1.0) <= _UNIT_TOLERANCE))
         if bad.any():
             raise InputError("directions", self.directions[bad][0], "rows must be unit vectors or zero")
         if np.any(self.speeds_mps < 0.0):
@@ -136,143 +118,12 @@ class QpSolution:
 # ------------------------------------------------------------------------------------------------------------------
 # The problem
 
-class HfMpcQp:
+class HfMpcQp(QpStructure):
     """The QP of one planner: structure built and OSQP set up once; `solve` updates the data in place."""
 
     def __init__(self, config: PlannerConfig, limits: VehicleLimits):
-        self.config = config
-        self.limits = limits
-        self.n_stages = config.horizon_stages
-        self.n_vars = 3 * self.n_stages
-        self.polytopes = {name: inscribed_ball_polytope(r) for name, r in
-                          (("speed", limits.v_max_mps), ("acceleration", limits.a_max_mps2),
-                           ("jerk", limits.j_max_mps3))}
-        self._tight_offsets = {name: poly.offsets * (1.0 - config.limit_margin_fraction)
-                               for name, poly in self.polytopes.items()}
-        self._build_maps()
-        self._build_rows()
-        self._build_cost()
+        super().__init__(config, limits)
         self._setup_osqp()
-
-    # -- structure ---------------------------------------------------------------------------------------------
-
-    def _build_maps(self) -> None:
-        """Scalar (per-axis) sensitivities of states and control points to the jerk sequence.
-
-        The model is the same triple integrator on every axis, so with δ laid out as (stage i, axis a) every
-        quantity's axis-a value is its nominal plus Σ_i T[i] δ_{i,a}.
-        """
-        n, dt = self.n_stages, self.config.dt_s
-        a_d, b_d = discrete_matrices(dt)
-        axis = [0, 3, 6]                                   # p_x, v_x, a_x
-        a1, b1 = a_d[np.ix_(axis, axis)], b_d[axis, 0]
-        # state_map[k, c, i]: d(component c of x_k) / d j_i  (c: p, v, a)
-        state_map = np.zeros((n + 1, 3, n))
-        for k in range(1, n + 1):
-            state_map[k] = a1 @ state_map[k - 1]
-            state_map[k, :, k - 1] += b1
-        self._state_map = state_map
-        # Control points are linear in (x, j): read their coefficients off hfmpc.common.dynamics on basis inputs.
-        basis = np.zeros((4, 9))
-        basis[[0, 1, 2], [0, 3, 6]] = 1.0                   # p_x, v_x, a_x
-        jerk_basis = np.zeros((4, 3))
-        jerk_basis[3, 0] = 1.0
-        pos, vel, acc = stage_control_points(basis, jerk_basis, dt)
-        # cp_map[kind][k, m, i]: d(control point m of stage k) / d j_i
-        self._cp_map = {}
-        for kind, cps in (("pos", pos), ("vel", vel), ("acc", acc)):
-            coef = cps[..., 0].T                                             # (M, 4): p, v, a, j
-            self._cp_map[kind] = (np.einsum("mc,kci->kmi", coef[:, :3], state_map[:n])
-                                  + coef[None, :, 3:4] * np.eye(n)[:, None, :])
-
-    def _build_rows(self) -> None:
-        """Row blocks, the fixed sparsity pattern of A (explicit: entries that are zero now stay in it), and the
-        row scaling."""
-        c, n = self.config, self.n_stages
-        depends = {kind: np.any(t != 0.0, axis=2) for kind, t in self._cp_map.items()}   # (N, M)
-        # Shared points once: P0 of stage k (k >= 1) is P3 of stage k-1, Q0 is the previous Q2, the start
-        # acceleration the previous end acceleration; points that do not depend on δ are fixed by x0.
-        self._box_points = [(k, m) for k in range(n) for m in (1, 2, 3) if depends["pos"][k, m]]
-        self._vel_points = [(k, m) for k in range(n) for m in (1, 2) if depends["vel"][k, m]]
-        self._acc_points = [(k, 1) for k in range(n)]
-        obstacle_points = [(k, m) for k in range(n) for m in range(4) if depends["pos"][k, m]]
-        rows, cols, vals, tightening = [], [], [], []
-
-        def add_row(t_row: np.ndarray, weights: np.ndarray, margin: float) -> None:
-            """One row Σ_i Σ_a weights[a] T[i] δ_{i,a}: entries where T[i] != 0 on the axes weights can use."""
-            scalars = np.flatnonzero(t_row != 0.0)
-            for a in np.flatnonzero(weights != 0.0):
-                rows.extend([len(tightening)] * len(scalars))
-                cols.extend(3 * scalars + a)
-                vals.extend(weights[a] * t_row[scalars])
-            tightening.append(margin)
-
-        eye = np.eye(3)
-        self._box_rows = slice(0, 3 * len(self._box_points))
-        for k, m in self._box_points:
-            for a in range(3):
-                add_row(self._cp_map["pos"][k, m], eye[a], c.position_margin_m)
-        self._limit_rows = {}
-        for name, t_rows in (("speed", [self._cp_map["vel"][k, m] for k, m in self._vel_points]),
-                             ("acceleration", [self._cp_map["acc"][k, m] for k, m in self._acc_points]),
-                             ("jerk", list(np.eye(n)))):
-            poly, start = self.polytopes[name], len(tightening)
-            for t_row in t_rows:
-                for f in range(len(poly.normals)):
-                    add_row(t_row, poly.normals[f], poly.offsets[f] * c.limit_margin_fraction)
-            self._limit_rows[name] = slice(start, len(tightening))
-        # Obstacle slots: all three axes are structural (the normals change every cycle); the entries start as
-        # the normal (1, 1, 1)/√3 so that none is zero. Remember each entry's slot row, axis and scalar
-        # coefficient, to scatter new normals with one vector operation.
-        n_fixed = len(vals)
-        self._obstacle_rows_start = len(tightening)
-        slot_rows = []
-        for k in range(n):
-            for s in range(c.obstacle_slots):
-                for m in [m for kk, m in obstacle_points if kk == k]:
-                    slot_rows.append((k, s, m))
-                    add_row(self._cp_map["pos"][k, m], np.full(3, 1.0 / np.sqrt(3.0)), c.position_margin_m)
-        self.n_rows = len(tightening)
-        self._obstacle_slot_rows = np.array(slot_rows, dtype=np.int64)            # (k, slot, m) of each row
-        rows_arr, cols_arr, vals_arr = np.array(rows), np.array(cols), np.array(vals)
-        # Row scaling. Physical sensitivities to jerk span four orders of magnitude (positions ~dt³, jerks 1), so
-        # rows are brought to unit norm: one ρ then suits all of them. A row whose residual eps_abs·‖row‖ could
-        # exceed half its tightening margin is scaled up further, so that an eps-accurate solution satisfies the
-        # exact constraint.
-        norm = np.sqrt(np.bincount(rows_arr, weights=vals_arr ** 2, minlength=self.n_rows))
-        scaled_norm = np.maximum(1.0, 2.0 * c.osqp_eps_abs * norm / np.array(tightening))
-        self._row_scale = scaled_norm / norm
-        # CSC with an explicit pattern: build it with unique ids as data to learn where each entry lands.
-        ids = np.arange(1, len(vals) + 1, dtype=np.float64)
-        pattern = sp.csc_matrix((ids, (rows_arr, cols_arr)), shape=(self.n_rows, self.n_vars))
-        pattern.sort_indices()
-        order = pattern.data.astype(np.int64) - 1                       # CSC position -> entry number
-        position = np.empty_like(order)
-        position[order] = np.arange(len(order))                         # entry number -> CSC position
-        self._a_indices, self._a_indptr = pattern.indices.copy(), pattern.indptr.copy()
-        self._a_data = (vals_arr * self._row_scale[rows_arr])[order]
-        obstacle_entries = np.arange(n_fixed, len(vals))
-        self._obstacle_positions = position[obstacle_entries]
-        self._obstacle_entry_row = rows_arr[obstacle_entries] - self._obstacle_rows_start
-        self._obstacle_entry_axis = cols_arr[obstacle_entries] % 3
-        self._obstacle_entry_coef = (vals_arr[obstacle_entries] * np.sqrt(3.0)
-                                     * self._row_scale[rows_arr[obstacle_entries]])
-
-    def _build_cost(self) -> None:
-        """The fixed parts of the Hessian (scalar per-axis matrices) and the index map of P's upper triangle."""
-        c, n = self.config, self.n_stages
-        tp, tv, ta = (self._state_map[:, i, :] for i in range(3))            # (N+1, N) each
-        self._tv_outer = np.einsum("ki,kj->kij", tv[1:], tv[1:])               # k = 1..N
-        diff = np.eye(n) - np.eye(n, k=-1)        # rows: j_k − j_{k−1}; row 0 is j_0 (− j_{-1}, a constant)
-        self._jerk_hessian = c.q_j * np.eye(n) + c.q_dj * diff.T @ diff
-        self._h_fixed = (c.q_a * ta[1:].T @ ta[1:] + c.q_aN * np.outer(ta[n], ta[n])
-                         + c.q_vN * np.outer(tv[n], tv[n]) + self._jerk_hessian)
-        self._h_terminal_position = c.q_pN * np.outer(tp[n], tp[n])
-        # Every stage's velocity depends on all earlier jerks and the d dᵀ terms couple the axes: P is dense.
-        upper_r, upper_c = np.triu_indices(self.n_vars)
-        by_column = np.lexsort((upper_r, upper_c))
-        self._p_rows, self._p_cols = upper_r[by_column], upper_c[by_column]
-        self._p_indptr = np.concatenate([[0], np.cumsum(np.bincount(self._p_cols, minlength=self.n_vars))])
 
     def _setup_osqp(self) -> None:
         """Set up OSQP once, with representative values (every entry of the pattern nonzero)."""
@@ -301,7 +152,7 @@ class HfMpcQp:
         c = self.config
         outer = np.einsum("ka,kb->kab", directions, directions)
         weights = c.q_par * outer + c.q_perp * (np.eye(3) - outer)
-        unguided = np.linalg.norm(directions, axis=1) <= _ZERO_DIRECTION_NORM
+        unguided = np.linalg.norm(directions, axis=1) <= ZERO_DIRECTION_NORM
         weights[unguided] = c.q_par * np.eye(3)
         return weights
 
@@ -528,28 +379,3 @@ class HfMpcQp:
         p_matrix = sp.csc_matrix((data["Px"], self._p_rows, self._p_indptr), shape=(self.n_vars, self.n_vars))
         a_matrix = sp.csc_matrix((data["Ax"], self._a_indices, self._a_indptr), shape=(self.n_rows, self.n_vars))
         return p_matrix, data["q"], a_matrix, data["l"], data["u"]
-
-
-def objective_reference(x0: np.ndarray, jerks: np.ndarray, inp: QpInputs, config: PlannerConfig) -> float:
-    """The paper's objective J, term by term over an exact rollout: the slow reference the QP is tested against."""
-    states = rollout(x0, jerks, config.dt_s)
-    n = len(jerks)
-    total = 0.0
-    for k in range(1, n + 1):
-        v, a = states[k, 3:6], states[k, 6:9]
-        d, s = inp.directions[k - 1], inp.speeds_mps[k - 1]
-        if np.linalg.norm(d) <= _ZERO_DIRECTION_NORM:
-            total += config.q_par * float(v @ v)
-        else:
-            perp = np.eye(3) - np.outer(d, d)
-            total += config.q_par * (float(d @ v) - s) ** 2 + config.q_perp * float(v @ perp @ v)
-        total += config.q_a * float(a @ a)
-    previous = inp.previous_jerk
-    for k in range(n):
-        total += config.q_j * float(jerks[k] @ jerks[k]) + config.q_dj * float(np.sum((jerks[k] - previous) ** 2))
-        previous = jerks[k]
-    v_n, a_n, p_n = states[n, 3:6], states[n, 6:9], states[n, 0:3]
-    total += config.q_vN * float(np.sum((v_n - inp.speeds_mps[-1] * inp.directions[-1]) ** 2))
-    total += config.q_aN * float(a_n @ a_n)
-    total += inp.terminal_weight * config.q_pN * float(np.sum((p_n - inp.goal_position) ** 2))
-    return total

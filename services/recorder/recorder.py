@@ -26,13 +26,12 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC, RAW_ENCODING,
-                             VIZ_SCENE_TOPIC, schema_name, viz_topic)
+from hfmpc.common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC,
+                                   PROTOBUF_ENCODING, RAW_ENCODING, VIZ_SCENE_TOPIC, schema_name, viz_topic)
 from hfmpc.common.messages import Goal, Message, Pose, Trajectory, decode
 from hfmpc.common.inbound import EnvelopeConfig, check_values, warm_up_value_checks
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import Topic, parse
-from hfmpc.common import foxglove_schemas as fx
 from hfmpc.common import viz_scene as viz
 
 DEFAULT_CHUNK_BYTES = 32 * 1024
@@ -108,6 +107,7 @@ class McapRecorder:
         self._routes: dict[str, tuple[Topic | None, str | None]] = {}
         self._raw_channels: dict[str, int] = {}
         self._json_channels: dict[str, int] = {}
+        self._viz_channels: dict[str, int] = {}
         self._executed: dict[str, viz.ExecutedPath] = {}
         self._pending_bytes = 0
         self._pending_since_s: float | None = None
@@ -120,8 +120,7 @@ class McapRecorder:
             self._writer.add_metadata("hfmpc.scene", {"name": scene.name, "content_hash": scene.content_hash,
                                                       "source": str(scene.source or "")})
             now_ns = wall_clock_ns()
-            self._add_json(VIZ_SCENE_TOPIC, fx.SCENE_UPDATE, now_ns, now_ns,
-                           viz.scene_update(viz.scene_entities(scene, now_ns, viz_config.decimals)))
+            self._add_protobuf(VIZ_SCENE_TOPIC, now_ns, now_ns, viz.scene_update(viz.scene_entities(scene, now_ns)))
         self.flush()    # header (and scene) on disk at once: even a recorder killed at start leaves a valid prefix
 
     # --- input ------------------------------------------------------------------------------------------------
@@ -181,8 +180,9 @@ class McapRecorder:
             raise InputError("alive", alive, "expected a boolean")
         log_time_ns = self._check_time(log_time_ns)
         self.flush_if_due()
-        self._add_json(LIVELINESS_TOPIC, LIVELINESS_SCHEMA, log_time_ns, log_time_ns,
-                       {"key": key, "alive": alive, "stamp_ns": log_time_ns})
+        channel_id = self._json_channel(LIVELINESS_TOPIC, LIVELINESS_SCHEMA, _LIVELINESS_SCHEMA_TEXT)
+        self._add(channel_id, log_time_ns, _json_bytes({"key": key, "alive": alive, "stamp_ns": log_time_ns}),
+                  log_time_ns, 0)
         self._count("liveliness")
 
     # --- durability -------------------------------------------------------------------------------------------
@@ -279,12 +279,19 @@ class McapRecorder:
             channel_id = self._raw_channels[key] = self._writer.register_channel(key, RAW_ENCODING, schema_id)
         return channel_id
 
-    def _json_channel(self, topic: str, schema: str) -> int:
+    def _json_channel(self, topic: str, schema: str, data: bytes) -> int:
         if topic not in self._json_channels:
-            data = _LIVELINESS_SCHEMA_TEXT if schema == LIVELINESS_SCHEMA else fx.schema_text(schema)
             schema_id = self._schema(schema, JSON_SCHEMA_ENCODING, data)
             self._json_channels[topic] = self._writer.register_channel(topic, JSON_ENCODING, schema_id)
         return self._json_channels[topic]
+
+    def _viz_channel(self, topic: str, message: Any) -> int:
+        """The protobuf channel of `topic` with the schema of a foxglove-sdk message (all of one type per topic)."""
+        if topic not in self._viz_channels:
+            schema = message.get_schema()
+            schema_id = self._schema(schema.name, schema.encoding, schema.data)
+            self._viz_channels[topic] = self._writer.register_channel(topic, PROTOBUF_ENCODING, schema_id)
+        return self._viz_channels[topic]
 
     def _add(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int, sequence: int) -> None:
         self._writer.add_message(channel_id, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
@@ -295,24 +302,21 @@ class McapRecorder:
         if self._pending_bytes >= self.chunk_size:
             self.flush()
 
-    def _add_json(self, topic: str, schema: str, log_time_ns: int, publish_time_ns: int, obj: Any) -> None:
-        self._add(self._json_channel(topic, schema), log_time_ns, _json_bytes(obj), publish_time_ns, 0)
+    def _add_protobuf(self, topic: str, log_time_ns: int, publish_time_ns: int, message: Any) -> None:
+        self._add(self._viz_channel(topic, message), log_time_ns, message.encode(), publish_time_ns, 0)
 
     def _visualize(self, topic: Topic, vehicle: str, msg: Message, log_time_ns: int) -> None:
         if isinstance(msg, Pose):
-            self._add_viz(viz_topic(vehicle, "vehicle"), fx.POSE_IN_FRAME, log_time_ns, msg,
-                          viz.pose_in_frame(msg, self._viz.decimals))
+            self._add_viz(viz_topic(vehicle, "vehicle"), log_time_ns, msg, viz.pose_in_frame(msg))
             path = self._executed.setdefault(vehicle, viz.ExecutedPath(self._viz)).update(msg, log_time_ns)
             if path is not None:
-                self._add_viz(viz_topic(vehicle, "executed_path"), fx.SCENE_UPDATE, log_time_ns, msg,
-                              viz.scene_update([path]))
+                self._add_viz(viz_topic(vehicle, "executed_path"), log_time_ns, msg, viz.scene_update([path]))
         elif isinstance(msg, Trajectory) and topic.name == "accepted":
-            self._add_viz(viz_topic(vehicle, "planned_path"), fx.SCENE_UPDATE, log_time_ns, msg,
+            self._add_viz(viz_topic(vehicle, "planned_path"), log_time_ns, msg,
                           viz.scene_update([viz.planned_path_entity(msg, self._viz)]))
         elif isinstance(msg, Goal):
-            self._add_viz(viz_topic(vehicle, "goal"), fx.SCENE_UPDATE, log_time_ns, msg,
-                          viz.scene_update([viz.goal_entity(msg, self._viz.decimals)]))
+            self._add_viz(viz_topic(vehicle, "goal"), log_time_ns, msg, viz.scene_update([viz.goal_entity(msg)]))
 
-    def _add_viz(self, topic: str, schema: str, log_time_ns: int, source: Message, obj: dict) -> None:
-        self._add_json(topic, schema, log_time_ns, source.stamp_ns, obj)
+    def _add_viz(self, topic: str, log_time_ns: int, source: Message, message: Any) -> None:
+        self._add_protobuf(topic, log_time_ns, source.stamp_ns, message)
         self._count("viz")

@@ -4,19 +4,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hfmpc.common.errors import InputError
+from hfmpc.common.service_kit import run_main
 from hfmpc.services.router.cli import add_arguments, run
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hfmpc.services.router", description=__doc__.splitlines()[0])
     add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except InputError as exc:
-        print(f"router: error: {exc}", file=sys.stderr)
-        return 2
+    return run_main("router", parser, argv, run)
 
 
 if __name__ == "__main__":

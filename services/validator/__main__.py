@@ -9,20 +9,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import zenoh
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.inbound import EnvelopeConfig
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
-from hfmpc.common.runtime import (Inbox, ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags,
-                            service_session)
-from hfmpc.common.scene import load_scene
+from hfmpc.common.runtime import ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.service_kit import Inbox, StatusReporter, run_service
 from hfmpc.services.validator.node import ValidatorNode, readable_plan_id
 from hfmpc.common.validate import ValidatorGeometry
 
-STATUS_PERIOD_S = 1.0
 POLL_S = 0.05               # how often the loop looks at the stop flag and the status clock while idle
 INBOX_CAPACITY = 8          # candidates waiting to be checked; full, the oldest are dropped (and counted)
 REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped_candidates", "internal_errors")
@@ -87,21 +85,19 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)
     verdict_pub = ctx.session.declare_publisher(ctx.key("verdict"))
     accepted_pub = ctx.session.declare_publisher(ctx.key("accepted"))
+    status = StatusReporter(ctx)
     try:
         ctx.declare_alive()
-        ctx.publish_status("ok")
-        next_status_s = time.monotonic() + STATUS_PERIOD_S
+        status.publish("ok")
         while not ctx.stop.is_set():
-            candidate = inbox.get(timeout_s=max(0.0, min(POLL_S, next_status_s - time.monotonic())))
+            candidate = inbox.get(timeout_s=min(POLL_S, status.due_in_s()))
             if candidate is not None:
                 pose = admit_latest(ctx.gate, poses, Pose)
                 if pose is not None:
                     node.on_pose(pose)
                 answer(ctx, node, candidate, verdict_pub, accepted_pub)
-            if time.monotonic() >= next_status_s:
-                ctx.publish_status("ok")
-                next_status_s = time.monotonic() + STATUS_PERIOD_S
-        ctx.publish_status("stopping")
+            status.update("ok")
+        status.publish("stopping")
     finally:
         accepted_pub.undeclare()
         verdict_pub.undeclare()
@@ -109,20 +105,17 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
             subscriber.undeclare()
 
 
+def _serve(ctx: ServiceContext, _args: argparse.Namespace, scene: Scene) -> None:
+    node = ValidatorNode(ValidatorGeometry.from_scene(scene), ctx.counters, candidate_key=ctx.key("candidate"))
+    node.warm_up()
+    ctx.log.info("validating candidates against %s", scene.name)
+    serve(ctx, node)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        scene = load_scene(args.scene)
-        with service_session("validator", args, alive=False, envelope=EnvelopeConfig.for_scene(scene)) as ctx:
-            node = ValidatorNode(ValidatorGeometry.from_scene(scene), ctx.counters,
-                                 candidate_key=ctx.key("candidate"))
-            node.warm_up()
-            ctx.log.info("validating candidates against %s", scene.name)
-            serve(ctx, node)
-    except InputError as exc:
-        print(f"validator: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_service("validator", build_parser(), argv, _serve,
+                       prepare=lambda args, _closing: load_scene(args.scene),
+                       envelope=lambda _args, scene: EnvelopeConfig.for_scene(scene), alive=False)
 
 
 if __name__ == "__main__":

@@ -2,8 +2,9 @@
 accepted Trajectory out, against an explicit clock. No Zenoh: `services/validator/__main__.py` wires it, and a
 recorded MCAP (raw candidate payloads + their receive times) drives it again.
 
-The executing reference is the validator's own last accepted plan. A candidate must continue it at its t0: the
-plan's state there, or, past its horizon, the hover the streamer falls back to (its end position at rest).
+The executing reference is the one the validator's own accepted plans make (`hfmpc.common.reference.
+ExecutingReference`, the rule the streamer flies). A candidate must continue it at its t0: the last accepted
+plan's state there, or, past its horizon, its braking tail and then the tail's end position at rest.
 There is nothing to continue for the first candidate the validator sees, nor for one replanned from a measured
 state (x0_source = "measured"), so those skip the continuity check. A candidate starting before the last accepted
 plan is out of order (the streamer would refuse it too). `now` is the wall clock in seconds since the
@@ -18,15 +19,15 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from typing import Protocol
 
 import msgpack
 import numpy as np
 
+from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, Verdict, decode
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
-from hfmpc.common.reference import plan_state_at
+from hfmpc.common.reference import ExecutingReference
 from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
 
 OUT_OF_ORDER = "out_of_order"      # failures of the node itself, next to validate's CHECKS
@@ -38,14 +39,8 @@ PLAN_ID_REUSED = "plan_id_reused"
 MEASURED_START_TOL_M = 0.15         # a replan from the measured state starts this close to the latest pose
 MEASURED_POSE_MAX_AGE_S = 0.5       # and that pose is at most this old
 _INT64_MAX = 2 ** 63 - 1
-
-
-class EventCounter(Protocol):
-    """What the node reports to (hfmpc.common.runtime.Counters satisfies it)."""
-
-    def increment(self, name: str, n: int = 1) -> int: ...
-
-    def malformed(self, key: str, error: InputError) -> int: ...
+# Candidates start at or after the executing plan (else out of order): the reference before it is never asked.
+_KEPT_S = 1.0
 
 
 class ValidatorNode:
@@ -67,9 +62,14 @@ class ValidatorNode:
         self._counters = counters
         self._candidate_key = candidate_key
         self._seq = itertools.count()
-        self.executing: Trajectory | None = None      # the last accepted plan
+        self._reference = ExecutingReference(keep_s=_KEPT_S)   # in seconds since its first plan's epoch
         self._poses = PoseGate(pose_gate or PoseGateConfig(tuple(geometry.workspace_min),
                                                            tuple(geometry.workspace_max)))
+
+    @property
+    def executing(self) -> Trajectory | None:
+        """The last accepted plan."""
+        return self._reference.latest
 
     def on_pose(self, pose: Pose) -> None:
         """The latest motion-capture pose, through the pose gate (refusals counted as `poses_refused_<why>`)."""
@@ -120,14 +120,15 @@ class ValidatorNode:
                                     time.perf_counter() - start), None
         reference = None
         if last is not None and candidate.x0_source == "reference":
-            reference = plan_state_at(last, candidate.t0_ns)
+            reference = self._reference.state_at(self._reference.seconds(candidate.t0_ns))
         now_s = (int(now_ns) - candidate.epoch_ns) * 1e-9
         result = validate((candidate.x0, candidate.t0_s, candidate.dt_s, candidate.jerk_mps3), self.geometry,
                           reference_state_at_t0=reference, now_s=now_s, config=self.config)
         worst = {name: value for name, value in result.worst.items() if math.isfinite(value)}
         if not result.accepted:
             return self._reject(now_ns, candidate.plan_id, result.failed, worst, result.seconds), None
-        self.executing = candidate
+        self._reference.accept(candidate)
+        self._reference.prune(self._reference.seconds(candidate.t0_ns))
         self._counters.increment("accepted")
         return self._verdict(now_ns, candidate.plan_id, (), worst, result.seconds), candidate
 

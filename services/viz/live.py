@@ -26,7 +26,7 @@ PROBLEM_STATES = {"fault": "error", "degraded": "warning"}    # service state ->
 class Output(NamedTuple):
     stream: str
     key: str                # what a latched output replaces: its entity id, or the service of a status
-    payload: dict[str, Any]
+    payload: Any            # a foxglove-sdk message, or the JSON object of a status
     log_time_ns: int
     latched: bool
 
@@ -74,7 +74,7 @@ class LiveView:
         """The scene's obstacles, workspace and goal (none without a scene)."""
         if self._scene is None:
             return []
-        entities = viz.scene_entities(self._scene, stamp_ns, self._viz.decimals)
+        entities = viz.scene_entities(self._scene, stamp_ns)
         return [Output("scene", "scene", viz.scene_update(entities), stamp_ns, True)]
 
     def on_message(self, topic_name: str, service: str | None, msg: Message, receive_ns: int
@@ -90,7 +90,7 @@ class LiveView:
 
     def _pose(self, pose: Pose, receive_ns: int) -> list[Output]:
         self._last_pose = pose
-        out = [Output("vehicle", "vehicle", viz.pose_in_frame(pose, self._viz.decimals), receive_ns, False)]
+        out = [Output("vehicle", "vehicle", viz.pose_in_frame(pose), receive_ns, False)]
         path = self._executed.update(pose, receive_ns)
         if path is not None:
             out.append(Output("executed_path", "executed", viz.scene_update([path]), receive_ns, True))
@@ -118,8 +118,7 @@ class LiveView:
         return [Output("planned_path", "planned", viz.scene_update([entity]), receive_ns, True)]
 
     def _setpoint(self, setpoint: Setpoint, receive_ns: int) -> list[Output]:
-        return [Output("setpoint", "setpoint", payloads.setpoint_pose(setpoint, self._viz.decimals), receive_ns,
-                       False)]
+        return [Output("setpoint", "setpoint", payloads.setpoint_pose(setpoint), receive_ns, False)]
 
     def _goal(self, goal: Goal, receive_ns: int) -> list[Output]:
         """The goal ball; the slice follows the goal's field when its id can name a key (a goal with an id
@@ -131,7 +130,7 @@ class LiveView:
         if field_id != self.field_id:
             self.field_id = field_id
             self._domain = None         # another field: its extent is asked for again
-        entity = viz.goal_entity(goal, self._viz.decimals)
+        entity = viz.goal_entity(goal)
         return [Output("goal", "goal", viz.scene_update([entity]), receive_ns, True)]
 
     def _status(self, status: Status, receive_ns: int, service: str | None) -> list[Output | Problem]:
@@ -171,5 +170,5 @@ class LiveView:
 
     def on_slice(self, request: SliceRequest, directions: np.ndarray, stamp_ns: int) -> Output:
         entity = payloads.field_slice_entity(request.points_m, directions, request.arrow_length_m, stamp_ns,
-                                             request.field_id, self._viz.decimals)
+                                             request.field_id)
         return Output("field_slice", "field_slice", viz.scene_update([entity]), stamp_ns, True)

@@ -1,6 +1,7 @@
-"""Foxglove channel payloads of the live view (JSON objects): the recorder's visualization pieces
-(`hfmpc.common.viz_scene`) for what the log shows too, plus what only the live view shows — the current candidate
-coloured by its verdict, the setpoint, field directions on a horizontal slice (arrows), service status.
+"""Foxglove channel payloads of the live view (foxglove-sdk messages; the status stream a JSON object): the
+recorder's visualization pieces (`hfmpc.common.viz_scene`) for what the log shows too, plus what only the live
+view shows — the current candidate coloured by its verdict, the setpoint, field directions on a horizontal slice
+(arrows), service status.
 
 World frame `world` (z up, m). Channel names follow the log (`viz/scene`, `viz/<v>/<stream>`), so that one
 Foxglove layout serves a live flight and its MCAP.
@@ -12,12 +13,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from foxglove.messages import ArrowPrimitive, PoseInFrame, SceneEntity, SceneUpdate
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.mcap_log import VIZ_SCENE_TOPIC, VIZ_STREAMS, viz_topic
 from hfmpc.common.messages import MAX_QUERY_POINTS, Setpoint, Status, Trajectory, Verdict
 from hfmpc.common.topics import validate_vehicle
-from hfmpc.common import foxglove_schemas as fx
 from hfmpc.common import viz_scene as viz
 
 STATUS_SCHEMA_NAME = "hfmpc.ServiceStatus"
@@ -31,13 +32,14 @@ STATUS_SCHEMA: dict[str, Any] = {
     "required": ["timestamp", "service", "state", "fault", "seq", "counters"],
 }
 
-# stream -> schema name; the first four are the recorder's per-vehicle streams (same topics, same content).
-STREAM_SCHEMAS: dict[str, str] = {
-    "vehicle": fx.POSE_IN_FRAME, "goal": fx.SCENE_UPDATE, "planned_path": fx.SCENE_UPDATE,
-    "executed_path": fx.SCENE_UPDATE, "scene": fx.SCENE_UPDATE, "candidate": fx.SCENE_UPDATE,
-    "setpoint": fx.POSE_IN_FRAME, "field_slice": fx.SCENE_UPDATE, "status": STATUS_SCHEMA_NAME,
+# stream -> its foxglove-sdk message class (protobuf), None for the JSON status; the first four are the
+# recorder's per-vehicle streams (same topics, same content).
+STREAM_MESSAGES: dict[str, type | None] = {
+    "vehicle": PoseInFrame, "goal": SceneUpdate, "planned_path": SceneUpdate, "executed_path": SceneUpdate,
+    "scene": SceneUpdate, "candidate": SceneUpdate, "setpoint": PoseInFrame, "field_slice": SceneUpdate,
+    "status": None,
 }
-STREAMS = tuple(STREAM_SCHEMAS)
+STREAMS = tuple(STREAM_MESSAGES)
 
 PENDING_RGBA = (0.9, 0.8, 0.1, 1.0)      # a candidate the validator has not judged yet
 ACCEPTED_RGBA = (0.1, 0.8, 0.3, 1.0)
@@ -50,18 +52,17 @@ ARROW_SHAFT_DIAMETER_FRACTION = 0.08
 ARROW_HEAD_DIAMETER_FRACTION = 0.2
 
 
-def schema(name: str) -> dict[str, Any]:
-    """The JSON schema (object) of a stream's schema name."""
-    if name == STATUS_SCHEMA_NAME:
-        return STATUS_SCHEMA
-    if name not in fx.SCHEMAS:
-        raise InputError("schema", name, f"unknown (known: {', '.join([*fx.SCHEMAS, STATUS_SCHEMA_NAME])})")
-    return fx.SCHEMAS[name]
+def schema_name(stream: str) -> str:
+    """The schema name a stream's channel carries, e.g. `foxglove.SceneUpdate`."""
+    if stream not in STREAM_MESSAGES:
+        raise InputError("stream", stream, f"must be one of {', '.join(STREAMS)}")
+    message = STREAM_MESSAGES[stream]
+    return STATUS_SCHEMA_NAME if message is None else message.get_schema().name
 
 
 def topic(vehicle: str, stream: str) -> str:
     """Foxglove topic of `stream`: the log's name where the recorder writes the same stream."""
-    if stream not in STREAM_SCHEMAS:
+    if stream not in STREAM_MESSAGES:
         raise InputError("stream", stream, f"must be one of {', '.join(STREAMS)}")
     if stream == "scene":
         return VIZ_SCENE_TOPIC
@@ -72,19 +73,16 @@ def topic(vehicle: str, stream: str) -> str:
 
 # ------------------------------------------------------------------------------------------------ plans
 
-def candidate_entity(plan: Trajectory, verdict: Verdict | None, config: viz.VizConfig) -> dict[str, Any]:
+def candidate_entity(plan: Trajectory, verdict: Verdict | None, config: viz.VizConfig) -> SceneEntity:
     """The candidate's sampled positions (as the recorder draws accepted plans), coloured by its verdict."""
     if verdict is not None and verdict.plan_id != plan.plan_id:
         raise InputError("verdict.plan_id", verdict.plan_id, f"judges another plan than {plan.plan_id}")
-    drawn = viz.planned_path_entity(plan, config)
     rgba = PENDING_RGBA if verdict is None else ACCEPTED_RGBA if verdict.accepted else REJECTED_RGBA
-    lines = [{**line, "color": dict(zip("rgba", rgba))} for line in drawn["lines"]]
     judged = "pending" if verdict is None else "accepted" if verdict.accepted else "rejected"
-    metadata = [*drawn["metadata"], {"key": "x0_source", "value": plan.x0_source},
-                {"key": "solve_ms", "value": f"{plan.solve_ms:.3f}"}, {"key": "verdict", "value": judged}]
+    metadata = {"x0_source": plan.x0_source, "solve_ms": f"{plan.solve_ms:.3f}", "verdict": judged}
     if verdict is not None and verdict.failed:
-        metadata.append({"key": "failed", "value": ",".join(verdict.failed)})
-    return {**drawn, "id": "candidate", "lines": lines, "metadata": metadata}
+        metadata["failed"] = ",".join(verdict.failed)
+    return viz.planned_path_entity(plan, config, entity_id="candidate", rgba=rgba, metadata=metadata)
 
 
 # ----------------------------------------------------------------------------------------------- setpoint
@@ -94,11 +92,10 @@ def yaw_xyzw(yaw_rad: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(0.5 * yaw_rad), math.cos(0.5 * yaw_rad))
 
 
-def setpoint_pose(setpoint: Setpoint, decimals: int = viz.VizConfig.decimals) -> dict[str, Any]:
+def setpoint_pose(setpoint: Setpoint) -> PoseInFrame:
     """foxglove.PoseInFrame of the commanded position and yaw, stamped with its reference time."""
-    pose = {"position": {axis: round(float(v), decimals) for axis, v in zip("xyz", setpoint.position_m)},
-            "orientation": dict(zip("xyzw", yaw_xyzw(setpoint.yaw_rad)))}
-    return {"timestamp": viz.timestamp(setpoint.t_ns), "frame_id": viz.FRAME_ID, "pose": pose}
+    return PoseInFrame(timestamp=viz.timestamp(setpoint.t_ns), frame_id=viz.FRAME_ID,
+                       pose=viz.pose(setpoint.position_m, yaw_xyzw(setpoint.yaw_rad)))
 
 
 # ------------------------------------------------------------------------------------------ field slice
@@ -183,7 +180,7 @@ def climb_rgba(dz: np.ndarray) -> np.ndarray:
 
 
 def field_slice_entity(points_m: np.ndarray, directions: np.ndarray, arrow_length_m: float, stamp_ns: int,
-                       field_id: str, decimals: int = viz.VizConfig.decimals) -> dict[str, Any]:
+                       field_id: str) -> SceneEntity:
     """An arrow per point with guidance (zero directions are left out), tail at the point, along the direction."""
     points = np.asarray(points_m, dtype=np.float64)
     dirs = np.asarray(directions, dtype=np.float64)
@@ -195,23 +192,19 @@ def field_slice_entity(points_m: np.ndarray, directions: np.ndarray, arrow_lengt
     quats = x_axis_to_xyzw(dirs[guided])
     colours = climb_rgba(dirs[guided, 2])
     head = ARROW_HEAD_FRACTION * arrow_length_m
-    arrows = [{"pose": {"position": {axis: round(float(v), decimals) for axis, v in zip("xyz", p)},
-                        "orientation": {axis: round(float(v), 6) for axis, v in zip("xyzw", q)}},
-               "shaft_length": round(arrow_length_m - head, decimals),
-               "shaft_diameter": round(ARROW_SHAFT_DIAMETER_FRACTION * arrow_length_m, decimals),
-               "head_length": round(head, decimals),
-               "head_diameter": round(ARROW_HEAD_DIAMETER_FRACTION * arrow_length_m, decimals),
-               "color": dict(zip("rgba", (round(float(c), 3) for c in rgba)))}
+    arrows = [ArrowPrimitive(pose=viz.pose(p, q), shaft_length=arrow_length_m - head,
+                             shaft_diameter=ARROW_SHAFT_DIAMETER_FRACTION * arrow_length_m, head_length=head,
+                             head_diameter=ARROW_HEAD_DIAMETER_FRACTION * arrow_length_m, color=viz.color(rgba))
               for p, q, rgba in zip(points[guided], quats, colours)]
     z = float(points[0, 2]) if len(points) else float("nan")
-    entity = viz.entity("field_slice", stamp_ns, metadata={
+    return viz.entity("field_slice", stamp_ns, arrows=arrows, metadata={
         "field_id": field_id, "z_m": f"{z:.3f}", "points": str(len(points)), "unguided": str(int((~guided).sum()))})
-    return {**entity, "arrows": arrows}
 
 
 # ------------------------------------------------------------------------------------------------- status
 
 def status_json(status: Status, service: str) -> dict[str, Any]:
     """hfmpc.ServiceStatus of one Status message; `service` is the key's service id (what published it)."""
-    return {"timestamp": viz.timestamp(status.stamp_ns), "service": service, "state": status.state,
+    sec, nsec = divmod(status.stamp_ns, 1_000_000_000)
+    return {"timestamp": {"sec": sec, "nsec": nsec}, "service": service, "state": status.state,
             "fault": status.fault, "seq": status.seq, "counters": dict(status.counters)}

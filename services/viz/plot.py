@@ -29,8 +29,9 @@ from mcap.stream_reader import StreamReader
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.mcap_log import PlanLog, PoseLog, accepted_plans, is_complete, poses
-from hfmpc.common.reference import ReferenceHistory
+from hfmpc.common.log_arrays import PlanLog, PoseLog, accepted_plans, poses
+from hfmpc.common.mcap_log import is_complete
+from hfmpc.common.reference import reference_of
 from hfmpc.common.resources import scenes_dir
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.topics import DEFAULT_VEHICLE
@@ -39,7 +40,8 @@ from hfmpc.common.trajectory import Segments
 SCENE_METADATA = "hfmpc.scene"
 FIGURES = ("top.png", "side.png", "speed_jerk.png")
 REFERENCE_SAMPLE_S = 0.01           # the planned path is drawn from exact samples this far apart
-MEASURED_JERK_STEP_S = 0.15         # measured jerk: second difference of the measured velocity this far apart (noise ∝ 1/step²)
+# measured jerk: second difference of the measured velocity this far apart (noise ∝ 1/step²)
+MEASURED_JERK_STEP_S = 0.15
 DPI = 120
 
 RAW_COLOR = "#8c8c99"
@@ -109,12 +111,10 @@ def reference_segments(plans: PlanLog, t_ref_ns: int) -> Segments | None:
     end, in seconds since `t_ref_ns`."""
     if len(plans) == 0:
         return None
-    history = ReferenceHistory(keep_s=1e9)
-    for plan in sorted(plans.messages, key=lambda p: p.t0_ns):
-        history.accept(plan)
+    history = reference_of(plans.messages, t_ref_ns)
     t_first = int(plans.t0_ns.min())
     t_last = int(max(p.t0_ns + round(p.stages * p.dt_s * 1e9) for p in plans.messages))
-    return history.segments(t_first, t_last, t_ref_ns)
+    return history.segments(history.seconds(t_first), history.seconds(t_last))
 
 
 def load_flight(mcap_path: str | os.PathLike, *, vehicle: str = DEFAULT_VEHICLE,

@@ -1,4 +1,5 @@
-"""The Foxglove WebSocket server of the live view (foxglove-sdk): one JSON channel per stream with its schema,
+"""The Foxglove WebSocket server of the live view (foxglove-sdk's `foxglove.start_server`): one channel per stream
+(the SDK's typed protobuf channels for the Foxglove messages, a JSON channel with its schema for the status),
 latched outputs replayed to late subscribers, service faults in Foxglove's problems list. No Zenoh.
 
 Not thread-safe: one thread calls `publish`, `show_problem` and `replay_to_new_subscribers`. The SDK's listener
@@ -7,9 +8,12 @@ callbacks (its own threads) only note the subscribed channel; the replay happens
 from __future__ import annotations
 
 import queue
+from typing import Any
 
 import foxglove
 from foxglove import Channel, Context, StatusLevel
+from foxglove.channels import PoseInFrameChannel, SceneUpdateChannel
+from foxglove.messages import PoseInFrame, SceneUpdate
 from foxglove.websocket import ChannelView, Client, ServerListener
 
 from hfmpc.common.errors import InputError
@@ -20,6 +24,15 @@ DEFAULT_HOST = "0.0.0.0"
 DEFAULT_PORT = 8765
 SUBPROTOCOL = "foxglove.sdk.v1"     # what foxglove-sdk 0.30 speaks (the old name foxglove.websocket.v1 is refused)
 _LEVELS = {"error": StatusLevel.Error, "warning": StatusLevel.Warning}
+_TYPED_CHANNELS = {PoseInFrame: PoseInFrameChannel, SceneUpdate: SceneUpdateChannel}
+
+
+def _channel(vehicle: str, stream: str, context: Context) -> Any:
+    topic = payloads.topic(vehicle, stream)
+    message = payloads.STREAM_MESSAGES[stream]
+    if message is None:
+        return Channel(topic, context=context, schema=payloads.STATUS_SCHEMA)
+    return _TYPED_CHANNELS[message](topic, context=context)
 
 
 class _Subscriptions(ServerListener):
@@ -40,9 +53,7 @@ class VizServer:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise InputError("port", port, "expected an integer in [0, 65535] (0: any free port)")
         self._context = Context()
-        self._channels = {stream: Channel(payloads.topic(vehicle, stream), context=self._context,
-                                          schema=payloads.schema(payloads.STREAM_SCHEMAS[stream]))
-                          for stream in payloads.STREAMS}
+        self._channels = {stream: _channel(vehicle, stream, self._context) for stream in payloads.STREAMS}
         self._by_topic = {channel.topic(): stream for stream, channel in self._channels.items()}
         self._latched: dict[str, dict[str, Output]] = {stream: {} for stream in payloads.STREAMS}
         self._problems: set[str] = set()

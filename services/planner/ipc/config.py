@@ -2,11 +2,10 @@
 every method, and which are ours (IPC's LiDAR-map pipeline does not carry over to a known box map as is)."""
 from __future__ import annotations
 
-import math
-import numbers
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from hfmpc.common.errors import InputError
+from hfmpc.services.planner.numeric_fields import normalise_numeric_fields
 
 _INTEGER_FIELDS = ("horizon_stages", "osqp_max_iter")
 _NONNEGATIVE_FIELDS = ("q_a", "q_j", "q_dj", "astar_margin_m", "los_margin_m", "corridor_shrink_m")
@@ -57,18 +56,7 @@ class IpcConfig:
     osqp_max_iter: int = 400
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in _INTEGER_FIELDS:
-                if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-                    raise InputError(f.name, value, "must be an integer >= 1")
-                object.__setattr__(self, f.name, int(value))
-                continue
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-                raise InputError(f.name, value, "must be a finite number")
-            if value < 0.0 or (value == 0.0 and f.name not in _NONNEGATIVE_FIELDS):
-                raise InputError(f.name, value, "must be >= 0" if f.name in _NONNEGATIVE_FIELDS else "must be > 0")
-            object.__setattr__(self, f.name, float(value))
+        normalise_numeric_fields(self, integers=_INTEGER_FIELDS, nonnegative=_NONNEGATIVE_FIELDS)
         ticks = self.dt_s * self.rate_hz
         if abs(ticks - round(ticks)) > 1e-9 or round(ticks) < 1:
             raise InputError("rate_hz", self.rate_hz, f"one stage (dt_s = {self.dt_s} s) must be a whole number "

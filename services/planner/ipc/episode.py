@@ -22,10 +22,10 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import clearance
 from hfmpc.common.grid import Domain, build_domain
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.common.metrics import SuccessRule, episode_metrics, goal_dwell_end_s, min_clearance_m
+from hfmpc.common.metrics import SuccessRule, goal_dwell_end_s, min_clearance_m
 from hfmpc.common.scene import Scene, Vehicle
 from hfmpc.common.trajectory import Segments
-from hfmpc.services.planner.episode import EpisodeResult, checked_start, passage_class, stats_ms
+from hfmpc.services.planner.episode import CycleLog, EpisodeResult, checked_start, episode_report
 from hfmpc.services.planner.ipc.astar import astar_route
 from hfmpc.services.planner.ipc.config import IpcConfig
 from hfmpc.services.planner.ipc.corridor import Corridor, build_corridors
@@ -206,22 +206,20 @@ def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None 
     states, jerks = [], []
     applied_jerk = np.zeros(3)
     executing: tuple[np.ndarray, int] | None = None          # (jerks of the last good solution, its tick)
-    qp_ms, cycle_ms, iterations = [], [], []
-    failed_solves = cycles = 0
+    log = CycleLog()
+    # no braking fallback: a failed solve flies on the last solution; no validator in the loop
+    counts = dict(cycles=0, rejected=0, failed_solves=0, fallback_cycles=0)
     outcome = "timeout"
-    max_ticks = int(math.ceil(timeout_s / tick_s - 1e-9))
 
-    for tick in range(max_ticks):
-        cycles += 1
+    for tick in range(int(math.ceil(timeout_s / tick_s - 1e-9))):
+        counts["cycles"] += 1
         tic = time.perf_counter()
         solution, _ = controller.solve(x, applied_jerk)
-        qp_ms.append(solution.solve_ms)
-        iterations.append(solution.iterations)
         if solution.ok:
             executing = (solution.jerks, tick)
         else:
-            failed_solves += 1
-        cycle_ms.append(1e3 * (time.perf_counter() - tic))
+            counts["failed_solves"] += 1
+        log.record(solution.solve_ms, 1e3 * (time.perf_counter() - tic), solution.iterations, solution.ok)
 
         if executing is None:
             outcome = "no_plan"
@@ -234,9 +232,8 @@ def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None 
         states.append(x)
         jerks.append(applied_jerk)
         x = dynamics.step(x, applied_jerk, tick_s)
-        t_end = (tick + 1) * tick_s
         if progress is not None:
-            progress(t_end)
+            progress((tick + 1) * tick_s)
         if (tick + 1) % per_stage == 0 and _collides(states[-per_stage:], jerks[-per_stage:], tick + 1 - per_stage,
                                                      tick_s, clearance_geometry):
             outcome = "collision"
@@ -251,34 +248,9 @@ def run_ipc_episode(scene: Scene, start: np.ndarray, *, start_index: int | None 
     if not states:
         raise InputError("start", start.tolist(), f"no plan could be made from it ({outcome})")
     traj = _trajectory(states, jerks, 0, tick_s)
-    metrics = episode_metrics(traj, scene, config.success)
-    covered = traj if metrics["success_time_s"] is None else traj.truncate(metrics["success_time_s"])
-    report = {
-        "scene": scene.name,
-        "method": "ipc",
-        "start_index": start_index,
-        "start": start.tolist(),
-        "goal": goal_center.tolist(),
-        "success": bool(metrics["success"]),
-        "collision": bool(metrics["collision"]),
-        "timeout": outcome == "timeout",
-        "outcome": outcome if not metrics["success"] else "success",
-        "duration_s": float(metrics["duration_s"]),
-        "path_length_m": float(metrics["path_length_m"]),
-        "min_clearance_m": float(metrics["min_clearance_m"]),
-        "rms_jerk": float(metrics["rms_jerk"]),
-        "cycles": cycles,
-        "rejected": 0,
-        "failed_solves": failed_solves,
-        "fallback_cycles": 0,               # no braking fallback: a failed solve flies on the last solution
-        "qp_ms": stats_ms(qp_ms),
-        "cycle_ms": stats_ms(cycle_ms),
-        "qp_iterations": {"median": float(np.median(iterations)), "max": int(max(iterations))},
-        "passage": passage_class(covered, scene),
-    }
-    log = {"qp_ms": np.array(qp_ms), "cycle_ms": np.array(cycle_ms), "iterations": np.array(iterations),
-           "path": plan.path, "route_cost_m": plan.route_cost_m}
-    return EpisodeResult(report, traj, log)
+    report = episode_report(scene, traj, config.success, method="ipc", start_index=start_index, start=start,
+                            outcome=outcome, counts=counts, log=log)
+    return EpisodeResult(report, traj, {**log.arrays(), "path": plan.path, "route_cost_m": plan.route_cost_m})
 
 
 def _trajectory(states: list[np.ndarray], jerks: list[np.ndarray], first_tick: int, tick_s: float) -> Segments:

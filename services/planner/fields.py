@@ -1,0 +1,75 @@
+"""The planner's side of the field service: its own field checked before the first cycle, the field of each new
+goal asked once, and the directions a cycle (or its preparation) asks for."""
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from hfmpc.common.counters import EventCounter
+from hfmpc.common.errors import InputError
+from hfmpc.common.field_client import FieldClient, FieldQueryError
+from hfmpc.common.messages import Goal
+from hfmpc.services.planner.node import PlannerNode
+
+if TYPE_CHECKING:
+    import zenoh
+
+FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
+GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
+FIELD_CHECK_TIMEOUT_S = 1.0     # the start-up check of the planner's own field (start-up may take a little)
+
+
+class PlannerFields:
+    """One FieldClient per field the node has been guided by, on the service's session."""
+
+    def __init__(self, session: zenoh.Session, node: PlannerNode, counters: EventCounter, log: logging.Logger):
+        self._session, self._node, self._counters, self._log = session, node, counters, log
+        self._clients: dict[str, FieldClient] = {}
+
+    def _client(self, field_id: str) -> FieldClient:
+        if field_id not in self._clients:
+            self._clients[field_id] = FieldClient(self._session, field_id)
+        return self._clients[field_id]
+
+    def directions(self, points: np.ndarray) -> np.ndarray:
+        """The node's current field at `points` (the node's DirectionsFn)."""
+        return self._client(self._node.field_id).directions(points, timeout_s=FIELD_TIMEOUT_S)
+
+    def check_own_field(self) -> None:
+        """Before the first cycle, ask the field service about the planner's field: one of the other method or
+        leading to another goal is refused (InputError, exit 2), as a goal naming it would be; one that does not
+        answer yet is only logged (the cycles count its failures until it does). A directions query follows, so
+        that the first cycle's is not the session's first (measured: ~10 ms instead of ~2)."""
+        node, client = self._node, self._client(self._node.field_id)
+        try:
+            info = client.info(timeout_s=FIELD_CHECK_TIMEOUT_S)
+        except FieldQueryError as exc:
+            self._log.warning("field %r not confirmed before the first cycle: %s", node.field_id, exc)
+            return
+        node.check_field(info)
+        try:
+            client.directions(np.tile(node.goal.center, (node.config.planner.horizon_stages, 1)),
+                              timeout_s=FIELD_CHECK_TIMEOUT_S)
+        except FieldQueryError as exc:
+            self._log.warning("field %r: %s", node.field_id, exc)
+
+    def take_goals(self, waiting: list[Goal]) -> None:
+        """The newest of the goals that came since the last cycle (each asks the field service once: a flood of
+        goals must cost one query per cycle, and an older goal is overridden by a newer one anyway)."""
+        if waiting:
+            self._counters.increment("goals_superseded", len(waiting) - 1)
+        for goal in waiting[-1:]:
+            try:
+                info = FieldClient(self._session, goal.field_id).info(timeout_s=GOAL_INFO_TIMEOUT_S)
+            except (FieldQueryError, InputError) as exc:    # no answer, or an id that is no key: the node refuses it
+                self._log.warning("goal field %r: %s", goal.field_id, exc)
+                info = None
+            try:
+                self._node.on_goal(goal, info)
+            except InputError as exc:
+                self._log.warning("goal refused: %s", exc)
+                continue
+            self._log.info("new goal %s r=%.2f guided by field %r", goal.center_m.tolist(), goal.radius_m,
+                           goal.field_id)
