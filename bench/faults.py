@@ -39,7 +39,7 @@ from hfmpc.common.messages import Setpoint, Status, Trajectory, wall_clock_ns
 from hfmpc.common.scene import load_scene
 from hfmpc.common.topics import render, status_key
 from hfmpc.services.launch import _ensure_field, run_flight
-from hfmpc.services.stack import SERVICE_ORDER, StackConfig
+from hfmpc.services.stack_config import SERVICE_ORDER, StackConfig
 from hfmpc.services.supervisor import RestartPolicy
 from hfmpc.common.resources import shipped_scene
 

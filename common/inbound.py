@@ -40,7 +40,6 @@ from collections.abc import Callable
 from typing import TypeVar
 
 from hfmpc.common.counters import EventCounter
-from hfmpc.common.envelope import PACKET_LIMIT_M  # noqa: F401  (re-exported: the setpoint streamer's import)
 from hfmpc.common.envelope import EnvelopeConfig, check_time, check_values, warm_up_value_checks
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, decode, wall_clock_ns

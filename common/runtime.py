@@ -26,8 +26,9 @@ from typing import Any, TypeVar
 import zenoh
 
 from hfmpc.common.counters import Counters
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.inbound import InboundGate
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
 from hfmpc.common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
 

@@ -24,8 +24,8 @@ from typing import Any, TypeVar
 import zenoh
 
 from hfmpc.common.counters import Counters
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig
 from hfmpc.common.messages import Message, Status
 from hfmpc.common.runtime import EXIT_BAD_INPUT, RateLoop, ServiceContext, admit, guarded, service_session
 

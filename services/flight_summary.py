@@ -27,8 +27,9 @@ import logging
 
 import numpy as np
 
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.geometry import box_distances, clearance
-from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.inbound import InboundGate
 from hfmpc.common.log_arrays import PoseLog, accepted_plans, poses
 from hfmpc.common.mcap_log import messages_on
 from hfmpc.common.messages import Setpoint, Status, Trajectory, Verdict

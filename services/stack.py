@@ -24,9 +24,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-# The configuration's names stay importable from here too: the tests, benchmarks and experiments import them so.
-from hfmpc.services.stack_config import (FIELD_ID, ROUTER_PREFIX, RouterHost, Routing, endpoint,  # noqa: F401
-                                         free_tcp_port, free_udp_port, local_routing)
 from hfmpc.services.stack_config import (SERVICE_ORDER, STANDBY_SERVICES, StackConfig, log_segment_path,
                                          router_command, router_ready_path, service_command, spare_command,
                                          spare_ready_path)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import socket
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,11 @@ def free_udp_port() -> int:
 
 def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
+
+
+def module_command(name: str, args: Sequence[str], prefix: Sequence[str] = ()) -> list[str]:
+    """`python -m hfmpc.services.<name> ARGS` in this interpreter, through `prefix` (e.g. `ip netns exec NS`)."""
+    return [*prefix, sys.executable, "-m", f"hfmpc.services.{name}", *args]
 
 
 @dataclass(frozen=True)
@@ -188,7 +194,7 @@ def _prefix(config: StackConfig, name: str) -> list[str]:
 
 def service_command(config: StackConfig, name: str, segment: int = 0) -> list[str]:
     """The full command line of one service of the stack."""
-    return [*_prefix(config, name), sys.executable, "-m", f"hfmpc.services.{name}", *service_args(config, name, segment)]
+    return module_command(name, service_args(config, name, segment), _prefix(config, name))
 
 
 def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[str]:
@@ -201,16 +207,16 @@ def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[s
     standby = _standby_zenoh_args(config, name, generation) if name in STANDBY_SERVICES and config.routing is None \
         else None
     argv = service_args(config, name, generation if name == "recorder" else 0, standby)
-    return [*_prefix(config, name), sys.executable, "-m", "hfmpc.services.stack", "spare", name,
-            str(spare_ready_path(config.log_dir, name)), *argv, *fast_open]
+    return module_command("stack", ["spare", name, str(spare_ready_path(config.log_dir, name)), *argv, *fast_open],
+                          _prefix(config, name))
 
 
 def router_command(config: StackConfig, host: RouterHost) -> list[str]:
     """The command line of `host`'s router; it touches `router_ready_path` once it listens."""
     endpoints = [arg for e in host.listen for arg in ("--listen", e)]
     endpoints += [arg for e in host.connect for arg in ("--connect", e)]
-    return [*host.command_prefix, sys.executable, "-m", "hfmpc.services.router", "--profile", str(host.profile),
-            *endpoints, "--ready-file", str(router_ready_path(config.log_dir, host))]
+    return module_command("router", ["--profile", str(host.profile), *endpoints,
+                                     "--ready-file", str(router_ready_path(config.log_dir, host))], host.command_prefix)
 
 
 def router_ready_path(log_dir: Path, host: RouterHost) -> Path:

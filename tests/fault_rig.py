@@ -33,7 +33,8 @@ from hfmpc.common.scene import load_scene
 from hfmpc.common.topics import render, status_key
 from hfmpc.services import launch
 from hfmpc.services.planner.config import PlannerConfig
-from hfmpc.services.stack import SERVICE_ORDER, Stack, StackConfig, endpoint
+from hfmpc.services.stack import Stack
+from hfmpc.services.stack_config import SERVICE_ORDER, StackConfig, endpoint
 from recording import VEHICLE, Recording
 from service_process import REPO, ServiceProcess
 

@@ -8,7 +8,7 @@ import time
 import zenoh
 
 from hfmpc.common.messages import decode
-from hfmpc.services.stack import endpoint, free_tcp_port
+from hfmpc.services.stack_config import endpoint, free_tcp_port
 
 
 def free_endpoint() -> str:

@@ -75,13 +75,3 @@ def routed(put: Callable[[bytes], object], *arrivals: tuple[Inbox, str]) -> bool
         put(PROBE)
         return all(inbox.probed(key) for inbox, key in arrivals)
     return wait_for(arrived)
-
-
-def knows_subscriber(session: zenoh.Session, key: str) -> bool:
-    """Whether `session` comes to know of a subscriber matching `key` (a client sends a put only towards subscribers
-    it knows of, so a denied put must be tried once it does, or the router never sees it)."""
-    publisher = session.declare_publisher(key)
-    try:
-        return wait_for(lambda: publisher.matching_status.matching)
-    finally:
-        publisher.undeclare()

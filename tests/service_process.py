@@ -12,11 +12,12 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from hfmpc.services.stack import SERVICE_ORDER, wait_until
+from hfmpc.services import stack_config
+from hfmpc.services.stack import wait_until
+from hfmpc.services.stack_config import SERVICE_ORDER
 
 REPO = Path(__file__).resolve().parents[1]
 SERVICES = (*SERVICE_ORDER, "router", "viz")
@@ -25,10 +26,11 @@ STOP_TIMEOUT_S = 10.0           # a hang guard for a clean exit, not a performan
 
 
 def module_command(name: str, args: Sequence[str], prefix: Sequence[str] = ()) -> list[str]:
-    """`python -m hfmpc.services.<name> ARGS` (through `prefix`, e.g. `ip netns exec NS`)."""
+    """The stack's command line of service `name` (see stack_config.module_command); a name outside SERVICES is a
+    ValueError here rather than a child that exits on an unknown module."""
     if name not in SERVICES:
         raise ValueError(f"no service {name!r}: one of {', '.join(SERVICES)}")
-    return [*prefix, sys.executable, "-m", f"hfmpc.services.{name}", *args]
+    return stack_config.module_command(name, args, prefix)
 
 
 def wait_for(predicate: Callable[[], bool], what: str, processes: Sequence[ServiceProcess],

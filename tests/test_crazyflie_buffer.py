@@ -337,15 +337,15 @@ ENTRY_KERNELS = (("hfmpc.common.validate", "_stage_box_margins"), ("hfmpc.common
 
 
 @pytest.mark.parametrize("warm_up", ["hfmpc.services.crazyflie.buffer:warm_up()",
-                                     "hfmpc.common.inbound:warm_up_value_checks(EnvelopeConfig())"])
+                                     "hfmpc.common.envelope:warm_up_value_checks(EnvelopeConfig())"])
 def test_warm_up_loads_every_kernel_a_plan_needs(warm_up):
     """In a fresh interpreter (this one has run them all): a kernel loaded lazily at the first real plan stalls the
     100 Hz tick, or the recorder's writer, for tens of ms."""
     module, call = warm_up.split(":")
-    wanted = ENTRY_KERNELS[1:3] if "inbound" in module else ENTRY_KERNELS
+    wanted = ENTRY_KERNELS[1:3] if "envelope" in module else ENTRY_KERNELS
     code = "\n".join([
         "import importlib, json",
-        "from hfmpc.common.inbound import EnvelopeConfig",
+        "from hfmpc.common.envelope import EnvelopeConfig",
         f"from {module} import {call.split('(')[0]}",
         call,
         f"print(json.dumps([len(getattr(importlib.import_module(m), k).signatures) for m, k in {list(wanted)!r}]))"])

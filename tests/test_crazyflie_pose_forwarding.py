@@ -22,7 +22,7 @@ from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
 from hfmpc.services.mocap_sim.service import FRAMES_MATCHED, VehicleSim
 from hfmpc.services.mocap_sim.simulator import Simulator
 from hfmpc.services.mocap_sim.udp import DatagramReceiver
-from hfmpc.services.stack import free_udp_port
+from hfmpc.services.stack_config import free_udp_port
 from loopback import Received, free_endpoint, listening_session
 from service_process import REPO, ServiceProcess, wait_for
 

@@ -15,14 +15,15 @@ import pytest
 
 from hfmpc.common.messages import Pose, Setpoint, Status, Trajectory, encode
 from hfmpc.common.trajectory import Segments
-from hfmpc.services.stack import free_udp_port
+from hfmpc.services.stack_config import free_udp_port
 from loopback import Received, free_endpoint, listening_session
 from service_process import REPO, ServiceProcess, wait_for
 
 START = (-1.5, 1.5, 0.8)      # clear of the arena's boxes, along the whole test move
-# At rest at the start: what the plan's x0 (the start, at rest) assumes of the vehicle it is sent to.
-HOVER_TOLERANCE_M = 0.005
-HOVER_SPEED_MPS = 0.02
+# At rest at the start, as the plan's x0 assumes: within the hover's own jitter once the takeoff has settled
+# (measured at 0.5 s and later: <= 2.6 mm, <= 17 mm/s, a median 8 mm/s).
+HOVER_TOLERANCE_M = 0.0025
+HOVER_SPEED_MPS = 0.015
 
 
 class Vehicle:
@@ -168,7 +169,8 @@ def test_sigterm_lands_the_vehicle_and_exits_cleanly(tmp_path):
     vehicle = Vehicle(tmp_path, takeoff_s=0.5, land_s=1.0)
     try:
         vehicle.first_setpoint()
-        vehicle.wait_hovering()
+        # the stop comes while the vehicle still rises into the hold after its fast takeoff (~5 cm below, 0.2 m/s)
+        vehicle.wait_for(lambda: len(vehicle.setpoints.pull()) >= 30, "0.3 s of streamed setpoints")
         terminated_ns = time.time_ns()
         assert vehicle.crazyflie.stop(timeout_s=15) == 0, vehicle.crazyflie.output()
         vehicle.wait_pose_after(time.time(), "a pose after the streamer's exit", [vehicle.mocap_sim])

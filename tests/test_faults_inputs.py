@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 import zenoh
 
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig
 from hfmpc.common.messages import DirectionQuery, DirectionReply, Goal, Pose, Trajectory, Verdict, decode, wall_clock_ns
 from hfmpc.common.topics import field_query_key, render
 from fault_rig import MOCAP_LAST, VEHICLE, Recording, assert_flight_succeeded, fly
 from hostile_payloads import fuzz_corpus, fuzz_templates
 from hfmpc.services.planner.config import PlannerConfig
-from hfmpc.services.stack import FIELD_ID, SERVICE_ORDER
+from hfmpc.services.stack_config import FIELD_ID, SERVICE_ORDER
 
 # mocap_sim's clock starts with it: ~0.6 s to the first pose, 2 s take-off, then about 7 s of flight.
 BLACKOUT_START_S, BLACKOUT_S = 4.5, 1.0

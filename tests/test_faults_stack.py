@@ -11,7 +11,8 @@ import pytest
 
 from hfmpc.common.errors import InputError
 from fault_rig import REPO, arena_config
-from hfmpc.services.stack import SERVICE_ORDER, Stack, spare_command
+from hfmpc.services.stack import Stack
+from hfmpc.services.stack_config import SERVICE_ORDER, spare_command
 
 
 def test_the_start_order_must_be_an_ordering_of_the_services(tmp_path):

@@ -18,7 +18,7 @@ from hfmpc.common.topics import TOPICS, render, status_key
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import save_field
 from hfmpc.services.launch import run_flight
-from hfmpc.services.stack import SERVICE_ORDER, StackConfig
+from hfmpc.services.stack_config import SERVICE_ORDER, StackConfig
 from test_replay import assert_replays, load_flight_log
 
 pytestmark = pytest.mark.process

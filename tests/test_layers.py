@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import subprocess
+import tomllib
 import sys
 from pathlib import Path
 
@@ -13,3 +14,10 @@ def test_the_import_contracts_are_kept():
     result = subprocess.run([str(lint), "--no-cache"], cwd=CHECKOUT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "0 broken" in result.stdout
+
+
+def test_every_package_of_the_tree_is_in_the_wheel():
+    packages = set(tomllib.loads((CHECKOUT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    tree = {"hfmpc." + ".".join(init.parent.relative_to(CHECKOUT).parts)
+            for folder in ("common", "services", "scenes", "deploy") for init in (CHECKOUT / folder).rglob("__init__.py")}
+    assert tree - packages == set(), "packages missing from pyproject.toml [tool.setuptools] packages"

@@ -200,6 +200,17 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     position, _ = rig.vehicle.state(time.time_ns())
     assert np.linalg.norm(position - rig.scene.starts[0]) > 0.3          # it moved
 
+    before_kill, killed_ns = _kill_the_validator_between_answers(rig)
+    accepted_before_kill = len(rig.vehicle.accepted_at_ns)
+    _assert_holding_while_the_validator_is_dead(rig, before_kill, killed_ns)
+    final = _resume_to_the_goal(rig, accepted_before_kill)
+    _assert_hostile_input_is_counted(rig)
+    _assert_clean_exits(rig)
+    print(f"start-up {t_alive - t_start:.1f} s, whole run {time.monotonic() - t_start:.1f} s, "
+          f"{len(rig.vehicle.accepted_at_ns)} plans accepted, planner counters {final.counters}")
+
+
+def _kill_the_validator_between_answers(rig) -> tuple:
     # kill -9 the validator: nothing is accepted any more, the planner keeps cycling and reports it. The kill comes
     # between two answers, once a verdict has been delivered: a validator killed after publishing a plan to the
     # streamer but before its verdict reached the planner leaves the vehicle flying a plan the planner never hears
@@ -211,7 +222,11 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     rig.procs["validator"].send_signal(signal.SIGKILL)
     killed_ns = time.time_ns()
     rig.procs["validator"].wait(5.0)
-    accepted_before_kill = len(rig.vehicle.accepted_at_ns)
+    return before_kill, killed_ns
+
+
+def _assert_holding_while_the_validator_is_dead(rig, before_kill, killed_ns: int) -> None:
+    planner = rig.procs["planner"]
 
     def holding() -> bool:
         """The last horizon (<= 0.6 s) and its braking tail (~0.8-1.1 s) have run out, and a periodic planner
@@ -229,6 +244,9 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     assert during.counters["unanswered"] - before_kill.counters["unanswered"] >= 5
     assert during.state == "degraded" and "validator silent" in during.fault
 
+
+def _resume_to_the_goal(rig, accepted_before_kill: int):
+    planner = rig.procs["planner"]
     # a new validator: the mission resumes from the held reference and reaches the goal
     rig.launch_validator()
     rig.wait_alive("validator")
@@ -257,7 +275,11 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
              "the planner to count every accepted plan", [planner], 3.0)
     final = rig.planner_status()
     assert final.counters["rejected"] == len(late) and final.state == "ok"
+    return final
 
+
+def _assert_hostile_input_is_counted(rig) -> None:
+    planner = rig.procs["planner"]
     # hostile and bad input on the keys they listen to: counted, dropped or refused, nobody falls over
     hostile = msgpack.packb({"plan_id": 123, "x0": "nonsense"})
     rig.session.put(f"hfmpc/{VEHICLE}/planner/candidate", hostile)
@@ -281,6 +303,9 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
              "the validator's counts", [rig.procs["validator"]], 5.0)
     assert rig.undecodable == {"Trajectory": 2, "Verdict": 1}
 
+
+def _assert_clean_exits(rig) -> None:
+    planner = rig.procs["planner"]
     # clean exits
     planner.send_signal(signal.SIGINT)
     for service in ("validator", "field"):
@@ -288,8 +313,6 @@ def test_flight_to_the_goal_survives_a_killed_validator(rig):
     for service, proc in rig.procs.items():
         code = proc.wait(timeout_s=10.0)
         assert code == 0, (service, proc.output())
-    print(f"start-up {t_alive - t_start:.1f} s, whole run {time.monotonic() - t_start:.1f} s, "
-          f"{len(rig.vehicle.accepted_at_ns)} plans accepted, planner counters {final.counters}")
 
 
 @pytest.mark.parametrize("service, flags, fragment", [

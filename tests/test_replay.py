@@ -48,7 +48,7 @@ ARENA = ROOT / "scenes" / "arena.toml"
 DATA = Path(__file__).resolve().parent / "data"
 SHORT_MCAP = DATA / "arena_short.mcap"
 SHORT_META = DATA / "arena_short.json"
-FIELD_ID = "main"                   # hfmpc.services.stack.FIELD_ID: the id the planner process was started with
+FIELD_ID = "main"                   # hfmpc.services.stack_config.FIELD_ID: the id the planner process was started with
 EXACT = 1e-9
 # Publish → receive on loopback Zenoh: median 0.1–0.2 ms, p99 ≤ 0.5 ms idle; a few ms on a loaded machine.
 DELIVERY_BOUND_NS = 5_000_000

@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from hfmpc.common.topics import alive_key, field_info_key, render, status_key
-from router_rig import PROBE_VEHICLE, QUIET_S, Inbox, knows_subscriber, open_client, open_router, routed, wait_for
+from router_rig import PROBE_VEHICLE, QUIET_S, Inbox, open_client, open_router, routed, wait_for
 from loopback import free_endpoint
 
 V = "cf1"
@@ -55,10 +55,11 @@ def test_a_viz_put_on_command_keys_never_reaches_subscribers(clients):
     viz = clients("viz")
     assert routed(accepted_pub.put, (recorder, ACCEPTED), (streamer, ACCEPTED))
     assert routed(setpoint_pub.put, (recorder, SETPOINT))
-    assert knows_subscriber(viz, ACCEPTED) and knows_subscriber(viz, SETPOINT)
+    forger = viz.declare_publisher(ACCEPTED)        # a publisher sends only once it knows of a subscriber:
+    assert wait_for(lambda: forger.matching_status.matching)    # else the router would never see its put
     viz.put(ACCEPTED, b"forged plan")
     viz.put(SETPOINT, b"forged setpoint")
-    viz.declare_publisher(ACCEPTED).put(b"forged plan via a publisher")
+    forger.put(b"forged plan via a publisher")
     accepted_pub.put(b"validated plan")
     setpoint_pub.put(b"streamed setpoint")
     assert wait_for(lambda: recorder.get(ACCEPTED) and recorder.get(SETPOINT) and streamer.get(ACCEPTED))
@@ -94,7 +95,6 @@ def test_only_the_operator_sends_goals(clients):
     goals = Inbox()
     sub = clients("planner").declare_subscriber(GOAL, goals)
     assert routed(lambda payload: clients("operator").put(GOAL, payload), (goals, GOAL))
-    assert knows_subscriber(clients("viz"), GOAL) and knows_subscriber(clients("crazyflie"), GOAL)
     clients("viz").put(GOAL, b"viz goal")
     clients("crazyflie").put(GOAL, b"streamer goal")
     clients("operator").put(GOAL, b"operator goal")

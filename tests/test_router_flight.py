@@ -10,7 +10,7 @@ from hfmpc.common.messages import Setpoint, Trajectory
 from hfmpc.common.topics import render, status_key
 from fault_rig import Recording, assert_flight_succeeded, fly
 from router_rig import open_client
-from hfmpc.services.stack import ROUTER_PREFIX, SERVICE_ORDER, local_routing
+from hfmpc.services.stack_config import ROUTER_PREFIX, SERVICE_ORDER, local_routing
 
 pytestmark = pytest.mark.process
 

@@ -8,8 +8,8 @@ import pytest
 
 from hfmpc.common.errors import InputError
 from fault_rig import arena_config
-from hfmpc.services.stack import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, local_routing, router_command,
-                            service_command, spare_command)
+from hfmpc.services.stack_config import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, local_routing, router_command,
+                                   service_command, spare_command)
 
 
 def test_routed_services_are_clients_of_their_hosts_router_with_their_role_config(tmp_path):

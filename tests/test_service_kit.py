@@ -15,8 +15,9 @@ import zenoh
 
 from hfmpc.common import runtime as rt
 from hfmpc.common import service_kit as kit
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig, InboundGate
+from hfmpc.common.inbound import InboundGate
 from hfmpc.common.messages import Goal, Status, decode, encode, wall_clock_ns
 from loopback import free_endpoint, listening_session
 

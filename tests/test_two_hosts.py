@@ -21,7 +21,7 @@ from hfmpc.common.messages import wall_clock_ns
 from fault_rig import (HORIZON_S, HOVER_SETTLE_S, HOVER_TOLERANCE_M, SETPOINT_GAP_MAX_S, Fault, Recording,
                        WitnessRecorder, assert_flight_succeeded, fly)
 from router_rig import DEPLOY
-from hfmpc.services.stack import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
+from hfmpc.services.stack_config import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
 
 pytestmark = pytest.mark.process
 

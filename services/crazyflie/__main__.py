@@ -20,12 +20,12 @@ import threading
 import time
 from collections.abc import Callable
 
-from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.messages import Pose, Trajectory, encode, wall_clock_ns
 from hfmpc.common.runtime import EXIT_FAILED, EXIT_LANDED, RateLoop, ServiceContext, admit, guarded
 from hfmpc.common.service_kit import Inbox, InboxWorker, StatusReporter, run_service
 from hfmpc.services.crazyflie.backends import LinkError, make_backend
-from hfmpc.services.crazyflie.startup import RATE_HZ, SPIN_MS, Prepared, build_parser, prepare
+from hfmpc.services.crazyflie.startup import RATE_HZ, SPIN_MS, StreamerSetup, build_parser, prepare
 from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
 
 POSE_INBOX = 16             # poses waiting for the forwarder; beyond that the oldest are dropped (counted)
@@ -76,7 +76,7 @@ def serve(ctx: ServiceContext, streamer: Streamer, spin_s: float = SPIN_MS / 1e3
         forwarder.close()
 
 
-def _fly(ctx: ServiceContext, args: argparse.Namespace, prepared: Prepared,
+def _fly(ctx: ServiceContext, args: argparse.Namespace, prepared: StreamerSetup,
          known_pose: tuple[Pose, float] | None = None) -> bool:
     """Connect the vehicle and stream until done; True when the streamer landed on its own (mocap lost).
     `known_pose`: (pose, monotonic arrival) of the latest pose a standby received before it took over, if it is
@@ -130,7 +130,7 @@ def standby(argv: list[str], ready: Callable[[], None], go: Callable[[], bool]) 
 def _run(argv: list[str] | None, ready: Callable[[], None] | None = None,
          go: Callable[[], bool] | None = None) -> int:
     """The process: `main`, or with `ready` and `go` the standby."""
-    def fly(ctx: ServiceContext, args: argparse.Namespace, prepared: Prepared) -> int:
+    def fly(ctx: ServiceContext, args: argparse.Namespace, prepared: StreamerSetup) -> int:
         known = None
         if ready is not None and go is not None:
             taking_over, known = _stand_by(ctx, prepared.config, ready, go)

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hfmpc.common.envelope import PACKET_LIMIT_M
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import PACKET_LIMIT_M
 from hfmpc.common.landing import LandingConfig
 from hfmpc.common.pose_gate import PoseGateConfig
 from hfmpc.services.crazyflie.buffer import BufferConfig

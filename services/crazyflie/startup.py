@@ -24,7 +24,7 @@ SPIN_MS = 1.0               # a timed sleep wakes late by up to ~1 ms on a loade
 SWITCH_INTERVAL_S = 0.0005
 
 
-class Prepared(NamedTuple):
+class StreamerSetup(NamedTuple):
     scene: Scene
     config: FlightConfig
     spin_s: float
@@ -66,11 +66,11 @@ def spin_seconds(spin_ms: float) -> float:
     return spin_ms / 1e3
 
 
-def prepare(args: argparse.Namespace) -> Prepared:
+def prepare(args: argparse.Namespace) -> StreamerSetup:
     """The checked flags, then the warm-up: before the liveliness token, since alive means ready to stream at full
     rate."""
     scene = load_scene(args.scene)
-    prepared = Prepared(scene, flight_config(args, scene), spin_seconds(args.spin_ms),
+    prepared = StreamerSetup(scene, flight_config(args, scene), spin_seconds(args.spin_ms),
                         check_uri(args.backend, args.uri or DEFAULT_URIS[args.backend]),
                         ValidatorGeometry.from_scene(scene))
     warm_up()

@@ -51,7 +51,7 @@ def run_flights(out_dir: Path, scene: Scene, count: int) -> list[FlightRecord]:
     if count == 0:
         return []
     from hfmpc.services.launch import run_flight          # Zenoh: only when flights are actually flown
-    from hfmpc.services.stack import StackConfig
+    from hfmpc.services.stack_config import StackConfig
 
     field_path = ensure_field(out_dir, scene, FLIGHT_METHOD)
     inputs = _inputs(scene, field_path)

@@ -104,7 +104,7 @@ def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, per
         publisher.undeclare()
 
 
-class Prepared(NamedTuple):
+class SimulatorSetup(NamedTuple):
     """What start-up made of the flags, before the session opens."""
     simulator: Simulator
     initial_m: list[float]
@@ -114,7 +114,7 @@ class Prepared(NamedTuple):
     link_log: TextIO | None
 
 
-def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> Prepared:
+def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> SimulatorSetup:
     sim_config, mocap_config = configs(args)
     initial = parse_xyz("--initial", args.initial)
     udp = parse_host_port("--udp", args.udp)
@@ -128,10 +128,10 @@ def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> Prepare
         except OSError as exc:
             raise InputError("--link-log", args.link_log, exc.strerror or str(exc)) from None
         link_log.write(LINK_LOG_HEADER + "\n")
-    return Prepared(simulator, initial.tolist(), mocap_config, udp, start_s, link_log)
+    return SimulatorSetup(simulator, initial.tolist(), mocap_config, udp, start_s, link_log)
 
 
-def _serve(ctx: ServiceContext, args: argparse.Namespace, prepared: Prepared) -> None:
+def _serve(ctx: ServiceContext, args: argparse.Namespace, prepared: SimulatorSetup) -> None:
     # after the session applied --realtime: the receiver's thread stamps arrivals, it inherits it
     with contextlib.closing(DatagramReceiver(*prepared.udp)) as receiver:
         ctx.declare_alive()     # only now: alive means the vehicle's link is open

@@ -18,7 +18,7 @@ import time
 
 import zenoh
 
-from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags
 from hfmpc.common.scene import Scene, load_scene

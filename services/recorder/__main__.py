@@ -17,8 +17,9 @@ from typing import Any
 
 import zenoh
 
+from hfmpc.common.envelope import EnvelopeConfig
+from hfmpc.common.inbound import FloodScreen
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES
-from hfmpc.common.inbound import EnvelopeConfig, FloodScreen
 from hfmpc.common.runtime import EXIT_FAILED, RateLoop, ServiceContext, add_realtime_flag, service_flags
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.service_kit import STATUS_PERIOD_S, run_service

@@ -25,11 +25,11 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from hfmpc.common.envelope import EnvelopeConfig, check_values, warm_up_value_checks
 from hfmpc.common.errors import InputError
 from hfmpc.common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC,
                                    PROTOBUF_ENCODING, RAW_ENCODING, VIZ_SCENE_TOPIC, schema_name, viz_topic)
 from hfmpc.common.messages import Goal, Message, Pose, Trajectory, decode
-from hfmpc.common.inbound import EnvelopeConfig, check_values, warm_up_value_checks
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import Topic, parse
 from hfmpc.common import viz_scene as viz

@@ -12,8 +12,8 @@ import sys
 
 import zenoh
 
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.inbound import EnvelopeConfig
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
 from hfmpc.common.runtime import ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags
 from hfmpc.common.scene import Scene, load_scene

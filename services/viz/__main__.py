@@ -16,7 +16,7 @@ import math
 import sys
 from typing import NamedTuple
 
-from hfmpc.common.inbound import EnvelopeConfig
+from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.runtime import service_flags
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.service_kit import run_service
@@ -57,21 +57,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Prepared(NamedTuple):
+class VizSetup(NamedTuple):
     scene: Scene | None
     view: LiveView
     server: VizServer
 
 
-def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> Prepared:
+def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> VizSetup:
     scene = load_scene(args.scene) if args.scene else None
     view = LiveView(args.vehicle, args.field_id, scene, slice_config=SliceConfig(spacing_m=args.slice_spacing))
     server = VizServer(args.vehicle, args.host, args.port)
     closing.callback(server.stop)
-    return Prepared(scene, view, server)
+    return VizSetup(scene, view, server)
 
 
-def _envelope(args: argparse.Namespace, prepared: Prepared) -> EnvelopeConfig:
+def _envelope(args: argparse.Namespace, prepared: VizSetup) -> EnvelopeConfig:
     live = not args.replay
     scene = prepared.scene
     return EnvelopeConfig.for_scene(scene, live=live) if scene is not None else EnvelopeConfig(live=live)
