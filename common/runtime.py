@@ -58,6 +58,10 @@ _RUNTIME_DEFAULTS = {
     # Zenoh drops a bigger message at the receiving link (measured: the link stays up, later messages arrive);
     # the inbound gate refuses what is bigger than a payload may be.
     "transport/link/rx/max_message_size": str(MAX_ZENOH_MESSAGE_BYTES),
+    # The mesh serves one host and authenticates nothing: no scouting, and a peer listens on loopback only.
+    "scouting/multicast/enabled": "false",
+    "scouting/gossip/enabled": "false",
+    "listen/endpoints": json.dumps({"router": ["tcp/127.0.0.1:7447"], "peer": ["tcp/127.0.0.1:0"]}),
 }
 
 M = TypeVar("M", bound=Message)
@@ -112,8 +116,8 @@ def add_realtime_flag(parser: argparse.ArgumentParser, service: str) -> None:
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     """Zenoh config: the --config file (or Zenoh's defaults), then the runtime defaults, then the flags.
 
-    Runtime defaults (peer mode, 1 s lease, reconnect every 100 ms) replace Zenoh's built-in values only where the
-    file does not set them.
+    Runtime defaults (peer mode, 1 s lease, reconnect every 100 ms, no scouting, loopback listen endpoints: the
+    mesh serves one host) replace Zenoh's built-in values only where the file does not set them.
     Explicit --connect/--listen endpoints replace the file's and switch scouting off, multicast and gossip (whose
     autoconnect would dial peers the flags leave to the other side): the topology is then exactly what the flags
     say.

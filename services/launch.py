@@ -337,13 +337,23 @@ def main(argv: list[str] | None = None) -> int:
                         help="mesh: loopback peers (default); router: every service a client of one router with "
                              "usrpwd + ACL (deploy/router.json5, deploy/clients/)")
     parser.add_argument("--router-port", type=int, metavar="PORT",
-                        help="with --profile router: the router listens on every interface at PORT (e.g. 7447), "
-                             "so that a viz on another machine can connect (default: a free loopback port)")
+                        help="with --profile router: the router's port (e.g. 7447, for a viz through an SSH tunnel; "
+                             "default: a free port)")
+    parser.add_argument("--router-bind", metavar="ADDR",
+                        help="with --profile router: the address the router listens on; only loopback addresses "
+                             "are served, since the profile uses the public test credentials over plain TCP "
+                             "(default 127.0.0.1)")
     args = parser.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
+        if args.router_port is not None and (args.profile != "router" or not 0 < args.router_port < 65536):
+            raise InputError("--router-port", args.router_port, "needs --profile router and a port in 1..65535")
+        if args.router_bind is not None and args.profile != "router":
+            raise InputError("--router-bind", args.router_bind, "needs --profile router")
+        routing = local_routing(args.router_port, bind=args.router_bind or "127.0.0.1") \
+            if args.profile == "router" else None
         scene_path = scene_argument(args.scene).resolve()
         scene = load_scene(scene_path)
         field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)
@@ -352,15 +362,12 @@ def main(argv: list[str] | None = None) -> int:
         timeout_s = args.timeout if args.timeout is not None else scene.timeout_s
         if not timeout_s > 0:
             raise InputError("--timeout", args.timeout, "must be > 0")
-        if args.router_port is not None and (args.profile != "router" or not 0 < args.router_port < 65536):
-            raise InputError("--router-port", args.router_port, "needs --profile router and a port in 1..65535")
     except InputError as exc:
         print(f"run_all: error: {exc}", file=sys.stderr)
         return 2
     config = StackConfig(scene_path=scene_path, scene=scene, field_path=field_path, log_dir=log_dir,
                          method=args.method, backend=args.backend, vehicle=args.vehicle,
-                         routing=local_routing(args.router_port, reachable=args.router_port is not None)
-                         if args.profile == "router" else None)
+                         routing=routing)
     ok, summary = run_flight(config, timeout_s, stop, supervise=RestartPolicy())
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))

@@ -9,6 +9,7 @@ command prefix (`ip netns exec NS`), which is how the two-host test puts ground 
 """
 from __future__ import annotations
 
+import ipaddress
 import socket
 import sys
 from collections.abc import Sequence
@@ -81,13 +82,27 @@ class Routing:
         raise InputError("routing", service, "runs on no host")
 
 
-def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, reachable: bool = False
-                  ) -> Routing:
-    """Every service on this machine, through one router (deploy/router.json5) on a loopback port; `reachable`:
-    the router listens on every interface at `port`, so a viz or operator on another machine can connect."""
+def checked_router_bind(address: str) -> str:
+    """The address a one-machine router may listen on: a loopback address. Its profile serves the repository's
+    public test credentials over plain TCP (usrpwd encrypts nothing), so no other address is served."""
+    try:
+        ip = ipaddress.ip_address(address)
+    except ValueError:
+        raise InputError("--router-bind", address, "must be an IP address (default 127.0.0.1)") from None
+    if not ip.is_loopback:
+        raise InputError("--router-bind", address, "is not a loopback address: the router would serve the "
+                         "repository's public test credentials over plain TCP; watch from another machine through "
+                         "an SSH tunnel to the loopback port (README, 'Watching a flight from another machine')")
+    return str(ip)
+
+
+def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bind: str = "127.0.0.1") -> Routing:
+    """Every service on this machine, through one router (deploy/router.json5) at `port` of the loopback address
+    `bind` (checked_router_bind); the services dial it there."""
     port = port or free_tcp_port()
-    at = endpoint(port)
-    listen = f"tcp/0.0.0.0:{port}" if reachable else at
+    ip = ipaddress.ip_address(checked_router_bind(bind))
+    at = f"tcp/{ip}:{port}" if ip.version == 4 else f"tcp/[{ip}]:{port}"
+    listen = at
     deploy_dir = deploy_dir or resources.deploy_dir()
     host = RouterHost("local", SERVICE_ORDER, deploy_dir / "router.json5", (listen,), at)
     return Routing((host,), deploy_dir / "clients", at)

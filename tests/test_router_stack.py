@@ -67,10 +67,25 @@ def test_every_service_must_run_on_exactly_one_host_and_the_vehicle_pair_on_one(
         arena_config(tmp_path, routing=replace(local, hosts=(local.hosts[0], vehicle)))
 
 
-def test_a_reachable_local_router_listens_on_every_interface_and_its_services_use_loopback():
-    host = local_routing(port=7999, reachable=True).hosts[0]
-    assert host.listen == ("tcp/0.0.0.0:7999",) and host.local_endpoint == "tcp/127.0.0.1:7999"
-    assert local_routing(port=7999).hosts[0].listen == ("tcp/127.0.0.1:7999",)
+def test_a_local_router_listens_on_loopback_only_and_its_services_dial_it_there():
+    host = local_routing(port=7999).hosts[0]
+    assert host.listen == ("tcp/127.0.0.1:7999",) and host.local_endpoint == "tcp/127.0.0.1:7999"
+    v6 = local_routing(port=7999, bind="::1").hosts[0]
+    assert v6.listen == ("tcp/[::1]:7999",) and v6.local_endpoint == "tcp/[::1]:7999"
+
+
+@pytest.mark.parametrize("address", ["0.0.0.0", "192.168.1.20", "::", "not-an-address"])
+def test_a_router_bind_other_than_loopback_is_refused_in_one_line(address, capsys):
+    from hfmpc.services.launch import main
+    assert main(["--profile", "router", "--router-port", "7447", "--router-bind", address]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--router-bind" in err and address in err
+
+
+def test_router_bind_needs_the_router_profile(capsys):
+    from hfmpc.services.launch import main
+    assert main(["--router-bind", "127.0.0.1"]) == 2
+    assert "--router-bind" in capsys.readouterr().err
 
 
 def test_router_port_needs_the_router_profile(capsys):

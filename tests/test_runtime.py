@@ -60,8 +60,6 @@ def test_config_defaults_without_endpoints():
     config = rt.zenoh_config(parse())
     assert json.loads(config.get_json("mode")) == "peer"
     assert json.loads(config.get_json("transport/link/tx/lease")) == rt.LEASE_MS
-    # no explicit topology: scouting keeps Zenoh's default
-    assert config.get_json("scouting/multicast/enabled") == zenoh.Config().get_json("scouting/multicast/enabled")
 
 
 def test_config_explicit_endpoints_switch_scouting_off():
@@ -73,8 +71,6 @@ def test_config_explicit_endpoints_switch_scouting_off():
     only_listen = rt.zenoh_config(parse("--listen", "tcp/127.0.0.1:7001"))
     assert json.loads(only_listen.get_json("scouting/multicast/enabled")) is False
     assert json.loads(only_listen.get_json("scouting/gossip/enabled")) is False
-    assert rt.zenoh_config(parse()).get_json("scouting/gossip/enabled") \
-        == zenoh.Config().get_json("scouting/gossip/enabled")                    # no flags: Zenoh's default
 
 
 def test_config_file_first_then_flags(tmp_path):
@@ -96,10 +92,23 @@ def test_config_file_first_then_flags(tmp_path):
     assert json.loads(defaults.get_json("transport/link/tx/lease")) == rt.LEASE_MS
 
 
-def test_shipped_peer_profile_loads():
+def _stays_on_this_host(config) -> bool:
+    listen = json.loads(config.get_json("listen/endpoints"))
+    endpoints = listen["peer"] if isinstance(listen, dict) else listen
+    return (json.loads(config.get_json("scouting/multicast/enabled")) is False
+            and json.loads(config.get_json("scouting/gossip/enabled")) is False
+            and all(e.startswith("tcp/127.0.0.1:") for e in endpoints))
+
+
+def test_shipped_peer_profile_loads_and_stays_on_this_host():
     config = rt.zenoh_config(parse("--config", str(REPO / "deploy" / "zenoh-peer.json5")))
     assert json.loads(config.get_json("mode")) == "peer"
     assert json.loads(config.get_json("transport/link/tx/lease")) == rt.LEASE_MS
+    assert _stays_on_this_host(config)
+
+
+def test_without_a_profile_a_service_neither_scouts_nor_listens_beyond_loopback():
+    assert _stays_on_this_host(rt.zenoh_config(parse()))
 
 
 @pytest.mark.parametrize("content, reason", [("{ mode: ", "--config"), ("{ bogus: 1 }", "--config")])
