@@ -27,7 +27,8 @@ from hfmpc.services.crazyflie.backends import (HAND_BACK_VALID_MS, RADIO_PARAMET
                                          RadioBackend, SimBackend, check_uri, make_backend)
 from hfmpc.services.crazyflie.buffer import ReferenceSample
 from hfmpc.services.crazyflie.setpoints import full_state_arguments, make_setpoint
-from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
+from hfmpc.services.crazyflie.flight_config import FlightConfig
+from hfmpc.services.crazyflie.streamer import Streamer
 from hfmpc.services.mocap_sim.crtp import (FullStateSetpoint, HighLevelLand, HighLevelStop, HighLevelTakeoff,
                                      NotifySetpointStop, decode_datagram)
 from hfmpc.services.mocap_sim.udp import DatagramReceiver

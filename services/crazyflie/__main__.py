@@ -26,7 +26,8 @@ from hfmpc.common.runtime import EXIT_FAILED, EXIT_LANDED, RateLoop, ServiceCont
 from hfmpc.common.service_kit import Inbox, InboxWorker, StatusReporter, run_service
 from hfmpc.services.crazyflie.backends import LinkError, make_backend
 from hfmpc.services.crazyflie.startup import RATE_HZ, SPIN_MS, StreamerSetup, build_parser, prepare
-from hfmpc.services.crazyflie.streamer import FlightConfig, Streamer
+from hfmpc.services.crazyflie.flight_config import FlightConfig
+from hfmpc.services.crazyflie.streamer import Streamer
 
 POSE_INBOX = 16             # poses waiting for the forwarder; beyond that the oldest are dropped (counted)
 PLAN_INBOX = 8              # plans waiting for the next tick (one comes per 100 ms); full, the newest are kept

@@ -15,7 +15,7 @@ from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.validate import ValidatorGeometry
 from hfmpc.services.crazyflie.backends import BACKENDS, DEFAULT_URIS, check_uri
 from hfmpc.services.crazyflie.buffer import BufferConfig, warm_up
-from hfmpc.services.crazyflie.streamer import FlightConfig
+from hfmpc.services.crazyflie.flight_config import FlightConfig
 
 RATE_HZ = 100.0
 SPIN_MS = 1.0               # a timed sleep wakes late by up to ~1 ms on a loaded host: spin the rest
