@@ -11,7 +11,6 @@ exists; per state the fastest of --repeat calls. Agreement: states whose chosen 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -22,6 +21,7 @@ import numpy as np
 
 
 from hfmpc.common.braking import BrakingConfig, braking_tail, braking_tail_reference  # noqa: E402
+from report_output import emit
 
 SPEED_MAX_MPS = 1.5
 ACCEL_MAX_MPS2 = 3.0
@@ -102,10 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         "tail_states_not_bit_identical": int(states_not_bitwise),
         "loadavg_1min": os.getloadavg()[0], "python": platform.python_version(),
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    emit(report, args.out)
     return 0 if t_differs == 0 else 1
 
 

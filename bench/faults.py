@@ -42,6 +42,7 @@ from hfmpc.services.launch import _ensure_field, run_flight
 from hfmpc.services.stack_config import SERVICE_ORDER, StackConfig
 from hfmpc.services.supervisor import RestartPolicy
 from hfmpc.common.resources import shipped_scene
+from report_output import emit
 
 ARENA = shipped_scene("arena")
 VEHICLE = "cf1"
@@ -202,10 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             for k in range(args.resume):
                 runs.append(measure_resume(Path(tmp) / f"resume{k}"))
                 print(json.dumps(runs[-1]), file=sys.stderr)
-        text = json.dumps(resume_report(runs), indent=2)
-        print(text)
-        if args.out:
-            Path(args.out).write_text(text + "\n")
+        emit(resume_report(runs), args.out)
         return 0
     keys = [k for k in args.keys.split(",") if k]
     unknown = sorted(set(keys) - set(KEYS))
@@ -218,10 +216,7 @@ def main(argv: list[str] | None = None) -> int:
             results.append(measure_key(key, args.rate, args.seconds, Path(tmp) / key))
             print(json.dumps(results[-1]), file=sys.stderr)
     report = {"bench": "faults/flood", "rate_hz": args.rate, "seconds": args.seconds, "results": results}
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    emit(report, args.out)
     return 0
 
 

@@ -32,6 +32,7 @@ from hfmpc.common.scene import load_scene  # noqa: E402
 from hfmpc.common.dijkstra import solve_dijkstra  # noqa: E402
 from hfmpc.services.field.harmonic import HarmonicSolution, solve_harmonic  # noqa: E402
 from hfmpc.common.resources import shipped_scene
+from report_output import emit
 
 DEFAULT_CASES = "structured3d:0.08,structured3d:0.04,maze:0.3"
 TIGHT_TOL = 1e-12
@@ -224,10 +225,7 @@ def main() -> int:
         result["cases"].append(run_case(name, h, args.repeat, args.reference_cap_sweeps, args.full_reference_below))
     result["scaling"] = scaling(result["cases"])
     result["all_targets_ok"] = all(check["ok"] for case in result["cases"] for check in case["targets"].values())
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    emit(result, args.out)
     return 0
 
 

@@ -9,11 +9,9 @@ JSON on stdout. Fields are built once (not timed here: see bench/field_build.py)
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -23,6 +21,7 @@ from hfmpc.services.experiments.stats import percentiles  # noqa: E402
 from hfmpc.services.field.build import build_field  # noqa: E402
 from hfmpc.services.planner.episode import run_episode  # noqa: E402
 from hfmpc.common.resources import shipped_scene
+from report_output import emit
 
 METHODS = {"hf": "harmonic", "dijkstra": "dijkstra"}
 
@@ -67,10 +66,7 @@ def main() -> int:
             "targets": {"qp_median_le_1ms": bool(np.median(qp) <= 1.0), "qp_max_le_5ms": bool(qp.max() <= 5.0)},
             "per_episode": episodes,
         }
-    text = json.dumps(result, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
+    emit(result, args.out)
     return 0
 
 

@@ -11,10 +11,8 @@ Targets (docs/architecture.md): update+solve median <= 1 ms, max <= 5 ms.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -23,6 +21,7 @@ from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.scene import GoalRegion, Scene, Vehicle
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.core import PlannerCore
+from report_output import emit
 
 TARGET_MEDIAN_MS, TARGET_MAX_MS = 1.0, 5.0
 
@@ -140,10 +139,7 @@ def main(argv=None) -> int:
     report["config"] = {k: getattr(config, k) for k in ("horizon_stages", "obstacle_slots", "osqp_eps_abs",
                                                         "osqp_rho", "osqp_max_iter", "osqp_time_limit_s",
                                                         "screen_slack", "screen_rounds")}
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
+    emit(report, args.out)
     return 0
 
 

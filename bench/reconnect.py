@@ -15,7 +15,6 @@ and with the runtime's (hfmpc.common.runtime.RETRY_PERIOD_MS).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import signal
@@ -30,6 +29,7 @@ import zenoh
 
 from hfmpc.common.runtime import RETRY_PERIOD_MS, zenoh_config
 from hfmpc.services.stack_config import endpoint, free_tcp_port
+from report_output import emit
 
 VEHICLE = "cf1"
 RECONNECT_KEY = "hfmpc/bench/reconnect"
@@ -148,10 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         return reconnect_peer(*args.peer)
     with tempfile.TemporaryDirectory(prefix="hfmpc-reconnect-") as tmp:
         report = reconnect_experiment(Path(tmp))
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    emit(report, args.out)
     return 0
 
 

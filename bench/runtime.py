@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import platform
 import signal
@@ -68,6 +67,7 @@ from hfmpc.services.launch import run_flight  # noqa: E402
 from hfmpc.services.stack_config import FIELD_ID, StackConfig, endpoint, free_tcp_port  # noqa: E402
 from hfmpc.common.resources import shipped_scene
 from reconnect import reconnect_experiment  # noqa: E402  (bench/reconnect.py, beside this script)
+from report_output import emit
 
 ARENA = shipped_scene("arena")
 VEHICLE = "cf1"
@@ -301,10 +301,7 @@ def main(argv: list[str] | None = None) -> int:
             report["planner_prepares"] = not args.no_prepare
             if not args.log:
                 report["log"] = None
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    emit(report, args.out)
     return 0 if report.get("flight_ok", True) else 1
 
 

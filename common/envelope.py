@@ -4,7 +4,6 @@ decoded message. The recorder runs the value checks on its own too.
 """
 from __future__ import annotations
 
-import math
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -12,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hfmpc.common.braking import braking_tail
+from hfmpc.common.config_fields import store_finite_nonnegative
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import checked_workspace
 from hfmpc.common.limits import VehicleLimits
@@ -53,13 +53,9 @@ class EnvelopeConfig:
             raise InputError("live", self.live, "must be True or False")
         if not isinstance(self.limits, VehicleLimits):
             raise InputError("limits", self.limits, "must be a VehicleLimits")
-        for name in ("workspace_margin_m", "limit_factor", "clock_skew_s", "max_age_s", "planner_period_s",
-                     "min_dt_s", "max_dt_s", "flood_factor", "default_rate_hz", "min_budget_hz"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
-                    or value < 0.0:
-                raise InputError(name, value, "must be a finite number >= 0")
-            object.__setattr__(self, name, float(value))
+        store_finite_nonnegative(self, ("workspace_margin_m", "limit_factor", "clock_skew_s", "max_age_s",
+                                        "planner_period_s", "min_dt_s", "max_dt_s", "flood_factor",
+                                        "default_rate_hz", "min_budget_hz"))
         if not 0.0 < self.min_dt_s <= self.max_dt_s:
             raise InputError("min_dt_s", self.min_dt_s, f"must lie in (0, max_dt_s = {self.max_dt_s}]")
         for name in ("max_stages", "max_window_entries"):

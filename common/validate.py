@@ -42,6 +42,7 @@ import numba
 import numpy as np
 
 from hfmpc.common.braking import BrakingConfig, BrakingTail
+from hfmpc.common.config_fields import store_finite_nonnegative
 from hfmpc.common.errors import InputError
 from hfmpc.common.geometry import box_distances, checked_boxes, checked_workspace, column_distances
 from hfmpc.common.limits import VehicleLimits
@@ -81,13 +82,8 @@ class ValidatorConfig:
         if isinstance(self.floor_z_m, bool) or not isinstance(self.floor_z_m, numbers.Real) \
                 or not math.isfinite(self.floor_z_m):
             raise InputError("floor_z_m", self.floor_z_m, "must be a finite number")
-        for name in ("limit_rel_tol", "geometry_tol_m", "continuity_tol", "staleness_limit_s", "max_lead_s",
-                     "min_dt_s", "max_dt_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
-                    or value < 0.0:
-                raise InputError(name, value, "must be a finite number >= 0")
-            object.__setattr__(self, name, float(value))
+        store_finite_nonnegative(self, ("limit_rel_tol", "geometry_tol_m", "continuity_tol", "staleness_limit_s",
+                                        "max_lead_s", "min_dt_s", "max_dt_s"))
         if not 0.0 < self.min_dt_s <= self.max_dt_s:
             raise InputError("min_dt_s", self.min_dt_s, f"must lie in (0, max_dt_s = {self.max_dt_s}]")
         for name, hi in (("max_subdivision_depth", 60), ("max_obstacle_pieces", 10 ** 9), ("max_stages", 10 ** 4)):
