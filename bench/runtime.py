@@ -78,7 +78,7 @@ TARGETS_MS = {"streamer_period_jitter_p99": 1.0, "pose_to_vehicle_p99": 5.0, "pl
 LINK_LOG = "vehicle_link.csv"
 
 
-def _ms_stats(values_ns: np.ndarray) -> dict[str, float | int | None]:
+def ms_stats(values_ns: np.ndarray) -> dict[str, float | int | None]:
     if len(values_ns) == 0:
         return {"n": 0, "p50": None, "p99": None, "max": None}
     ms = np.asarray(values_ns, dtype=np.float64) * 1e-6
@@ -198,7 +198,7 @@ def _time_field_queries(field_path: Path, points: np.ndarray, out: list[int], fa
         service.wait(timeout=10.0)
 
 
-def _read_link_log(path: Path) -> tuple[np.ndarray, np.ndarray, set[int], np.ndarray]:
+def read_link_log(path: Path) -> tuple[np.ndarray, np.ndarray, set[int], np.ndarray]:
     """From mocap_sim's log: ext-pose arrival ns, the stamps and the seqs of the frames they carry, full-state
     arrival ns."""
     pose_arrival, pose_stamp, pose_seqs, setpoint_arrival = [], [], set(), []
@@ -230,7 +230,7 @@ def _report(mcap: Path, link_log: Path, result: dict, probe: MeshProbe | None, q
     in_span = tick[(tick >= planning[0]) & (tick <= planning[1])]
     jitter = np.abs(np.diff(in_span) - STREAM_PERIOD_NS)
 
-    pose_arrival, carried_stamp, carried_seqs, setpoint_arrival = _read_link_log(link_log)
+    pose_arrival, carried_stamp, carried_seqs, setpoint_arrival = read_link_log(link_log)
     in_flight = (carried_stamp >= planning[0]) & (carried_stamp <= planning[1])
     pose_to_vehicle = pose_arrival[in_flight] - carried_stamp[in_flight]
     published_in_flight = [p.seq for p in poses if planning[0] <= p.stamp_ns <= planning[1]]
@@ -245,20 +245,20 @@ def _report(mcap: Path, link_log: Path, result: dict, probe: MeshProbe | None, q
     solve_ns = np.array([c.solve_ms * 1e6 for c in candidates])
 
     stats = {
-        "streamer_period_jitter_ms": _ms_stats(jitter),
+        "streamer_period_jitter_ms": ms_stats(jitter),
         "streamer_periods_over_15ms": int(np.sum(np.diff(in_span) > 1.5 * STREAM_PERIOD_NS)),
-        "vehicle_setpoint_period_jitter_ms": _ms_stats(vehicle_jitter),
-        "pose_to_vehicle_ms": {**_ms_stats(pose_to_vehicle),
+        "vehicle_setpoint_period_jitter_ms": ms_stats(vehicle_jitter),
+        "pose_to_vehicle_ms": {**ms_stats(pose_to_vehicle),
                                "frames_published": len(published_in_flight),
                                "frames_not_reaching_vehicle": sum(seq not in carried_seqs
                                                                   for seq in published_in_flight)},
-        "pose_delivery_ms": _ms_stats(np.array(probe.pose_delivery_ns if probe else [])),
-        "field_query_round_trip_ms": {**_ms_stats(np.array(query_ns)), "points": QUERY_POINTS,
+        "pose_delivery_ms": ms_stats(np.array(probe.pose_delivery_ns if probe else [])),
+        "field_query_round_trip_ms": {**ms_stats(np.array(query_ns)), "points": QUERY_POINTS,
                                       "failures": len(query_failures)},
-        "planner_cycle_round_trip_ms": _ms_stats(round_trip),
-        "planner_cycle_to_validation_end_ms": _ms_stats(to_validation_end),
-        "validator_check_ms": _ms_stats(check_ns),
-        "qp_update_solve_ms": _ms_stats(solve_ns),
+        "planner_cycle_round_trip_ms": ms_stats(round_trip),
+        "planner_cycle_to_validation_end_ms": ms_stats(to_validation_end),
+        "validator_check_ms": ms_stats(check_ns),
+        "qp_update_solve_ms": ms_stats(solve_ns),
         "planner_preparation": {name: int(planner_counters.get(name, 0)) for name in
                                 ("candidates", "prepared_hits", "prepared_misses", "preparation_failures")},
     }

@@ -28,6 +28,7 @@ import zenoh
 from hfmpc.common.counters import Counters
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
+from hfmpc.common.exposure import check_peer_exposure
 from hfmpc.common.inbound import InboundGate
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
 from hfmpc.common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
@@ -48,7 +49,11 @@ REALTIME_MODES = ("fifo", "nice", "off")
 # last: below every other real-time service, so writing never delays them, and above the ordinary processes, so
 # that on a loaded host it is not starved by the real-time ones and falls behind by seconds (a killed recorder then
 # loses those seconds). The viz is an ordinary process: drawing is best effort.
-FIFO_PRIORITIES = {"crazyflie": 50, "mocap_sim": 30, "field": 20, "planner": 20, "validator": 20, "recorder": 10}
+# A router of the routed profiles carries every message between them (poses to the streamer among them): it
+# runs above everything but the streamer's tick (measured through a router at normal priority, pose → vehicle p99
+# was 8–11 ms against 3.8 ms in the mesh).
+FIFO_PRIORITIES = {"crazyflie": 50, "router": 40, "mocap_sim": 30, "field": 20, "planner": 20, "validator": 20,
+                   "recorder": 10}
 # Applied where the --config file leaves Zenoh's built-in default in place (json5 values).
 _RUNTIME_DEFAULTS = {
     "mode": '"peer"',
@@ -143,6 +148,7 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     if args.connect or args.listen:
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", "false")
+    check_peer_exposure(config, "--listen" if args.listen else "--config")
     return config
 
 

@@ -19,6 +19,7 @@ HANDLERS = {
     ("sim",): "hfmpc.services.cli_sim:run",
     ("plot",): "hfmpc.services.viz.plot_cli:run",
     ("router",): "hfmpc.services.router.cli:run",
+    ("secrets", "init"): "hfmpc.services.router.secrets:run",
     ("bench",): "hfmpc.services.experiments.cli:run",
 }
 
@@ -27,6 +28,7 @@ EXTENSIONS = {
     "sim": ("hfmpc.services.cli_sim", "one in-process episode (hf, dijkstra or ipc)"),
     "plot": ("hfmpc.services.viz.plot_cli", "PNG figures of a recorded flight (MCAP)"),
     "router": ("hfmpc.services.router.cli", "Zenoh router with usrpwd authentication and access control"),
+    "secrets": ("hfmpc.services.router.secrets", "credentials, a private CA and configs for a deployment"),
     "bench": ("hfmpc.services.experiments.cli", "the paper's experiments: results.json, report.md, figures"),
 }
 

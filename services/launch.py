@@ -335,14 +335,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicle", default="cf1")
     parser.add_argument("--profile", choices=["mesh", "router"], default="mesh",
                         help="mesh: loopback peers (default); router: every service a client of one router with "
-                             "usrpwd + ACL (deploy/router.json5, deploy/clients/)")
+                             "usrpwd + ACL (the loopback test profile deploy/router.json5, or --secrets)")
+    parser.add_argument("--secrets", metavar="DIR",
+                        help="with --profile router: a deployment from `hfmpc secrets init` (TLS with mutual TLS, "
+                             "generated credentials) instead of the loopback test profile")
     parser.add_argument("--router-port", type=int, metavar="PORT",
                         help="with --profile router: the router's port (e.g. 7447, for a viz through an SSH tunnel; "
                              "default: a free port)")
     parser.add_argument("--router-bind", metavar="ADDR",
-                        help="with --profile router: the address the router listens on; only loopback addresses "
-                             "are served, since the profile uses the public test credentials over plain TCP "
-                             "(default 127.0.0.1)")
+                        help="with --profile router: the address the router listens on (default 127.0.0.1); "
+                             "beyond loopback only with --secrets, since the test profile's credentials are public "
+                             "and travel over plain TCP")
     args = parser.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -350,10 +353,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.router_port is not None and (args.profile != "router" or not 0 < args.router_port < 65536):
             raise InputError("--router-port", args.router_port, "needs --profile router and a port in 1..65535")
-        if args.router_bind is not None and args.profile != "router":
-            raise InputError("--router-bind", args.router_bind, "needs --profile router")
-        routing = local_routing(args.router_port, bind=args.router_bind or "127.0.0.1") \
+        for option, value in (("--router-bind", args.router_bind), ("--secrets", args.secrets)):
+            if value is not None and args.profile != "router":
+                raise InputError(option, value, "needs --profile router")
+        routing = local_routing(args.router_port, bind=args.router_bind or "127.0.0.1",
+                                secrets=Path(args.secrets) if args.secrets else None) \
             if args.profile == "router" else None
+        if routing is not None:
+            routing.check_vehicle(args.vehicle)
         scene_path = scene_argument(args.scene).resolve()
         scene = load_scene(scene_path)
         field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)

@@ -2,10 +2,11 @@
 command lines (services, spares, routers). `hfmpc.services.stack` runs them.
 
 Two topologies. The default is a loopback mesh of peers (every service listens on its own port and connects to
-all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (docs/architecture.md): one
-`RouterHost` per machine, its router process (`python -m hfmpc.services.router`) started before the services, and every
-service a client of its host's router with the role config `<clients_dir>/<service>.json5`. A host may carry a
-command prefix (`ip netns exec NS`), which is how the two-host test puts ground and vehicle in network namespaces.
+all the others). With `StackConfig.routing` the stack runs through routers with usrpwd and ACL (docs/security.md):
+one `RouterHost` per machine, its router process (`python -m hfmpc.services.router`) started before the services,
+and every service a client of its host's router with its user's config `<clients_dir>/<user>.json5`
+(`planner@cf1.json5`). A host may carry a command prefix (`ip netns exec NS`), which is how the two-host test puts
+ground and vehicle in network namespaces.
 """
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ import numpy as np
 from hfmpc.common import resources
 from hfmpc.common.errors import InputError
 from hfmpc.common.scene import Scene
+from hfmpc.common.topics import validate_vehicle
+from hfmpc.services.router.profiles import client_path
 
 # Start order: the recorder first so that it sees everything; the field before its clients; the vehicle side before
 # the planner so that the first plan finds the streamer ready.
@@ -58,7 +61,7 @@ class RouterHost:
     """One machine of a routed stack: its router and the services that run on it."""
     name: str
     services: tuple[str, ...]
-    profile: Path                       # router JSON5 (deploy/router.json5, deploy/router-vehicle.json5)
+    profile: Path                       # router JSON5 (deploy/router.json5, secrets/router-vehicle.json5)
     listen: tuple[str, ...]             # the router's endpoints
     local_endpoint: str                 # where this host's services reach their router
     connect: tuple[str, ...] = ()       # other routers (the vehicle side's uplink)
@@ -72,8 +75,16 @@ class RouterHost:
 @dataclass(frozen=True)
 class Routing:
     hosts: tuple[RouterHost, ...]
-    clients_dir: Path                   # <role>.json5 client configs (usrpwd credentials of each role)
+    clients_dir: Path                   # <user>.json5 client configs (hfmpc.services.router.profiles.client_path)
     monitor_endpoint: str               # where the launcher (role operator) reaches a router
+
+    def check_vehicle(self, vehicle: str) -> None:
+        """Every service has a client config for `vehicle`; InputError naming --vehicle otherwise."""
+        for name in SERVICE_ORDER:
+            path = client_path(self.clients_dir, name, validate_vehicle(vehicle))
+            if not path.is_file():
+                raise InputError("--vehicle", vehicle, f"has no user for {name} ({path} is missing): the "
+                                 "deployment's configs were made for other vehicles")
 
     def host_of(self, service: str) -> RouterHost:
         for host in self.hosts:
@@ -82,30 +93,54 @@ class Routing:
         raise InputError("routing", service, "runs on no host")
 
 
-def checked_router_bind(address: str) -> str:
-    """The address a one-machine router may listen on: a loopback address. Its profile serves the repository's
-    public test credentials over plain TCP (usrpwd encrypts nothing), so no other address is served."""
+def checked_router_bind(address: str, secrets: Path | None = None) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    """The address a one-machine router may listen on. With the loopback test profile (`secrets` None): a loopback
+    address, since that profile serves the repository's public test credentials over plain TCP (usrpwd encrypts
+    nothing). With a deployment from `hfmpc secrets init`: any address, over TLS with mutual TLS."""
     try:
         ip = ipaddress.ip_address(address)
     except ValueError:
         raise InputError("--router-bind", address, "must be an IP address (default 127.0.0.1)") from None
-    if not ip.is_loopback:
+    if secrets is None and not ip.is_loopback:
         raise InputError("--router-bind", address, "is not a loopback address: the router would serve the "
-                         "repository's public test credentials over plain TCP; watch from another machine through "
-                         "an SSH tunnel to the loopback port (README, 'Watching a flight from another machine')")
-    return str(ip)
+                         "repository's public test credentials over plain TCP; fly with `--secrets DIR` from "
+                         "`hfmpc secrets init` (TLS with mutual TLS), or watch from another machine through an SSH "
+                         "tunnel to the loopback port (README, 'Watching a flight from another machine')")
+    return ip
 
 
-def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bind: str = "127.0.0.1") -> Routing:
-    """Every service on this machine, through one router (deploy/router.json5) at `port` of the loopback address
-    `bind` (checked_router_bind); the services dial it there."""
+def checked_secrets(folder: Path | str) -> Path:
+    """A deployment folder written by `hfmpc secrets init`: its ground router and clients configs exist."""
+    folder = Path(folder).resolve()
+    for needed in (folder / "router.json5", folder / "clients" / "operator.json5"):
+        if not needed.is_file():
+            raise InputError("--secrets", str(folder), f"has no {needed.relative_to(folder)}: not a folder written "
+                             "by `hfmpc secrets init`")
+    return folder
+
+
+def _locator(scheme: str, ip: ipaddress.IPv4Address | ipaddress.IPv6Address | str, port: int) -> str:
+    host = str(ip)
+    return f"{scheme}/[{host}]:{port}" if ":" in host else f"{scheme}/{host}:{port}"
+
+
+def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bind: str = "127.0.0.1",
+                  secrets: Path | None = None) -> Routing:
+    """Every service on this machine, through one router at `port` of `bind` (checked_router_bind): the loopback
+    test profile of `deploy_dir` over TCP, or with `secrets` that deployment's ground router over TLS. The
+    services dial it on loopback (by the name its certificate holds), or at `bind` when it is one address."""
     port = port or free_tcp_port()
-    ip = ipaddress.ip_address(checked_router_bind(bind))
-    at = f"tcp/{ip}:{port}" if ip.version == 4 else f"tcp/[{ip}]:{port}"
-    listen = at
-    deploy_dir = deploy_dir or resources.deploy_dir()
-    host = RouterHost("local", SERVICE_ORDER, deploy_dir / "router.json5", (listen,), at)
-    return Routing((host,), deploy_dir / "clients", at)
+    ip = checked_router_bind(bind, secrets)
+    if secrets is None:
+        folder = deploy_dir or resources.deploy_dir()
+        at = _locator("tcp", ip, port)
+        host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (at,), at)
+        return Routing((host,), folder / "clients", at)
+    folder = checked_secrets(secrets)
+    listen = _locator("tls", ip, port)
+    at = _locator("tls", "localhost", port) if ip.is_loopback or ip.is_unspecified else listen
+    host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (listen,), at)
+    return Routing((host,), folder / "clients", at)
 
 
 @dataclass(frozen=True)
@@ -142,6 +177,7 @@ class StackConfig:
             if self.routing.host_of("mocap_sim") != self.routing.host_of("crazyflie"):
                 raise InputError("routing", "mocap_sim, crazyflie", "must share a host (their CRTP link is UDP on "
                                                                     "127.0.0.1)")
+            self.routing.check_vehicle(self.vehicle)
 
 
 def _xyz(p: np.ndarray) -> str:
@@ -176,7 +212,8 @@ def service_args(config: StackConfig, name: str, segment: int = 0, zenoh_args: l
 def _zenoh_args(config: StackConfig, name: str) -> list[str]:
     if config.routing is not None:
         host = config.routing.host_of(name)
-        return ["--config", str(config.routing.clients_dir / f"{name}.json5"), "--connect", host.local_endpoint]
+        return ["--config", str(client_path(config.routing.clients_dir, name, config.vehicle)),
+                "--connect", host.local_endpoint]
     # One connection per pair, dialled by the later of the two in the start order (each listens on its own port, a
     # restarted one dials the earlier ones again, the later ones redial it): two peers that dial each other race on
     # every reconnect. Measured after a 2.5 s SIGSTOP of one of two peers: queries answered again within 0.2 s in

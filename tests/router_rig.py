@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
 
+from hfmpc.services.router.profiles import client_path
 from hfmpc.services.router.router import router_config
+from hfmpc.services.router.secrets import deployment, files, write
 from hfmpc.services.stack import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -19,20 +21,29 @@ PROBE = b"probe"        # payload of a probe put: an Inbox keeps it apart from w
 PROBE_VEHICLE = "probe"  # vehicle of a probe liveliness token (a token carries no payload to mark it by)
 
 
+def make_secrets(out: Path, vehicles: Sequence[str] = ("cf1", "cf2"), ground_hosts: Sequence[str] = ()) -> Path:
+    """A deployment folder as `hfmpc secrets init` writes it."""
+    write(out, files(deployment(vehicles, ground_hosts), out), force=False)
+    return out
+
+
 def open_router(listen: str, profile: Path = DEPLOY / "router.json5") -> zenoh.Session:
     return zenoh.open(router_config(profile, listen=[listen]))
 
 
-def client_config(role: str, endpoint: str, password: str | None = None) -> zenoh.Config:
-    config = zenoh.Config.from_file(str(DEPLOY / "clients" / f"{role}.json5"))
+def client_config(role: str, endpoint: str, password: str | None = None, vehicle: str = "cf1",
+                  clients_dir: Path = DEPLOY / "clients") -> zenoh.Config:
+    """The client config of `role` for `vehicle` (of the test profile, or of `clients_dir`), dialling `endpoint`."""
+    config = zenoh.Config.from_file(str(client_path(clients_dir, role, vehicle)))
     config.insert_json5("connect/endpoints", json.dumps([endpoint]))
     if password is not None:
         config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return config
 
 
-def open_client(role: str, endpoint: str, password: str | None = None) -> zenoh.Session:
-    return zenoh.open(client_config(role, endpoint, password))
+def open_client(role: str, endpoint: str, password: str | None = None, vehicle: str = "cf1",
+                clients_dir: Path = DEPLOY / "clients") -> zenoh.Session:
+    return zenoh.open(client_config(role, endpoint, password, vehicle, clients_dir))
 
 
 class Inbox:

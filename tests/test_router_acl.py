@@ -1,49 +1,84 @@
-"""The shipped router profile enforces docs/architecture.md (real Zenoh sessions on loopback: a router and clients of each
-role, from deploy/router.json5 and deploy/clients/*.json5): usrpwd refuses wrong credentials; each role puts only
-its own keys; viz only subscribes and queries; the operator sends goals. Every "denied" case is paired with the
-legitimate sender's message on the same key arriving, so that a broken subscriber cannot pass for a working ACL."""
+"""Both router profiles enforce the role table (docs/security.md; real Zenoh sessions on loopback: a router and
+clients of each role): the loopback test profile (deploy/router.json5, deploy/clients/) and a deployment from
+`hfmpc secrets init` (mutual TLS). usrpwd refuses wrong credentials; each role puts only its own keys, and a
+vehicle's roles only that vehicle's; viz only subscribes and queries; the operator sends goals. Every "denied"
+case is paired with the legitimate sender's message on the same key arriving, so that a broken subscriber cannot
+pass for a working ACL."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import zenoh
 
 from hfmpc.common.topics import alive_key, field_info_key, render, status_key
-from router_rig import PROBE_VEHICLE, QUIET_S, Inbox, open_client, open_router, routed, wait_for
+from router_rig import (DEPLOY, PROBE_VEHICLE, QUIET_S, Inbox, make_secrets, open_client, open_router, routed,
+                        wait_for)
 from loopback import free_endpoint
+from hfmpc.services.stack_config import free_tcp_port
 
 V = "cf1"
 ACCEPTED, SETPOINT, GOAL = (render(n, vehicle=V) for n in ("accepted", "setpoint", "goal"))
 
 
-@pytest.fixture(scope="module")
-def endpoint():
-    at = free_endpoint()
-    router = open_router(at)
-    yield at
-    router.close()
+@dataclass(frozen=True)
+class Router:
+    at: str             # where clients dial it
+    clients_dir: Path
+
+    def open(self, role: str, password: str | None = None, vehicle: str = V) -> zenoh.Session:
+        return open_client(role, self.at, password, vehicle, self.clients_dir)
+
+
+@pytest.fixture(scope="module", params=["loopback", "tls"])
+def router(request, tmp_path_factory):
+    if request.param == "loopback":
+        at = free_endpoint()
+        session, made = open_router(at), Router(at, DEPLOY / "clients")
+    else:
+        folder = make_secrets(tmp_path_factory.mktemp("acl") / "secrets")
+        port = free_tcp_port()
+        session = open_router(f"tls/127.0.0.1:{port}", folder / "router.json5")
+        made = Router(f"tls/localhost:{port}", folder / "clients")
+    yield made
+    session.close()
 
 
 @pytest.fixture
-def clients(endpoint):
-    opened: dict[str, zenoh.Session] = {}
+def clients(router):
+    opened: dict[tuple[str, str], zenoh.Session] = {}
 
-    def get(role: str) -> zenoh.Session:
-        if role not in opened:
-            opened[role] = open_client(role, endpoint)
-        return opened[role]
+    def get(role: str, vehicle: str = V) -> zenoh.Session:
+        if (role, vehicle) not in opened:
+            opened[role, vehicle] = router.open(role, vehicle=vehicle)
+        return opened[role, vehicle]
     yield get
     for session in opened.values():
         session.close()
 
 
-def test_wrong_password_and_unknown_user_are_refused(endpoint):
+def test_wrong_password_and_unknown_user_are_refused(router):
     with pytest.raises(zenoh.ZError):
-        open_client("planner", endpoint, password="not-the-password")
+        router.open("planner", password="not-the-password")
     with pytest.raises(zenoh.ZError):
-        open_client("planner", endpoint, password="")
-    open_client("planner", endpoint).close()        # the right one opens
+        router.open("planner", password="")
+    router.open("planner").close()        # the right one opens
+
+
+def test_a_vehicles_roles_put_only_that_vehicles_keys(clients):
+    recorder = Inbox()
+    sub = clients("recorder").declare_subscriber("hfmpc/**", recorder)
+    assert routed(lambda payload: clients("validator").put(ACCEPTED, payload), (recorder, ACCEPTED))
+    for role, key in (("validator", ACCEPTED), ("crazyflie", SETPOINT), ("planner", render("candidate", vehicle=V)),
+                      ("mocap_sim", render("pose", vehicle=V)), ("planner", status_key(V, "planner"))):
+        clients(role, "cf2").put(key, b"cf2 speaking for cf1")
+    clients("validator").put(ACCEPTED, b"validated")
+    assert wait_for(lambda: recorder.get(ACCEPTED))
+    time.sleep(QUIET_S)     # a denied put would have arrived by now
+    assert recorder.received == {ACCEPTED: [b"validated"]}
+    sub.undeclare()
 
 
 def test_a_viz_put_on_command_keys_never_reaches_subscribers(clients):

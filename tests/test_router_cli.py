@@ -36,6 +36,22 @@ def test_bad_profiles_are_refused_naming_the_flag(tmp_path):
         run(_parse(["--credentials", str(tmp_path / "none.txt")]))
 
 
+@pytest.mark.parametrize("listen, match", [
+    ("tcp/0.0.0.0:7447", "--listen='tcp/0.0.0.0:7447': listens beyond loopback without TLS"),
+    ("tcp/192.168.1.20:7447", "without TLS"),
+    ("tcp/[::]:7447", "without TLS"),
+    ("tls/10.0.0.1:7447", "without mutual TLS"),
+    ("tcp/ground.lab:7447", "without TLS")])
+def test_the_test_profile_is_refused_beyond_loopback_naming_the_option(listen, match):
+    with pytest.raises(InputError, match=match.replace("[", r"\[")):
+        router_config(DEPLOY / "router.json5", listen=[listen])
+
+
+def test_loopback_endpoints_of_the_test_profile_are_served():
+    for listen in ("tcp/127.0.0.1:7447", "tcp/[::1]:0", "tcp/localhost:7447", "tcp/127.0.0.2:1"):
+        router_config(DEPLOY / "router.json5", listen=[listen])
+
+
 def test_the_dictionary_is_found_next_to_the_profile_and_can_be_replaced(tmp_path):
     config = router_config(DEPLOY / "router.json5", listen=["tcp/127.0.0.1:0"])
     assert config.get_json(DICTIONARY_KEY) == f'"{DEPLOY / "test-credentials.txt"}"'
@@ -52,7 +68,7 @@ def test_router_process_serves_clients_and_stops_cleanly_on_sigterm(tmp_path):
     with ServiceProcess("router", ["--listen", at, "--ready-file", str(ready)], tmp_path / "router.log") as router:
         router.wait_for(ready.exists, "the ready file")
         client = open_client("operator", at)
-        assert [str(z) for z in client.info.routers_zid()] == ["6866706d6367726e"]
+        assert len(client.info.routers_zid()) == 1
         client.close()
         with pytest.raises(zenoh.ZError):
             open_client("operator", at, password="wrong")

@@ -8,6 +8,8 @@ import pytest
 
 from hfmpc.common.errors import InputError
 from fault_rig import arena_config
+from router_rig import DEPLOY, make_secrets
+from hfmpc.services.router.profiles import client_path
 from hfmpc.services.stack_config import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, local_routing, router_command,
                                    service_command, spare_command)
 
@@ -17,7 +19,7 @@ def test_routed_services_are_clients_of_their_hosts_router_with_their_role_confi
     for name in SERVICE_ORDER:
         command = service_command(config, name)
         at = command.index("--config")
-        assert command[at + 1].endswith(f"deploy/clients/{name}.json5")
+        assert command[at + 1] == str(client_path(DEPLOY / "clients", name, "cf1"))
         assert command[at + 2:at + 4] == ["--connect", "tcp/127.0.0.1:7999"]
         assert "--listen" not in command and command.count("--connect") == 1
         spare = spare_command(config, name)
@@ -92,3 +94,33 @@ def test_router_port_needs_the_router_profile(capsys):
     from hfmpc.services.launch import main
     assert main(["--router-port", "7447"]) == 2
     assert "--router-port" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def secrets_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("secrets") / "secrets"
+    return make_secrets(folder, vehicles=("cf1",), ground_hosts=("10.0.0.5",))
+
+
+def test_with_generated_secrets_the_router_serves_tls_on_any_address(secrets_dir, tmp_path):
+    local = local_routing(port=7999, secrets=secrets_dir).hosts[0]
+    assert local.listen == ("tls/127.0.0.1:7999",) and local.local_endpoint == "tls/localhost:7999"
+    every = local_routing(port=7999, bind="0.0.0.0", secrets=secrets_dir)
+    assert every.hosts[0].listen == ("tls/0.0.0.0:7999",) and every.monitor_endpoint == "tls/localhost:7999"
+    assert every.hosts[0].profile == secrets_dir / "router.json5"
+    one = local_routing(port=7999, bind="10.0.0.5", secrets=secrets_dir).hosts[0]
+    assert one.listen == ("tls/10.0.0.5:7999",) and one.local_endpoint == "tls/10.0.0.5:7999"
+    config = arena_config(tmp_path, routing=every)
+    command = service_command(config, "planner")
+    assert command[command.index("--config") + 1] == str(secrets_dir / "clients" / "planner@cf1.json5")
+
+
+def test_a_vehicle_without_users_in_the_secrets_is_refused_before_the_flight(secrets_dir, capsys):
+    from hfmpc.services.launch import main
+    assert main(["--profile", "router", "--secrets", str(secrets_dir), "--vehicle", "cf2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--vehicle='cf2'" in err and "validator@cf2.json5" in err
+    assert main(["--secrets", str(secrets_dir)]) == 2
+    assert "--secrets" in capsys.readouterr().err
+    assert main(["--profile", "router", "--secrets", str(secrets_dir.parent)]) == 2
+    assert "hfmpc secrets init" in capsys.readouterr().err

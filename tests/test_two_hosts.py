@@ -1,7 +1,8 @@
-"""A real two-host deployment (deploy/README.md) in two network namespaces joined by a veth pair: the ground
-(router with deploy/router.json5, field, planner, validator, recorder) and the vehicle side (router with
-deploy/router-vehicle.json5 and its uplink to the ground, crazyflie, mocap_sim, and a black-box recorder). The
-launcher watches from a third machine (this test's own namespace, on a second veth into the ground).
+"""A real two-host deployment (deploy/README.md) in two network namespaces joined by a veth pair, with the secrets
+of `hfmpc secrets init --ground-host <ground address>...`: the ground (router.json5 listening on every interface
+over mutual TLS; field, planner, validator, recorder) and the vehicle side (router-vehicle.json5 and its mutual-TLS
+uplink to the ground, crazyflie, mocap_sim, and a black-box recorder). The launcher watches from a third machine
+(this test's own namespace, on a second veth into the ground).
 
 Mid-flight the uplink goes down: the vehicle side finishes its validated horizon and holds it at rest (asserted
 from the vehicle's own recording: its poses and the streamer's setpoints); up again, the mission resumes and
@@ -13,6 +14,7 @@ import os
 import shutil
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ import pytest
 from hfmpc.common.messages import wall_clock_ns
 from fault_rig import (HORIZON_S, HOVER_SETTLE_S, HOVER_TOLERANCE_M, SETPOINT_GAP_MAX_S, Fault, Recording,
                        WitnessRecorder, assert_flight_succeeded, fly)
-from router_rig import DEPLOY
+from router_rig import make_secrets
 from hfmpc.services.stack_config import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
 
 pytestmark = pytest.mark.process
@@ -72,22 +74,24 @@ def hosts():
             subprocess.run(["ip", *args], capture_output=True, timeout=10)
 
 
-def two_host_routing() -> Routing:
-    local = f"tcp/127.0.0.1:{PORT}"
+def two_host_routing(secrets: Path) -> Routing:
+    local = f"tls/localhost:{PORT}"
     ground = RouterHost("ground", tuple(s for s in SERVICE_ORDER if s not in VEHICLE_SERVICES),
-                        DEPLOY / "router.json5", listen=(f"tcp/0.0.0.0:{PORT}",), local_endpoint=local,
+                        secrets / "router.json5", listen=(f"tls/0.0.0.0:{PORT}",), local_endpoint=local,
                         command_prefix=_in(GROUND_NS))
-    vehicle = RouterHost("vehicle", VEHICLE_SERVICES, DEPLOY / "router-vehicle.json5", listen=(local,),
-                         local_endpoint=local, connect=(f"tcp/{GROUND_IP}:{PORT}",), command_prefix=_in(VEHICLE_NS))
-    return Routing((ground, vehicle), DEPLOY / "clients", monitor_endpoint=f"tcp/{OPERATOR_NET}.2:{PORT}")
+    vehicle = RouterHost("vehicle", VEHICLE_SERVICES, secrets / "router-vehicle.json5",
+                         listen=(f"tls/127.0.0.1:{PORT}",), local_endpoint=local,
+                         connect=(f"tls/{GROUND_IP}:{PORT}",), command_prefix=_in(VEHICLE_NS))
+    return Routing((ground, vehicle), secrets / "clients", monitor_endpoint=f"tls/{OPERATOR_NET}.2:{PORT}")
 
 
 def vehicle_recorder(stack, out) -> WitnessRecorder:
     """The vehicle side's black-box recorder: `hfmpc.services.recorder` in the vehicle namespace, a client of the
     vehicle router with the recorder role."""
+    clients = stack.config.routing.clients_dir
     return WitnessRecorder(stack.config, out, vehicle=WITNESS_VEHICLE, prefix=_in(VEHICLE_NS), log_name="blackbox.log",
-                           zenoh_args=["--config", str(DEPLOY / "clients" / "recorder.json5"),
-                                       "--connect", f"tcp/127.0.0.1:{PORT}"])
+                           zenoh_args=["--config", str(clients / "recorder.json5"),
+                                       "--connect", f"tls/localhost:{PORT}"])
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +117,8 @@ def flight(hosts, tmp_path_factory):
         finally:
             log.notes["blackbox_exit"] = blackbox.stop()
 
-    return fly(log_dir, uplink_outage, routing=two_host_routing())
+    secrets = make_secrets(log_dir / "secrets", vehicles=("cf1",), ground_hosts=(GROUND_IP, f"{OPERATOR_NET}.2"))
+    return fly(log_dir, uplink_outage, routing=two_host_routing(secrets))
 
 
 def test_the_two_host_flight_reaches_the_goal_and_every_process_exits_0(flight):

@@ -1,42 +1,57 @@
-"""The Zenoh configuration files of a routed deployment (docs/architecture.md), generated from the role table so that they
-cannot drift from the topic table: `python -m hfmpc.services.router.profiles --credentials FILE --out DIR [--check]`.
+"""The Zenoh configuration files of a routed deployment (docs/security.md), generated from the role table so that
+they cannot drift from the topic table.
 
-- `router.json5`: the main (ground) router: usrpwd against the credentials file, ACL deny-by-default with one policy
-  per role (`hfmpc.services.router.roles`), and a link policy for a vehicle-side router (user `vehicle-router`);
-- `router-vehicle.json5`: the vehicle-side router: its own clients' roles, connects to the ground router as
-  `vehicle-router` and recognises it by its fixed Zenoh id;
-- `clients/<role>.json5`: one client config per role (mode client, the local router, that role's user/password).
+Two kinds of deployment:
+- the **loopback test profile** shipped in deploy/ (`python -m hfmpc.services.router.profiles --credentials
+  deploy/test-credentials.txt --out deploy`): one router on `tcp/127.0.0.1`, usrpwd with the repository's public
+  test credentials, and one client config per user. It serves one host, and `hfmpc router` refuses to serve it on
+  any other address;
+- a **deployment across machines**, written by `hfmpc secrets init` (hfmpc.services.router.secrets): generated
+  credentials and a private CA; the ground router listens on TLS with mutual TLS plus usrpwd, the vehicle router
+  dials it the same way, and every client presents its own certificate.
 
-The credentials file is Zenoh's usrpwd dictionary: one `user:password` per line, a user per role plus
-`vehicle-router`. The operator owns it; the shipped `deploy/test-credentials.txt` is for tests only.
+Files: `router.json5` (the ground router: usrpwd against the credentials file, ACL deny-by-default with one policy
+per user and one for the vehicle router's link), `router-vehicle.json5` (with TLS only: the vehicle-side router,
+its own clients' users, and its uplink, which trusts the ground router by its certificate), and
+`clients/<user>.json5` (mode client, the local router, that user's password and certificate). A user is a role of
+one vehicle (`planner@cf1`) or a fleet role (`recorder`): hfmpc.services.router.roles.
 """
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.runtime import MAX_ZENOH_MESSAGE_BYTES
-from hfmpc.services.router.roles import GROUND_SIDE, ROLES, VEHICLE_SIDE, AclItem, check_roles, client_items, link_items
+from hfmpc.common.topics import validate_vehicle
+from hfmpc.services.router.pki import Issued
+from hfmpc.services.router.roles import (GROUND_SIDE, ROLES, VEHICLE_SIDE, AclItem, Principal, check_roles,
+                                         client_items, link_items, principals)
 
 ROUTER_PORT = 7447
-LOCAL_ROUTER = f"tcp/127.0.0.1:{ROUTER_PORT}"
-GROUND_LISTEN = f"tcp/0.0.0.0:{ROUTER_PORT}"
-GROUND_ENDPOINT = f"tcp/10.0.0.1:{ROUTER_PORT}"     # the vehicle router's uplink; replace with --connect
-GROUND_ROUTER_ZID = "6866706d6367726e"              # fixed, so that the vehicle router can tell it by its id
+GROUND_ROUTER = "ground-router"     # common name of the ground router's certificate: how the vehicle router knows it
 VEHICLE_ROUTER_USER = "vehicle-router"
+TEST_VEHICLES = ("cf1", "cf2")      # the users of the loopback test profile
 LEASE_MS = 1000         # = hfmpc.common.runtime.LEASE_MS: a lost peer or host is seen after ~1 s (docs/architecture.md)
 KEEP_ALIVE = 4
 # A router whose uplink dropped retries quickly, so that a short outage costs little more than itself.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
-USERS = (*ROLES, VEHICLE_ROUTER_USER)
 
 
-def read_credentials(path: Path | str) -> dict[str, str]:
-    """`user:password` per line (Zenoh's usrpwd dictionary); every role's user and `vehicle-router` required."""
+def users(vehicles: Sequence[str]) -> list[str]:
+    """Every user of a deployment of `vehicles`: each role's (per vehicle where the role is), and the vehicle
+    router's."""
+    return [p.user for p in principals(tuple(ROLES), vehicles)] + [VEHICLE_ROUTER_USER]
+
+
+def read_credentials(path: Path | str, vehicles: Sequence[str]) -> dict[str, str]:
+    """`user:password` per line (Zenoh's usrpwd dictionary); every user of `users(vehicles)` required."""
     path = Path(path)
     try:
         lines = path.read_text().splitlines()
@@ -50,10 +65,78 @@ def read_credentials(path: Path | str) -> dict[str, str]:
         if user in found:
             raise InputError("credentials", f"{path}:{number}", f"user {user!r} given twice")
         found[user] = password
-    missing = [u for u in USERS if u not in found]
+    missing = [u for u in users(vehicles) if u not in found]
     if missing:
         raise InputError("credentials", str(path), f"no password for {', '.join(missing)}")
     return found
+
+
+@dataclass(frozen=True)
+class Tls:
+    """A deployment's certificates: the CA's, the two routers' and one per client user (services/router/pki.py)."""
+    ca_pem: bytes
+    ground: Issued
+    vehicle_router: Issued
+    clients: dict[str, Issued] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Deployment:
+    vehicles: tuple[str, ...]
+    credentials: dict[str, str]
+    dictionary: str                     # the usrpwd dictionary file, as the router configs name it
+    vehicle_dictionary: str = ""        # the vehicle router's: its own clients only (TLS deployments)
+    tls: Tls | None = None              # None: the loopback test profile (plain TCP)
+    ground_host: str = "localhost"      # where the vehicle router dials the ground router
+
+    def __post_init__(self) -> None:
+        for vehicle in self.vehicles:
+            validate_vehicle(vehicle)
+            if any(c in vehicle for c in ":@,"):        # user names are role@vehicle, lines user:password
+                raise InputError("vehicles", vehicle, "must not contain ':', '@' or ','")
+        if not self.vehicles or len(set(self.vehicles)) != len(self.vehicles):
+            raise InputError("vehicles", list(self.vehicles), "must name one or more distinct vehicle ids")
+
+    @property
+    def scheme(self) -> str:
+        return "tcp" if self.tls is None else "tls"
+
+    @property
+    def local_router(self) -> str:
+        """Where a client dials its host's router: the name a router certificate is valid for."""
+        return "tcp/127.0.0.1:7447" if self.tls is None else f"tls/localhost:{ROUTER_PORT}"
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+def _tls_section(tls: Tls, listen: Issued | None, connect: Issued | None) -> dict:
+    """`transport/link/tls`: the CA that every peer's certificate must chain to, mutual TLS, and the key and
+    certificate this side listens and dials with (inline, so that one file holds everything one process needs)."""
+    section = {"root_ca_certificate_base64": _b64(tls.ca_pem), "enable_mtls": True, "verify_name_on_connect": True}
+    if listen is not None:
+        section |= {"listen_private_key_base64": _b64(listen.key_pem),
+                    "listen_certificate_base64": _b64(listen.certificate_pem)}
+    if connect is not None:
+        section |= {"connect_private_key_base64": _b64(connect.key_pem),
+                    "connect_certificate_base64": _b64(connect.certificate_pem)}
+    return section
+
+
+def _link(deployment: Deployment, listen: Issued | None = None, connect: Issued | None = None) -> dict:
+    link = {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}, "rx": {"max_message_size": MAX_ZENOH_MESSAGE_BYTES}}
+    if deployment.tls is not None:
+        link["tls"] = _tls_section(deployment.tls, listen, connect)
+    return link
+
+
+def _subject(user: str, deployment: Deployment) -> dict:
+    """A client of the router: its username and, over TLS, the common name of its certificate, both required."""
+    subject = {"id": user, "usernames": [user]}
+    if deployment.tls is not None:
+        subject["cert_common_names"] = [user]
+    return subject
 
 
 def _rules(subject: str, items: list[AclItem]) -> list[dict]:
@@ -61,10 +144,9 @@ def _rules(subject: str, items: list[AclItem]) -> list[dict]:
              "key_exprs": list(item.keys)} for i, item in enumerate(items)]
 
 
-def access_control(roles: tuple[str, ...], links: list[tuple[dict, list[AclItem]]]) -> dict:
-    """Deny by default; one subject and policy per role (matched by username) and per router link."""
+def access_control(entries: list[tuple[dict, list[AclItem]]]) -> dict:
+    """Deny by default; one policy per (subject, items): a client user or a router link."""
     rules, subjects, policies = [], [], []
-    entries = [({"id": name, "usernames": [name]}, client_items(ROLES[name])) for name in roles] + links
     for subject, items in entries:
         own = _rules(subject["id"], items)
         rules += own
@@ -74,45 +156,68 @@ def access_control(roles: tuple[str, ...], links: list[tuple[dict, list[AclItem]
             "policies": policies}
 
 
-def _link() -> dict:
-    return {"tx": {"lease": LEASE_MS, "keep_alive": KEEP_ALIVE}, "rx": {"max_message_size": MAX_ZENOH_MESSAGE_BYTES}}
+def _clients(roles: Sequence[str], deployment: Deployment) -> list[tuple[dict, list[AclItem]]]:
+    return [(_subject(p.user, deployment), client_items(p)) for p in principals(roles, deployment.vehicles)]
 
 
-def ground_router(dictionary_file: str) -> dict:
-    vehicle_link = ({"id": VEHICLE_ROUTER_USER, "usernames": [VEHICLE_ROUTER_USER]},
-                    link_items(near=tuple(ROLES), far=VEHICLE_SIDE))
-    return {"mode": "router", "id": GROUND_ROUTER_ZID,
-            "listen": {"endpoints": [GROUND_LISTEN]},
-            "scouting": {"multicast": {"enabled": False}},
-            "transport": {"link": _link(), "auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
-            "access_control": access_control(tuple(ROLES), [vehicle_link])}
-
-
-def vehicle_router(dictionary_file: str, credentials: dict[str, str]) -> dict:
-    ground_link = ({"id": "ground-router", "zids": [GROUND_ROUTER_ZID]},
-                   link_items(near=VEHICLE_SIDE, far=GROUND_SIDE))
+def ground_router(deployment: Deployment) -> dict:
+    entries = _clients(tuple(ROLES), deployment)
+    tls = deployment.tls
+    if tls is not None:     # the vehicle router's link: its user and its certificate
+        entries.append((_subject(VEHICLE_ROUTER_USER, deployment),
+                        link_items(near=principals(tuple(ROLES), deployment.vehicles),
+                                   far=principals(VEHICLE_SIDE, deployment.vehicles))))
+    listen = "tcp/127.0.0.1:7447" if tls is None else f"tls/0.0.0.0:{ROUTER_PORT}"
     return {"mode": "router",
-            "listen": {"endpoints": [LOCAL_ROUTER]},
-            "connect": {"endpoints": [GROUND_ENDPOINT], "retry": CONNECT_RETRY},
-            "scouting": {"multicast": {"enabled": False}},
-            "transport": {"link": _link(), "auth": {"usrpwd": {
-                "dictionary_file": dictionary_file, "user": VEHICLE_ROUTER_USER,
-                "password": credentials[VEHICLE_ROUTER_USER]}}},
-            "access_control": access_control(VEHICLE_SIDE, [ground_link])}
+            "listen": {"endpoints": [listen]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {"link": _link(deployment, listen=None if tls is None else tls.ground),
+                          "auth": {"usrpwd": {"dictionary_file": deployment.dictionary}}},
+            "access_control": access_control(entries)}
 
 
-def client(role: str, credentials: dict[str, str]) -> dict:
-    if role not in ROLES:
-        raise InputError("role", role, f"unknown role (known: {', '.join(ROLES)})")
+def vehicle_router(deployment: Deployment) -> dict:
+    """The vehicle side's router (TLS deployments only): it trusts the ground router by the common name of a
+    certificate that the deployment's CA signed, and logs in to it as `vehicle-router`."""
+    tls = deployment.tls
+    if tls is None:
+        raise InputError("tls", None, "a vehicle router needs the deployment's certificates (hfmpc secrets init)")
+    ground_link = ({"id": GROUND_ROUTER, "cert_common_names": [GROUND_ROUTER]},
+                   link_items(near=principals(VEHICLE_SIDE, deployment.vehicles),
+                              far=principals(GROUND_SIDE, deployment.vehicles)))
+    return {"mode": "router",
+            "listen": {"endpoints": [f"tls/127.0.0.1:{ROUTER_PORT}"]},
+            "connect": {"endpoints": [f"tls/{_host(deployment.ground_host)}:{ROUTER_PORT}"], "retry": CONNECT_RETRY},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {"link": _link(deployment, listen=tls.vehicle_router, connect=tls.vehicle_router),
+                          "auth": {"usrpwd": {"dictionary_file": deployment.vehicle_dictionary,
+                                              "user": VEHICLE_ROUTER_USER,
+                                              "password": deployment.credentials[VEHICLE_ROUTER_USER]}}},
+            "access_control": access_control(_clients(VEHICLE_SIDE, deployment) + [ground_link])}
+
+
+def _host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+def client(principal: Principal, deployment: Deployment) -> dict:
+    user = principal.user
+    issued = None if deployment.tls is None else deployment.tls.clients[user]
     return {"mode": "client",
-            "connect": {"endpoints": [LOCAL_ROUTER]},
-            "scouting": {"multicast": {"enabled": False}},
-            "transport": {"link": _link(), "auth": {"usrpwd": {"user": role, "password": credentials[role]}}}}
+            "connect": {"endpoints": [deployment.local_router]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {"link": _link(deployment, connect=issued),
+                          "auth": {"usrpwd": {"user": user, "password": deployment.credentials[user]}}}}
 
 
-def render(config: dict, what: str, credentials_name: str) -> str:
-    header = (f"// {what}\n// Generated by `python -m hfmpc.services.router.profiles` from the role table and "
-              f"{credentials_name}: do not edit, regenerate.\n")
+def client_path(clients_dir: Path, role: str, vehicle: str) -> Path:
+    """The client config that `role` uses when it runs for `vehicle`."""
+    principal = Principal(role, vehicle if ROLES[role].per_vehicle else None)
+    return clients_dir / f"{principal.user}.json5"
+
+
+def render(config: dict, what: str, source: str) -> str:
+    header = f"// {what}\n// Generated by {source}: do not edit, regenerate.\n"
     return header + _json(config, 0) + "\n"
 
 
@@ -129,34 +234,47 @@ def _json(value: object, depth: int, width: int = 116) -> str:
     return "[\n" + ",\n".join(rows) + f"\n{pad}]"
 
 
-def profiles(credentials_path: Path, out_dir: Path) -> dict[Path, str]:
-    """Every file of the deployment (path → text) for the credentials file `credentials_path`, written to
-    `out_dir`. The routers name the credentials file relative to their own folder when it lies inside it."""
+def deployment_files(deployment: Deployment, out_dir: Path, source: str) -> dict[Path, str]:
+    """Every config file of `deployment` (path → text) below `out_dir`."""
     check_roles()
-    credentials = read_credentials(credentials_path)
+    files = {out_dir / "router.json5": render(ground_router(deployment), "Ground router.", source)}
+    if deployment.tls is not None:
+        files[out_dir / "router-vehicle.json5"] = render(vehicle_router(deployment),
+                                                         "Vehicle-side router: its clients + the ground uplink.",
+                                                         source)
+    for principal in principals(tuple(ROLES), deployment.vehicles):
+        files[out_dir / "clients" / f"{principal.user}.json5"] = render(
+            client(principal, deployment), f"Client {principal.user} (role {principal.role}).", source)
+    return files
+
+
+def loopback_profile(credentials_path: Path, out_dir: Path,
+                     vehicles: Sequence[str] = TEST_VEHICLES) -> dict[Path, str]:
+    """The loopback test profile for the credentials file `credentials_path`, written to `out_dir`. The router
+    names the credentials file relative to its own folder when it lies inside it."""
     credentials_path, out_dir = Path(credentials_path).resolve(), Path(out_dir).resolve()
+    credentials = read_credentials(credentials_path, vehicles)
     try:
         dictionary = credentials_path.relative_to(out_dir).as_posix()
     except ValueError:
         dictionary = str(credentials_path)
-    name = credentials_path.name
-    files = {out_dir / "router.json5": render(ground_router(dictionary), "Main (ground) router: usrpwd + ACL.", name),
-             out_dir / "router-vehicle.json5": render(vehicle_router(dictionary, credentials),
-                                                      "Vehicle-side router: its clients + the ground uplink.", name)}
-    for role in ROLES:
-        files[out_dir / "clients" / f"{role}.json5"] = render(client(role, credentials),
-                                                              f"Client of role {role}.", name)
-    return files
+    deployment = Deployment(tuple(vehicles), credentials, dictionary)
+    source = f"`python -m hfmpc.services.router.profiles` from the role table and {credentials_path.name}"
+    return deployment_files(deployment, out_dir, source)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hfmpc.services.router.profiles", description=__doc__.splitlines()[0])
-    parser.add_argument("--credentials", required=True, help="user:password per line (one per role)")
-    parser.add_argument("--out", required=True, help="folder for router.json5, router-vehicle.json5, clients/")
+    parser = argparse.ArgumentParser(
+        prog="python -m hfmpc.services.router.profiles",
+        description="Write the loopback test profile (router.json5, clients/) from a credentials file. "
+                    "Deployments across machines: hfmpc secrets init.")
+    parser.add_argument("--credentials", required=True, help="user:password per line (one per user)")
+    parser.add_argument("--out", required=True, help="folder for router.json5 and clients/")
+    parser.add_argument("--vehicles", default=",".join(TEST_VEHICLES), help="vehicle ids, comma-separated")
     parser.add_argument("--check", action="store_true", help="only compare: exit 1 if a file differs")
     args = parser.parse_args(argv)
     try:
-        files = profiles(Path(args.credentials), Path(args.out))
+        files = loopback_profile(Path(args.credentials), Path(args.out), tuple(args.vehicles.split(",")))
     except InputError as exc:
         print(f"profiles: error: {exc}", file=sys.stderr)
         return 2

@@ -2,13 +2,17 @@
 key expressions rendered from the topic table, and the ACL items it needs as a Zenoh client.
 
 A role lists what it publishes (put), holds (liveliness tokens), serves (queryables and their replies), reads
-(subscribers), watches (liveliness subscribers) and asks (queries). Vehicle, field and (for status/alive) service
-ids become `*` chunks except the role's own service name, so a planner may put `hfmpc/<any vehicle>/planner/status`
-but never `hfmpc/<v>/validator/status`. `check_roles` ties the table to `hfmpc.common.topics.TOPICS`: every topic has an
-owner, every role is a known service, every key is a topic's.
+(subscribers), watches (liveliness subscribers) and asks (queries). A `Principal` is one Zenoh user: a role of
+one vehicle (`planner@cf1`) for the roles that act for one vehicle, or the role itself for the fleet's roles (the
+field service, the motion-capture bridge, recorder, viz, operator). Its keys name its own vehicle, or `*` for a
+fleet role, and its own service name, so that `planner@cf1` may put `hfmpc/cf1/planner/candidate` but neither
+`hfmpc/cf2/planner/candidate` nor `hfmpc/cf1/validator/status`. Field ids are `*` chunks. `check_roles` ties the
+table to `hfmpc.common.topics.TOPICS`: every topic has an owner, every role is a known service, every key is a
+topic's.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hfmpc.common.errors import InputError
@@ -32,15 +36,28 @@ class Role:
     asks: tuple[str, ...] = ()          # topic names, kind "query"
     watches_all: bool = False           # liveliness subscriber on hfmpc/** (history included)
     alive: bool = True                  # publishes its own status and holds its own liveliness token
+    per_vehicle: bool = False           # one user per vehicle, whose keys name that vehicle only
+
+
+@dataclass(frozen=True)
+class Principal:
+    """One Zenoh user: `role` for one `vehicle`, or for every vehicle (`vehicle` None: a fleet role)."""
+    role: str
+    vehicle: str | None = None
+
+    @property
+    def user(self) -> str:
+        return self.role if self.vehicle is None else f"{self.role}@{self.vehicle}"
 
 
 ROLES: dict[str, Role] = {r.name: r for r in (
     Role("field", serves=("field_query", "field_info")),
     Role("planner", publishes=("candidate",), reads=("pose", "accepted", "verdict", "goal"),
-         asks=("field_query", "field_info")),
-    Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose")),
-    Role("crazyflie", publishes=("setpoint",), reads=("accepted", "pose")),
-    Role("mocap_sim", publishes=("pose",)),
+         asks=("field_query", "field_info"), per_vehicle=True),
+    Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose"), per_vehicle=True),
+    Role("crazyflie", publishes=("setpoint",), reads=("accepted", "pose"), per_vehicle=True),
+    Role("mocap_sim", publishes=("pose",), per_vehicle=True),     # simulates one vehicle and its capture
+    # The bridge publishes every rigid body of the capture system: one user for the fleet.
     Role("mocap", publishes=("pose",)),
     Role("recorder", reads=(ALL_KEYS,), watches_all=True),
     # Read-only: subscribes and queries, holds no token, publishes nothing (not even its status).
@@ -56,8 +73,19 @@ VEHICLE_SIDE = ("crazyflie", "mocap_sim", "mocap", "recorder")
 GROUND_SIDE = tuple(r for r in ROLES if r not in ("crazyflie", "mocap_sim", "mocap"))
 
 
-def key_of(topic_name: str, role: str) -> str:
-    """The key expression of `topic_name` for `role`: `*` for every id, the role's name for `{service}`."""
+def principals(roles: Sequence[str], vehicles: Sequence[str]) -> list[Principal]:
+    """The users of `roles` in a deployment of `vehicles`: one per vehicle for a per-vehicle role, else one."""
+    found = []
+    for name in roles:
+        if name not in ROLES:
+            raise InputError("role", name, f"unknown role (known: {', '.join(ROLES)})")
+        found += [Principal(name, v) for v in vehicles] if ROLES[name].per_vehicle else [Principal(name)]
+    return found
+
+
+def key_of(topic_name: str, role: str, vehicle: str | None = None) -> str:
+    """The key expression of `topic_name` for `role` of `vehicle`: that vehicle (or `*` for every vehicle), the
+    role's name for `{service}`, `*` for a field id."""
     if topic_name == ALL_KEYS:
         return ALL_KEYS
     topic = TOPICS.get(topic_name)
@@ -66,6 +94,8 @@ def key_of(topic_name: str, role: str) -> str:
     ids = {p: "*" for p in topic.placeholders}
     if "service" in ids:
         ids["service"] = role
+    if "vehicle" in ids and vehicle is not None:
+        ids["vehicle"] = vehicle
     return topic.key_template.format(**ids)
 
 
@@ -77,18 +107,20 @@ class AclItem:
     keys: tuple[str, ...]
 
 
-def client_items(role: Role) -> list[AclItem]:
-    """Everything `role` needs as a client of the router (deny by default otherwise)."""
-    name = role.name
-    own = [key_of(t, name) for t in role.publishes] + ([key_of("status", name)] if role.alive else [])
-    served = [key_of(t, name) for t in role.serves]
-    reads = [key_of(t, name) for t in role.reads]
-    asks = [key_of(t, name) for t in role.asks]
+def client_items(principal: Principal) -> list[AclItem]:
+    """Everything `principal` needs as a client of the router (deny by default otherwise)."""
+    role, name, vehicle = ROLES[principal.role], principal.role, principal.vehicle
+    own = [key_of(t, name, vehicle) for t in role.publishes]
+    if role.alive:
+        own.append(key_of("status", name, vehicle))
+    served = [key_of(t, name, vehicle) for t in role.serves]
+    reads = [key_of(t, name, vehicle) for t in role.reads]
+    asks = [key_of(t, name, vehicle) for t in role.asks]
     items = [AclItem("egress", SEE_DECLARATIONS, (ALL_KEYS,))]
     if own:
         items.append(AclItem("ingress", ("put",), tuple(own)))
     if role.alive:
-        items.append(AclItem("ingress", ("liveliness_token",), (key_of("alive", name),)))
+        items.append(AclItem("ingress", ("liveliness_token",), (key_of("alive", name, vehicle),)))
     if served:
         items += [AclItem("ingress", ("declare_queryable", "reply"), tuple(served)),
                   AclItem("egress", ("query",), tuple(served))]
@@ -103,13 +135,13 @@ def client_items(role: Role) -> list[AclItem]:
     return items
 
 
-def link_items(near: tuple[str, ...], far: tuple[str, ...]) -> list[AclItem]:
-    """What a router may exchange with another router that serves the roles `far`, when it serves `near` itself:
+def link_items(near: Sequence[Principal], far: Sequence[Principal]) -> list[AclItem]:
+    """What a router may exchange with another router that serves the users `far`, when it serves `near` itself:
     in, whatever a far client may send; out, whatever a near client may send (the routers forward for them)."""
     items = []
-    for flow, roles in (("ingress", far), ("egress", near)):
-        for name in roles:
-            items += [AclItem(flow, i.messages, i.keys) for i in client_items(ROLES[name]) if i.flow == "ingress"]
+    for flow, users in (("ingress", far), ("egress", near)):
+        for principal in users:
+            items += [AclItem(flow, i.messages, i.keys) for i in client_items(principal) if i.flow == "ingress"]
     return items
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import zenoh
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.exposure import check_router_exposure
 
 DICTIONARY_KEY = "transport/auth/usrpwd/dictionary_file"
 
@@ -43,6 +44,8 @@ def router_config(profile: Path | str, listen: Sequence[str] = (), connect: Sequ
                 config.insert_json5(key, json.dumps(list(endpoints)))
             except zenoh.ZError as exc:
                 raise InputError(flag, list(endpoints), _first_line(exc)) from None
+    check_router_exposure(config, dictionary_path, "--listen" if listen else "--profile",
+                          "--credentials" if credentials is not None else "--profile")
     return config
 
 

@@ -20,7 +20,7 @@ from hfmpc.common.errors import InputError
 from hfmpc.services.viz import payloads
 from hfmpc.services.viz.live import Output, Problem
 
-DEFAULT_HOST = "0.0.0.0"
+DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 SUBPROTOCOL = "foxglove.sdk.v1"     # what foxglove-sdk 0.30 speaks (the old name foxglove.websocket.v1 is refused)
 _LEVELS = {"error": StatusLevel.Error, "warning": StatusLevel.Warning}
