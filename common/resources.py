@@ -6,6 +6,7 @@ outputs: they go below the working directory unless a flag names another place.
 """
 from __future__ import annotations
 
+import argparse
 from importlib import resources
 from pathlib import Path
 
@@ -36,6 +37,14 @@ def scene_argument(text: str) -> Path:
     if path.exists() or path.suffix or len(path.parts) > 1:
         return path
     return shipped_scene(text)
+
+
+def scene_flag(text: str) -> Path:
+    """`scene_argument` as an argparse `type`: a bad name is reported by argparse with the reason."""
+    try:
+        return scene_argument(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def deploy_dir() -> Path:

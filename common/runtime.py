@@ -28,7 +28,7 @@ import zenoh
 from hfmpc.common.counters import Counters
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.exposure import check_peer_exposure
+from hfmpc.common.exposure import check_service_exposure, option_of_flags
 from hfmpc.common.inbound import InboundGate
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Message, Status, encode, wall_clock_ns
 from hfmpc.common.topics import DEFAULT_VEHICLE, TOPICS, render, validate_service, validate_vehicle
@@ -148,7 +148,7 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     if args.connect or args.listen:
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", "false")
-    check_peer_exposure(config, "--listen" if args.listen else "--config")
+    check_service_exposure(config, option_of_flags(args.listen, args.connect, "--config"))
     return config
 
 

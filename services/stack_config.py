@@ -23,7 +23,7 @@ from hfmpc.common import resources
 from hfmpc.common.errors import InputError
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import validate_vehicle
-from hfmpc.services.router.profiles import client_path
+from hfmpc.services.router.profiles import client_path, listen_certificate_names
 
 # Start order: the recorder first so that it sees everything; the field before its clients; the vehicle side before
 # the planner so that the first plan finds the streamer ready.
@@ -128,7 +128,8 @@ def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bi
                   secrets: Path | None = None) -> Routing:
     """Every service on this machine, through one router at `port` of `bind` (checked_router_bind): the loopback
     test profile of `deploy_dir` over TCP, or with `secrets` that deployment's ground router over TLS. The
-    services dial it on loopback (by the name its certificate holds), or at `bind` when it is one address."""
+    services dial it on loopback when it listens there or on every interface, else at `bind`, which its
+    certificate must then name."""
     port = port or free_tcp_port()
     ip = checked_router_bind(bind, secrets)
     if secrets is None:
@@ -137,10 +138,16 @@ def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bi
         host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (at,), at)
         return Routing((host,), folder / "clients", at)
     folder = checked_secrets(secrets)
-    listen = _locator("tls", ip, port)
-    at = _locator("tls", "localhost", port) if ip.is_loopback or ip.is_unspecified else listen
-    host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (listen,), at)
-    return Routing((host,), folder / "clients", at)
+    dial = ip
+    if ip.is_unspecified or ip.is_loopback:
+        dial = ipaddress.ip_address("127.0.0.1" if ip.version == 4 else "::1")
+    names = listen_certificate_names(folder / "router.json5")
+    if str(dial) not in names:
+        raise InputError("--router-bind", bind, f"the ground router's certificate names {', '.join(names)}, not "
+                         f"{dial}: run `hfmpc secrets init --ground-host {dial}`")
+    host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (_locator("tls", ip, port),),
+                      _locator("tls", dial, port))
+    return Routing((host,), folder / "clients", host.local_endpoint)
 
 
 @dataclass(frozen=True)

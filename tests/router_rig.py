@@ -2,6 +2,7 @@
 the shipped client configs, an inbox that collects what a subscriber received, and waits for a route to exist."""
 from __future__ import annotations
 
+import base64
 import json
 import threading
 from collections.abc import Callable, Sequence
@@ -21,10 +22,15 @@ PROBE = b"probe"        # payload of a probe put: an Inbox keeps it apart from w
 PROBE_VEHICLE = "probe"  # vehicle of a probe liveliness token (a token carries no payload to mark it by)
 
 
-def make_secrets(out: Path, vehicles: Sequence[str] = ("cf1", "cf2"), ground_hosts: Sequence[str] = ()) -> Path:
-    """A deployment folder as `hfmpc secrets init` writes it."""
+def make_secrets(out: Path, vehicles: Sequence[str] = ("cf1", "cf2"),
+                 ground_hosts: Sequence[str] = ("127.0.0.1",)) -> Path:
+    """A deployment folder as `hfmpc secrets init` writes it (with a vehicle router: it has a ground host)."""
     write(out, files(deployment(vehicles, ground_hosts), out), force=False)
     return out
+
+
+def b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
 
 
 def open_router(listen: str, profile: Path = DEPLOY / "router.json5") -> zenoh.Session:

@@ -41,7 +41,7 @@ def router(request, tmp_path_factory):
         folder = make_secrets(tmp_path_factory.mktemp("acl") / "secrets")
         port = free_tcp_port()
         session = open_router(f"tls/127.0.0.1:{port}", folder / "router.json5")
-        made = Router(f"tls/localhost:{port}", folder / "clients")
+        made = Router(f"tls/127.0.0.1:{port}", folder / "clients")
     yield made
     session.close()
 
@@ -79,6 +79,20 @@ def test_a_vehicles_roles_put_only_that_vehicles_keys(clients):
     time.sleep(QUIET_S)     # a denied put would have arrived by now
     assert recorder.received == {ACCEPTED: [b"validated"]}
     sub.undeclare()
+
+
+def test_a_vehicles_roles_read_nothing_of_another_vehicle(clients):
+    other = render("accepted", vehicle="cf2")
+    recorder, streamer = Inbox(), Inbox()
+    subs = [clients("recorder").declare_subscriber("hfmpc/**", recorder),
+            clients("crazyflie").declare_subscriber(other, streamer)]
+    assert routed(lambda payload: clients("validator", "cf2").put(other, payload), (recorder, other))
+    clients("validator", "cf2").put(other, b"cf2's plan")
+    assert wait_for(lambda: recorder.get(other))
+    time.sleep(QUIET_S)     # a delivery to cf1's streamer would have arrived by now
+    assert recorder.get(other) == [b"cf2's plan"] and streamer.received == {} and not streamer.probed(other)
+    for sub in subs:
+        sub.undeclare()
 
 
 def test_a_viz_put_on_command_keys_never_reaches_subscribers(clients):

@@ -37,7 +37,7 @@ def test_bad_profiles_are_refused_naming_the_flag(tmp_path):
 
 
 @pytest.mark.parametrize("listen, match", [
-    ("tcp/0.0.0.0:7447", "--listen='tcp/0.0.0.0:7447': listens beyond loopback without TLS"),
+    ("tcp/0.0.0.0:7447", "--listen='tcp/0.0.0.0:7447': reaches beyond loopback without TLS"),
     ("tcp/192.168.1.20:7447", "without TLS"),
     ("tcp/[::]:7447", "without TLS"),
     ("tls/10.0.0.1:7447", "without mutual TLS"),
@@ -45,6 +45,12 @@ def test_bad_profiles_are_refused_naming_the_flag(tmp_path):
 def test_the_test_profile_is_refused_beyond_loopback_naming_the_option(listen, match):
     with pytest.raises(InputError, match=match.replace("[", r"\[")):
         router_config(DEPLOY / "router.json5", listen=[listen])
+
+
+def test_a_router_dialling_beyond_loopback_needs_mutual_tls_too():
+    with pytest.raises(InputError, match="--connect='tcp/10.0.0.1:7447': reaches beyond loopback without TLS"):
+        router_config(DEPLOY / "router.json5", connect=["tcp/10.0.0.1:7447"])
+    router_config(DEPLOY / "router.json5", connect=["tcp/127.0.0.1:7448"])
 
 
 def test_loopback_endpoints_of_the_test_profile_are_served():

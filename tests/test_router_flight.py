@@ -18,8 +18,7 @@ from hfmpc.services.router.pki import CertificateAuthority
 from hfmpc.services.stack_config import (ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing, free_tcp_port)
 from fault_rig import Recording, assert_flight_succeeded, fly
 from hostile_payloads import fuzz_templates
-from router_rig import client_config, make_secrets
-from test_router_tls import _b64
+from router_rig import b64, client_config, make_secrets
 
 pytestmark = pytest.mark.process
 
@@ -31,11 +30,11 @@ FORGERIES = 5
 
 def two_routers(secrets) -> Routing:
     ground_port, vehicle_port = free_tcp_port(), free_tcp_port()
-    ground_at = f"tls/localhost:{ground_port}"
+    ground_at = f"tls/127.0.0.1:{ground_port}"
     ground = RouterHost("ground", tuple(s for s in SERVICE_ORDER if s not in VEHICLE_SERVICES),
                         secrets / "router.json5", (f"tls/127.0.0.1:{ground_port}",), ground_at)
     vehicle = RouterHost("vehicle", VEHICLE_SERVICES, secrets / "router-vehicle.json5",
-                         (f"tls/127.0.0.1:{vehicle_port}",), f"tls/localhost:{vehicle_port}", connect=(ground_at,))
+                         (f"tls/127.0.0.1:{vehicle_port}",), f"tls/127.0.0.1:{vehicle_port}", connect=(ground_at,))
     return Routing((ground, vehicle), secrets / "clients", ground_at)
 
 
@@ -57,8 +56,8 @@ def _intruders(secrets, at: str, ground_zid: str) -> dict[str, zenoh.Config]:
         "wrong credentials": changed("validator", **{"transport/auth/usrpwd/password": "guessed"}),
         "another vehicle's credentials": changed("crazyflie", vehicle="cf2"),
         "a certificate the CA did not sign": changed("validator", **{
-            "transport/link/tls/connect_certificate_base64": _b64(rogue.certificate_pem),
-            "transport/link/tls/connect_private_key_base64": _b64(rogue.key_pem)}),
+            "transport/link/tls/connect_certificate_base64": b64(rogue.certificate_pem),
+            "transport/link/tls/connect_private_key_base64": b64(rogue.key_pem)}),
         "the ground router's zid": changed("mocap_sim", vehicle="cf2", id=ground_zid),
     }
 
@@ -108,7 +107,7 @@ def test_intruders_without_valid_credentials_and_certificate_are_refused(flight)
     outcomes = flight.notes["intruders"]
     assert len(outcomes) == 10, outcomes
     for case, outcome in outcomes.items():
-        if case.startswith(("no credentials", "wrong credentials", "a certificate the CA")):
+        if case.startswith(("no credentials", "wrong credentials", "a certificate the CA", "the ground router's")):
             assert outcome == "refused", (case, outcome)
     assert outcomes["another vehicle's credentials @ ground"] == "connected, forged"
     assert outcomes["another vehicle's credentials @ vehicle"] == "connected, forged"

@@ -11,8 +11,7 @@ import zenoh
 from hfmpc.common.errors import InputError
 from hfmpc.common.topics import SERVICES, TOPICS, render, status_key
 from hfmpc.services.router import roles
-from hfmpc.services.router.profiles import (TEST_VEHICLES, VEHICLE_ROUTER_USER, loopback_profile, main,
-                                            read_credentials, users)
+from hfmpc.services.router.profiles import TEST_VEHICLES, loopback_profile, main, read_credentials, users
 from hfmpc.services.router.roles import (ALL_KEYS, ROLES, Principal, Role, check_roles, client_items, key_of,
                                          link_items, principals)
 
@@ -119,7 +118,7 @@ def test_credentials_files_are_checked(tmp_path):
     good = "".join(f"{u}:pw-{u}\n" for u in names)
     path = tmp_path / "credentials.txt"
     path.write_text(good)
-    assert read_credentials(path, TEST_VEHICLES) == {u: f"pw-{u}" for u in names}
+    assert read_credentials(path, names) == {u: f"pw-{u}" for u in names}
     for text, match in ((good.replace("planner@cf1:", "planner@cf1"), "expected user:password"),
                         (good + "viz:again\n", "given twice"),
                         (good.replace("operator:pw-operator\n", ""), "no password for operator"),
@@ -127,9 +126,9 @@ def test_credentials_files_are_checked(tmp_path):
                         (good.replace("viz:pw-viz", "viz: pw-viz"), "no blanks")):
         path.write_text(text)
         with pytest.raises(InputError, match=match):
-            read_credentials(path, TEST_VEHICLES)
+            read_credentials(path, names)
     with pytest.raises(InputError, match="cannot read"):
-        read_credentials(tmp_path / "missing.txt", TEST_VEHICLES)
+        read_credentials(tmp_path / "missing.txt", names)
 
 
 def test_the_generator_writes_checks_and_names_an_outside_credentials_file_absolutely(tmp_path):
@@ -141,8 +140,7 @@ def test_the_generator_writes_checks_and_names_an_outside_credentials_file_absol
     assert main([*argv, "--check"]) == 1            # nothing written yet
     assert main(argv) == 0
     assert main([*argv, "--check"]) == 0
-    assert sorted(p.name for p in (out / "clients").iterdir()) == sorted(
-        f"{u}.json5" for u in users(TEST_VEHICLES) if u != VEHICLE_ROUTER_USER)
+    assert sorted(p.name for p in (out / "clients").iterdir()) == sorted(f"{u}.json5" for u in users(TEST_VEHICLES))
     assert f'"dictionary_file": "{credentials}"' in (out / "router.json5").read_text()
     assert '"password": "pw-planner@cf2"' in (out / "clients" / "planner@cf2.json5").read_text()
     assert (out / "clients" / "planner@cf1.json5").stat().st_mode & 0o077 == 0

@@ -104,12 +104,14 @@ def secrets_dir(tmp_path_factory):
 
 def test_with_generated_secrets_the_router_serves_tls_on_any_address(secrets_dir, tmp_path):
     local = local_routing(port=7999, secrets=secrets_dir).hosts[0]
-    assert local.listen == ("tls/127.0.0.1:7999",) and local.local_endpoint == "tls/localhost:7999"
+    assert local.listen == ("tls/127.0.0.1:7999",) and local.local_endpoint == "tls/127.0.0.1:7999"
     every = local_routing(port=7999, bind="0.0.0.0", secrets=secrets_dir)
-    assert every.hosts[0].listen == ("tls/0.0.0.0:7999",) and every.monitor_endpoint == "tls/localhost:7999"
+    assert every.hosts[0].listen == ("tls/0.0.0.0:7999",) and every.monitor_endpoint == "tls/127.0.0.1:7999"
     assert every.hosts[0].profile == secrets_dir / "router.json5"
     one = local_routing(port=7999, bind="10.0.0.5", secrets=secrets_dir).hosts[0]
     assert one.listen == ("tls/10.0.0.5:7999",) and one.local_endpoint == "tls/10.0.0.5:7999"
+    with pytest.raises(InputError, match="--router-bind='10.0.0.6': the ground router's certificate names"):
+        local_routing(port=7999, bind="10.0.0.6", secrets=secrets_dir)
     config = arena_config(tmp_path, routing=every)
     command = service_command(config, "planner")
     assert command[command.index("--config") + 1] == str(secrets_dir / "clients" / "planner@cf1.json5")

@@ -4,19 +4,17 @@ connect to both routers and to put on the vehicle's command keys: none gets a me
 vehicle's own validated plans still arrive after each of them."""
 from __future__ import annotations
 
-import base64
 import json
 import time
 
 import pytest
 import zenoh
 
-from hfmpc.common.errors import InputError
 from hfmpc.common.topics import render
 from hfmpc.services.router.pki import CertificateAuthority
 from hfmpc.services.router.router import router_config
 from hfmpc.services.stack_config import free_tcp_port
-from router_rig import QUIET_S, Inbox, client_config, make_secrets, routed, wait_for
+from router_rig import QUIET_S, Inbox, b64, client_config, make_secrets, routed, wait_for
 
 V = "cf1"
 COMMAND_KEYS = tuple(render(name, vehicle=V) for name in ("accepted", "setpoint", "pose", "goal", "candidate"))
@@ -28,12 +26,11 @@ class Deployment:
     def __init__(self, folder):
         self.folder = folder
         self.clients_dir = folder / "clients"
-        self.ground_at = f"tls/localhost:{free_tcp_port()}"
-        self.vehicle_at = f"tls/localhost:{free_tcp_port()}"
-        self.ground = zenoh.open(router_config(folder / "router.json5", listen=[self.ground_at.replace(
-            "localhost", "127.0.0.1")]))
-        self.vehicle = zenoh.open(router_config(folder / "router-vehicle.json5", listen=[self.vehicle_at.replace(
-            "localhost", "127.0.0.1")], connect=[self.ground_at]))
+        self.ground_at = f"tls/127.0.0.1:{free_tcp_port()}"
+        self.vehicle_at = f"tls/127.0.0.1:{free_tcp_port()}"
+        self.ground = zenoh.open(router_config(folder / "router.json5", listen=[self.ground_at]))
+        self.vehicle = zenoh.open(router_config(folder / "router-vehicle.json5", listen=[self.vehicle_at],
+                                                connect=[self.ground_at]))
         self.sessions: list[zenoh.Session] = []
 
     def client(self, role: str, at: str, vehicle: str = V) -> zenoh.Session:
@@ -69,10 +66,6 @@ def watched(deployment):
     return validator, (streamer, ground_log, vehicle_log)
 
 
-def _b64(data: bytes) -> str:
-    return base64.b64encode(data).decode()
-
-
 def _intruder_config(deployment: Deployment, at: str, **changes: object) -> zenoh.Config:
     """The validator@cf1 client config with `changes` (json values by Zenoh config path; None removes)."""
     config = client_config("validator", at, clients_dir=deployment.clients_dir)
@@ -84,8 +77,8 @@ def _intruder_config(deployment: Deployment, at: str, **changes: object) -> zeno
 def _rogue_certificate() -> dict:
     rogue = CertificateAuthority("rogue CA")
     issued = rogue.issue(f"validator@{V}")
-    return {"connect_certificate_base64": _b64(issued.certificate_pem),
-            "connect_private_key_base64": _b64(issued.key_pem)}
+    return {"connect_certificate_base64": b64(issued.certificate_pem),
+            "connect_private_key_base64": b64(issued.key_pem)}
 
 
 def _forge_and_check(deployment: Deployment, watched, session: zenoh.Session) -> None:
@@ -115,7 +108,7 @@ def test_no_credentials_wrong_credentials_and_a_foreign_certificate_cannot_conne
     at = deployment.ground_at if side == "ground" else deployment.vehicle_at
     cases = {
         "no credentials": {"transport/auth/usrpwd": {}},
-        "no certificate": {"transport/link/tls": {"root_ca_certificate_base64": _b64(
+        "no certificate": {"transport/link/tls": {"root_ca_certificate_base64": b64(
             (deployment.folder / "ca.pem").read_bytes())}},
         "wrong password": {"transport/auth/usrpwd/password": "guessed"},
         "a certificate the CA did not sign": {"transport/link/tls/" + k: v for k, v in _rogue_certificate().items()},
@@ -150,25 +143,48 @@ def test_a_certificate_of_one_user_with_the_password_of_another_reaches_nothing(
     _forge_and_check(deployment, watched, session)
 
 
-def test_a_session_reusing_the_ground_routers_zid_is_not_the_ground_router(deployment, watched):
-    """A zid is self-declared: the vehicle router trusts the ground router's certificate, not its id."""
+def test_a_session_reusing_the_ground_routers_zid_is_refused_while_the_ground_router_is_linked(deployment,
+                                                                                                 watched):
+    """A zid is self-declared: the vehicle router trusts the ground router's certificate, not its id. While the
+    ground router is linked, Zenoh refuses a second session under its id outright (measured)."""
     zid = str(deployment.ground.info.zid())
-    assert _refused(_intruder_config(deployment, deployment.vehicle_at, id=zid, **{"transport/auth/usrpwd": {}}))
     recorder = client_config("recorder", deployment.vehicle_at, clients_dir=deployment.clients_dir)
     recorder.insert_json5("id", json.dumps(zid))
+    assert _refused(recorder)
+    _forge_and_check(deployment, watched, deployment.client("recorder", deployment.vehicle_at))    # link intact
+
+
+def test_a_zid_claim_while_the_ground_router_is_away_gets_only_its_own_credentials_rights(deployment):
+    """A vehicle router whose uplink is down: a session under the ground router's id, with valid credentials of a
+    vehicle-side user, connects, and may send only what that user may."""
+    at = f"tls/127.0.0.1:{free_tcp_port()}"
+    alone = zenoh.open(router_config(deployment.folder / "router-vehicle.json5", listen=[at],
+                                     connect=["tls/127.0.0.1:1"]))
+    sessions = []
     try:
-        session = zenoh.open(recorder)
-    except zenoh.ZError:
-        session = None      # refused outright: the id is taken
-    if session is not None:
-        deployment.sessions.append(session)
-        _forge_and_check(deployment, watched, session)
-    _forge_and_check(deployment, watched, deployment.client("recorder", deployment.vehicle_at))
+        streamer = Inbox()
+        sessions.append(zenoh.open(client_config("crazyflie", at, clients_dir=deployment.clients_dir)))
+        for key in (ACCEPTED, render("pose", vehicle=V)):
+            sessions[-1].declare_subscriber(key, streamer)
+        claim = client_config("recorder", at, clients_dir=deployment.clients_dir)
+        claim.insert_json5("id", json.dumps(str(deployment.ground.info.zid())))
+        sessions.append(zenoh.open(claim))
+        impostor = sessions[-1]
+        sessions.append(zenoh.open(client_config("mocap_sim", at, clients_dir=deployment.clients_dir)))
+        pose = render("pose", vehicle=V)
+        assert routed(lambda payload: sessions[-1].put(pose, payload), (streamer, pose))     # the route exists
+        for key in COMMAND_KEYS:
+            impostor.put(key, FORGED)
+        sessions[-1].put(pose, b"measured")
+        assert wait_for(lambda: streamer.get(pose))
+        time.sleep(QUIET_S)     # a forged message would have arrived by now
+        assert FORGED not in streamer.get(ACCEPTED) + streamer.get(pose), streamer.received
+    finally:
+        for session in [*sessions, alone]:
+            session.close()
 
 
-def test_the_vehicle_router_refuses_to_run_with_a_ground_link_by_zid_only(tmp_path, deployment):
-    """The generated vehicle router names the ground router by its certificate; plain TCP beyond loopback fails."""
+def test_the_vehicle_router_names_the_ground_router_by_certificate_and_no_zid(deployment):
     text = (deployment.folder / "router-vehicle.json5").read_text()
     assert '"cert_common_names": ["ground-router"]' in text and '"zids"' not in text
-    with pytest.raises(InputError, match="without TLS"):
-        router_config(deployment.folder / "router-vehicle.json5", listen=["tcp/0.0.0.0:7447"])
+    assert '"zids"' not in (deployment.folder / "router.json5").read_text()

@@ -75,7 +75,7 @@ def hosts():
 
 
 def two_host_routing(secrets: Path) -> Routing:
-    local = f"tls/localhost:{PORT}"
+    local = f"tls/127.0.0.1:{PORT}"
     ground = RouterHost("ground", tuple(s for s in SERVICE_ORDER if s not in VEHICLE_SERVICES),
                         secrets / "router.json5", listen=(f"tls/0.0.0.0:{PORT}",), local_endpoint=local,
                         command_prefix=_in(GROUND_NS))
@@ -91,7 +91,7 @@ def vehicle_recorder(stack, out) -> WitnessRecorder:
     clients = stack.config.routing.clients_dir
     return WitnessRecorder(stack.config, out, vehicle=WITNESS_VEHICLE, prefix=_in(VEHICLE_NS), log_name="blackbox.log",
                            zenoh_args=["--config", str(clients / "recorder.json5"),
-                                       "--connect", f"tls/localhost:{PORT}"])
+                                       "--connect", f"tls/127.0.0.1:{PORT}"])
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import math
 import sys
 from typing import NamedTuple
 
+from hfmpc.common.resources import scene_flag
 from hfmpc.common.errors import InputError
 from hfmpc.common.flags import parse_xyz
 from hfmpc.common.pose_gate import PoseGateConfig
@@ -36,8 +37,9 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hfmpc.services.crazyflie", parents=[service_flags()],
                                      description=description)
     parser.add_argument("--backend", choices=BACKENDS, required=True)
-    parser.add_argument("--scene", required=True, metavar="PATH",
-                        help="scene TOML file: its workspace bounds every pose and plan the streamer takes")
+    parser.add_argument("--scene", required=True, metavar="SCENE", type=scene_flag,
+                        help="scene TOML file or shipped scene name: its workspace bounds every pose and plan the "
+                             "streamer takes")
     parser.add_argument("--uri", help=f"link URI (default: {DEFAULT_URIS['sim']} for sim, "
                                       f"{DEFAULT_URIS['radio']} for radio)")
     parser.add_argument("--start", required=True, metavar="X,Y,Z",

@@ -18,6 +18,7 @@ import time
 
 import zenoh
 
+from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags
@@ -40,7 +41,8 @@ REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hfmpc.services.planner", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
+    parser.add_argument("--scene", required=True, metavar="SCENE", type=scene_flag,
+                        help="scene TOML file or shipped scene name")
     parser.add_argument("--field-id", required=True, metavar="ID", help="id of the served guidance field")
     parser.add_argument("--method", choices=sorted(FIELD_METHOD), default="hf")
     parser.add_argument("--no-prepare", action="store_true",

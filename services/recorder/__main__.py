@@ -17,6 +17,7 @@ from typing import Any
 
 import zenoh
 
+from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.inbound import FloodScreen
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES
@@ -36,7 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hfmpc.services.recorder", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write (replaced)")
-    parser.add_argument("--scene", metavar="SCENE.toml", help="scene whose obstacles and goal to draw")
+    parser.add_argument("--scene", metavar="SCENE", type=scene_flag,
+                        help="scene file or shipped scene name, whose obstacles and goal to draw")
     parser.add_argument("--chunk-kib", type=int, default=DEFAULT_CHUNK_BYTES // 1024,
                         help=f"chunk size in KiB (default {DEFAULT_CHUNK_BYTES // 1024})")
     parser.add_argument("--flush-period", type=float, default=DEFAULT_FLUSH_PERIOD_S, metavar="S",

@@ -4,8 +4,8 @@ routers and for every client user, through the `cryptography` package.
 Keys are ECDSA P-256. The CA key signs the deployment's certificates and is then dropped: nobody can issue another
 certificate for this CA, and a new vehicle or a leaked key means a new `hfmpc secrets init`. Every certificate's
 common name is the Zenoh user it belongs to, because the router's ACL matches a client by its username *and* its
-certificate's common name. Router certificates are valid for both TLS sides: a router listens with it, and the
-vehicle router also dials the ground router with it.
+certificate's common name. A certificate is valid for the TLS sides its holder takes: clients dial (clientAuth),
+the ground router only listens (serverAuth), and the vehicle router does both.
 """
 from __future__ import annotations
 
@@ -88,11 +88,14 @@ class CertificateAuthority:
     def certificate_pem(self) -> bytes:
         return self.certificate.public_bytes(serialization.Encoding.PEM)
 
-    def issue(self, common_name: str, hosts: Sequence[str] = ()) -> Issued:
-        """A certificate for `common_name`: a client's (clientAuth), or with `hosts` a router's, valid for both
-        TLS sides, its alternative names the addresses and names that clients dial."""
+    def issue(self, common_name: str, hosts: Sequence[str] = (), *, dials: bool = True) -> Issued:
+        """A certificate for `common_name`: with `hosts`, one that listens (serverAuth), its alternative names the
+        addresses and names that clients dial; with `dials`, one that dials (clientAuth)."""
+        if not hosts and not dials:
+            raise InputError("certificate", common_name, "must be valid for listening, dialling or both")
         key = _key()
-        usages = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if hosts else [])
+        usages = ([ExtendedKeyUsageOID.CLIENT_AUTH] if dials else []) + \
+                 ([ExtendedKeyUsageOID.SERVER_AUTH] if hosts else [])
         builder = (_builder(_name(common_name), self._name, key.public_key(), self._now)
                    .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
                    .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,

@@ -24,8 +24,11 @@ import json
 import os
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+
+import zenoh
+from cryptography import x509
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.runtime import MAX_ZENOH_MESSAGE_BYTES
@@ -44,14 +47,29 @@ KEEP_ALIVE = 4
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
-def users(vehicles: Sequence[str]) -> list[str]:
-    """Every user of a deployment of `vehicles`: each role's (per vehicle where the role is), and the vehicle
-    router's."""
-    return [p.user for p in principals(tuple(ROLES), vehicles)] + [VEHICLE_ROUTER_USER]
+def users(vehicles: Sequence[str], vehicle_router: bool = False) -> list[str]:
+    """Every user of a deployment of `vehicles`: each role's (per vehicle where the role is), and with
+    `vehicle_router` the vehicle router's, which logs in to the ground router."""
+    return [p.user for p in principals(tuple(ROLES), vehicles)] + ([VEHICLE_ROUTER_USER] if vehicle_router else [])
 
 
-def read_credentials(path: Path | str, vehicles: Sequence[str]) -> dict[str, str]:
-    """`user:password` per line (Zenoh's usrpwd dictionary); every user of `users(vehicles)` required."""
+def checked_vehicles(vehicles: Sequence[str], option: str = "vehicles") -> tuple[str, ...]:
+    """Distinct vehicle ids usable in user names (`role@vehicle`) and credential lines (`user:password`)."""
+    vehicles = tuple(vehicles)
+    if not vehicles or len(set(vehicles)) != len(vehicles):
+        raise InputError(option, ",".join(map(str, vehicles)), "must name one or more distinct vehicle ids")
+    for vehicle in vehicles:
+        try:
+            validate_vehicle(vehicle)
+        except InputError as exc:
+            raise InputError(option, vehicle, exc.reason) from None
+        if any(c in vehicle for c in ":@,"):
+            raise InputError(option, vehicle, "must not contain ':', '@' or ','")
+    return vehicles
+
+
+def read_credentials(path: Path | str, required: Sequence[str]) -> dict[str, str]:
+    """`user:password` per line (Zenoh's usrpwd dictionary); a password for every user of `required`."""
     path = Path(path)
     try:
         lines = path.read_text().splitlines()
@@ -65,46 +83,44 @@ def read_credentials(path: Path | str, vehicles: Sequence[str]) -> dict[str, str
         if user in found:
             raise InputError("credentials", f"{path}:{number}", f"user {user!r} given twice")
         found[user] = password
-    missing = [u for u in users(vehicles) if u not in found]
+    missing = [u for u in required if u not in found]
     if missing:
         raise InputError("credentials", str(path), f"no password for {', '.join(missing)}")
     return found
 
 
 @dataclass(frozen=True)
+class VehicleRouter:
+    """The vehicle PC's router: its certificate, its own usrpwd dictionary, and the ground router's address."""
+    issued: Issued
+    dictionary: str
+    ground_host: str
+
+
+@dataclass(frozen=True)
 class Tls:
-    """A deployment's certificates: the CA's, the two routers' and one per client user (services/router/pki.py)."""
+    """A deployment's certificates (services/router/pki.py): the CA's, the ground router's, one per client user,
+    and the vehicle router (None: a one-machine deployment, whose ground router serves every service)."""
     ca_pem: bytes
     ground: Issued
-    vehicle_router: Issued
-    clients: dict[str, Issued] = field(default_factory=dict)
+    clients: dict[str, Issued]
+    vehicle_router: VehicleRouter | None = None
 
 
 @dataclass(frozen=True)
 class Deployment:
     vehicles: tuple[str, ...]
     credentials: dict[str, str]
-    dictionary: str                     # the usrpwd dictionary file, as the router configs name it
-    vehicle_dictionary: str = ""        # the vehicle router's: its own clients only (TLS deployments)
+    dictionary: str                     # the ground router's usrpwd dictionary file, as its config names it
     tls: Tls | None = None              # None: the loopback test profile (plain TCP)
-    ground_host: str = "localhost"      # where the vehicle router dials the ground router
 
     def __post_init__(self) -> None:
-        for vehicle in self.vehicles:
-            validate_vehicle(vehicle)
-            if any(c in vehicle for c in ":@,"):        # user names are role@vehicle, lines user:password
-                raise InputError("vehicles", vehicle, "must not contain ':', '@' or ','")
-        if not self.vehicles or len(set(self.vehicles)) != len(self.vehicles):
-            raise InputError("vehicles", list(self.vehicles), "must name one or more distinct vehicle ids")
-
-    @property
-    def scheme(self) -> str:
-        return "tcp" if self.tls is None else "tls"
+        checked_vehicles(self.vehicles)
 
     @property
     def local_router(self) -> str:
-        """Where a client dials its host's router: the name a router certificate is valid for."""
-        return "tcp/127.0.0.1:7447" if self.tls is None else f"tls/localhost:{ROUTER_PORT}"
+        """Where a client dials its host's router: an address every router certificate names."""
+        return f"{'tcp' if self.tls is None else 'tls'}/127.0.0.1:{ROUTER_PORT}"
 
 
 def _b64(data: bytes) -> str:
@@ -163,11 +179,11 @@ def _clients(roles: Sequence[str], deployment: Deployment) -> list[tuple[dict, l
 def ground_router(deployment: Deployment) -> dict:
     entries = _clients(tuple(ROLES), deployment)
     tls = deployment.tls
-    if tls is not None:     # the vehicle router's link: its user and its certificate
+    if tls is not None and tls.vehicle_router is not None:     # the vehicle router's link: its user and certificate
         entries.append((_subject(VEHICLE_ROUTER_USER, deployment),
-                        link_items(near=principals(tuple(ROLES), deployment.vehicles),
+                        link_items(near=principals(GROUND_SIDE, deployment.vehicles),
                                    far=principals(VEHICLE_SIDE, deployment.vehicles))))
-    listen = "tcp/127.0.0.1:7447" if tls is None else f"tls/0.0.0.0:{ROUTER_PORT}"
+    listen = f"tcp/127.0.0.1:{ROUTER_PORT}" if tls is None else f"tls/0.0.0.0:{ROUTER_PORT}"
     return {"mode": "router",
             "listen": {"endpoints": [listen]},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
@@ -180,17 +196,19 @@ def vehicle_router(deployment: Deployment) -> dict:
     """The vehicle side's router (TLS deployments only): it trusts the ground router by the common name of a
     certificate that the deployment's CA signed, and logs in to it as `vehicle-router`."""
     tls = deployment.tls
-    if tls is None:
-        raise InputError("tls", None, "a vehicle router needs the deployment's certificates (hfmpc secrets init)")
+    if tls is None or tls.vehicle_router is None:
+        raise InputError("tls", None, "a vehicle router needs the deployment's certificates and the ground "
+                                      "router's address (hfmpc secrets init --ground-host)")
+    vehicle = tls.vehicle_router
     ground_link = ({"id": GROUND_ROUTER, "cert_common_names": [GROUND_ROUTER]},
                    link_items(near=principals(VEHICLE_SIDE, deployment.vehicles),
                               far=principals(GROUND_SIDE, deployment.vehicles)))
     return {"mode": "router",
             "listen": {"endpoints": [f"tls/127.0.0.1:{ROUTER_PORT}"]},
-            "connect": {"endpoints": [f"tls/{_host(deployment.ground_host)}:{ROUTER_PORT}"], "retry": CONNECT_RETRY},
+            "connect": {"endpoints": [f"tls/{_host(vehicle.ground_host)}:{ROUTER_PORT}"], "retry": CONNECT_RETRY},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {"link": _link(deployment, listen=tls.vehicle_router, connect=tls.vehicle_router),
-                          "auth": {"usrpwd": {"dictionary_file": deployment.vehicle_dictionary,
+            "transport": {"link": _link(deployment, listen=vehicle.issued, connect=vehicle.issued),
+                          "auth": {"usrpwd": {"dictionary_file": vehicle.dictionary,
                                               "user": VEHICLE_ROUTER_USER,
                                               "password": deployment.credentials[VEHICLE_ROUTER_USER]}}},
             "access_control": access_control(_clients(VEHICLE_SIDE, deployment) + [ground_link])}
@@ -216,6 +234,23 @@ def client_path(clients_dir: Path, role: str, vehicle: str) -> Path:
     return clients_dir / f"{principal.user}.json5"
 
 
+def listen_certificate_names(profile: Path) -> list[str]:
+    """The addresses and DNS names of the certificate a router profile listens with ([] without TLS)."""
+    try:
+        encoded = json.loads(zenoh.Config.from_file(str(profile)).get_json(
+            "transport/link/tls/listen_certificate_base64"))
+    except zenoh.ZError as exc:
+        raise InputError("--profile", str(profile), f"not a usable Zenoh config: {exc}") from None
+    if not encoded:
+        return []
+    certificate = x509.load_pem_x509_certificate(base64.b64decode(encoded))
+    try:
+        names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return []
+    return [*names.get_values_for_type(x509.DNSName), *map(str, names.get_values_for_type(x509.IPAddress))]
+
+
 def render(config: dict, what: str, source: str) -> str:
     header = f"// {what}\n// Generated by {source}: do not edit, regenerate.\n"
     return header + _json(config, 0) + "\n"
@@ -238,7 +273,7 @@ def deployment_files(deployment: Deployment, out_dir: Path, source: str) -> dict
     """Every config file of `deployment` (path → text) below `out_dir`."""
     check_roles()
     files = {out_dir / "router.json5": render(ground_router(deployment), "Ground router.", source)}
-    if deployment.tls is not None:
+    if deployment.tls is not None and deployment.tls.vehicle_router is not None:
         files[out_dir / "router-vehicle.json5"] = render(vehicle_router(deployment),
                                                          "Vehicle-side router: its clients + the ground uplink.",
                                                          source)
@@ -253,7 +288,7 @@ def loopback_profile(credentials_path: Path, out_dir: Path,
     """The loopback test profile for the credentials file `credentials_path`, written to `out_dir`. The router
     names the credentials file relative to its own folder when it lies inside it."""
     credentials_path, out_dir = Path(credentials_path).resolve(), Path(out_dir).resolve()
-    credentials = read_credentials(credentials_path, vehicles)
+    credentials = read_credentials(credentials_path, users(vehicles))
     try:
         dictionary = credentials_path.relative_to(out_dir).as_posix()
     except ValueError:

@@ -10,7 +10,7 @@ from pathlib import Path
 import zenoh
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.exposure import check_router_exposure
+from hfmpc.common.exposure import check_router_exposure, option_of_flags
 
 DICTIONARY_KEY = "transport/auth/usrpwd/dictionary_file"
 
@@ -35,8 +35,9 @@ def router_config(profile: Path | str, listen: Sequence[str] = (), connect: Sequ
         raise InputError("--profile", str(profile), "has no usrpwd dictionary_file: every client must log in")
     dictionary_path = Path(dictionary) if credentials is not None else profile.parent / dictionary
     if not dictionary_path.is_file():
-        raise InputError("--credentials" if credentials is not None else "dictionary_file", str(dictionary_path),
-                         "no such file")
+        if credentials is not None:
+            raise InputError("--credentials", str(dictionary_path), "no such file")
+        raise InputError("--profile", str(dictionary_path), "no such file (the profile's usrpwd dictionary_file)")
     config.insert_json5(DICTIONARY_KEY, json.dumps(str(dictionary_path.resolve())))
     for flag, key, endpoints in (("--listen", "listen/endpoints", listen), ("--connect", "connect/endpoints", connect)):
         if endpoints:
@@ -44,7 +45,7 @@ def router_config(profile: Path | str, listen: Sequence[str] = (), connect: Sequ
                 config.insert_json5(key, json.dumps(list(endpoints)))
             except zenoh.ZError as exc:
                 raise InputError(flag, list(endpoints), _first_line(exc)) from None
-    check_router_exposure(config, dictionary_path, "--listen" if listen else "--profile",
+    check_router_exposure(config, dictionary_path, option_of_flags(listen, connect, "--profile"),
                           "--credentials" if credentials is not None else "--profile")
     return config
 

@@ -12,6 +12,7 @@ import sys
 
 import zenoh
 
+from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
@@ -29,7 +30,8 @@ REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hfmpc.services.validator", parents=[service_flags()],
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", required=True, metavar="PATH", help="scene TOML file")
+    parser.add_argument("--scene", required=True, metavar="SCENE", type=scene_flag,
+                        help="scene TOML file or shipped scene name")
     add_realtime_flag(parser, "validator")
     return parser
 

@@ -16,6 +16,7 @@ import math
 import sys
 from typing import NamedTuple
 
+from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.runtime import service_flags
 from hfmpc.common.scene import Scene, load_scene
@@ -42,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--host", default=DEFAULT_HOST, help=f"WebSocket bind address (default {DEFAULT_HOST})")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                         help=f"WebSocket port (default {DEFAULT_PORT}; 0: a free port, printed)")
-    parser.add_argument("--scene", metavar="SCENE.toml", help="scene whose obstacles, workspace and goal to draw")
+    parser.add_argument("--scene", metavar="SCENE", type=scene_flag,
+                        help="scene file or shipped scene name, whose obstacles, workspace and goal to draw")
     parser.add_argument("--replay", action="store_true",
                         help="show recorded traffic put again on its keys: messages are not refused for their "
                              "old stamps or as replays (sizes and values are still checked)")
