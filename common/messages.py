@@ -204,8 +204,29 @@ class FieldInfo(Message):
     meta_json: str = wire_field(JsonObjectText())
 
 
+@dataclass(frozen=True, eq=False)
+class FieldBuild(Message):
+    """Operator → field service: build the field of the served field's kind and grid that leads to this goal."""
+    center_m: np.ndarray = wire_field(Array((3,)))
+    radius_m: float = wire_field(Float(positive=True))
+
+
+@dataclass(frozen=True, eq=False)
+class FieldBuilt(Message):
+    """The answer to the FieldBuild numbered `request_seq`: the id now served for that goal, or why there is none."""
+    request_seq: int = wire_field(Int())
+    field_id: str = wire_field(Str(max_len=64, allow_empty=True))    # "" when refused
+    error: str = wire_field(Str(max_len=2000, allow_empty=True))     # "" when built (or already served)
+    build_ms: float = wire_field(Float(lo=0.0))
+
+    def _check_consistency(self, name: str) -> None:
+        if bool(self.error) == bool(self.field_id):
+            raise InputError(f"{name}.field_id", self.field_id, "a reply names either the field or the error")
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
-    Pose, Trajectory, Verdict, Setpoint, Goal, Status, DirectionQuery, DirectionReply, FieldInfo)
+    Pose, Trajectory, Verdict, Setpoint, Goal, Status, DirectionQuery, DirectionReply, FieldInfo, FieldBuild,
+    FieldBuilt)
 _ENVELOPE = ("schema", "type")
 
 M = TypeVar("M", bound=Message)

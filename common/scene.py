@@ -77,6 +77,21 @@ class Scene:
     content_hash: str = ""      # sha256 of the TOML text (and image bytes), for field-file provenance
 
 
+def reachable_goal(scene: Scene, center_m: np.ndarray, radius_m: float, field: str = "goal.center_m") -> GoalRegion:
+    """The goal region (center_m, radius_m) of `scene`; InputError (naming `field`) when its center lies outside
+    the workspace shrunk by the inflation or in an inflated box, where no plan may end."""
+    center = np.array(center_m, dtype=np.float64)
+    r = scene.vehicle.inflation
+    lo, hi = scene.workspace_min + r, scene.workspace_max - r
+    if np.any(center < lo) or np.any(center > hi):
+        raise InputError(field, center.tolist(),
+                         f"outside the workspace shrunk by the inflation ({lo.tolist()} .. {hi.tolist()})")
+    if len(scene.obstacles_lo) and box_distances(center[None, :], scene.obstacles_lo,
+                                                 scene.obstacles_hi).min() <= r:
+        raise InputError(field, center.tolist(), "inside an inflated obstacle")
+    return GoalRegion(center=center, radius=float(radius_m))
+
+
 # ---------------------------------------------------------------------------------------------------------- loading
 
 _TOP_KEYS = ("schema", "name", "workspace", "vehicle", "grid", "goal", "obstacle", "start", "passage", "image",

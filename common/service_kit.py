@@ -195,11 +195,11 @@ class QueryWorker:
     Zenoh thread. `close()` answers what is queued and stops the thread; call it before closing the session.
     """
 
-    def __init__(self, counters: Counters, log: logging.Logger, capacity: int = 64):
+    def __init__(self, counters: Counters, log: logging.Logger, capacity: int = 64, name: str = "query-worker"):
         self._counters = counters
         self._log = log
         self._queue: queue.Queue = queue.Queue(capacity)
-        self._thread = threading.Thread(target=self._run, name="query-worker", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     def callback(self, reply_key: str, answer: Callable[[bytes], bytes]) -> Callable[[Any], None]:

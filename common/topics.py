@@ -9,8 +9,8 @@ import re
 from dataclasses import dataclass
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import (DirectionQuery, DirectionReply, FieldInfo, Goal, Message, Pose, Setpoint, Status,
-                             Trajectory, Verdict)
+from hfmpc.common.messages import (DirectionQuery, DirectionReply, FieldBuild, FieldBuilt, FieldInfo, Goal, Message,
+                                   Pose, Setpoint, Status, Trajectory, Verdict)
 
 DEFAULT_VEHICLE = "cf1"
 RECORD_ALL = "hfmpc/**"         # what the recorder subscribes to
@@ -48,6 +48,8 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     # Queries are request/reply, not samples: a `hfmpc/**` subscriber never sees them.
     Topic("field_query", "hfmpc/field/{field}/query", "query", DirectionQuery, DirectionReply, 10.0, False),
     Topic("field_info", "hfmpc/field/{field}/info", "query", None, FieldInfo, None, False),
+    # A field for a new goal, of the kind and grid of the served field {field} (`hfmpc goal`).
+    Topic("field_build", "hfmpc/field/{field}/build", "query", FieldBuild, FieldBuilt, None, False),
     Topic("alive", "hfmpc/{vehicle}/{service}/alive", "liveliness", None, None, None, False),
 )}
 
@@ -104,6 +106,10 @@ def field_query_key(field_id: str) -> str:
 
 def field_info_key(field_id: str) -> str:
     return render("field_info", field=field_id)
+
+
+def field_build_key(field_id: str) -> str:
+    return render("field_build", field=field_id)
 
 
 def parse(key: str) -> tuple[Topic, dict[str, str]]:

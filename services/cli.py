@@ -20,6 +20,7 @@ HANDLERS = {
     ("plot",): "hfmpc.services.viz.plot_cli:run",
     ("router",): "hfmpc.services.router.cli:run",
     ("secrets", "init"): "hfmpc.services.router.secrets:run",
+    ("goal",): "hfmpc.services.goal_cli:run",
     ("bench",): "hfmpc.services.experiments.cli:run",
 }
 
@@ -29,6 +30,7 @@ EXTENSIONS = {
     "plot": ("hfmpc.services.viz.plot_cli", "PNG figures of a recorded flight (MCAP)"),
     "router": ("hfmpc.services.router.cli", "Zenoh router with usrpwd authentication and access control"),
     "secrets": ("hfmpc.services.router.secrets", "credentials, a private CA and configs for a deployment"),
+    "goal": ("hfmpc.services.goal_cli", "send the flying vehicle to a new goal (the operator's command)"),
     "bench": ("hfmpc.services.experiments.cli", "the paper's experiments: results.json, report.md, figures"),
 }
 
@@ -60,7 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("--out", required=True, help="(K,3) float64 .npy of unit directions (zero rows: none)")
 
     for command, (module_name, help_text) in EXTENSIONS.items():
-        importlib.import_module(module_name).add_arguments(top.add_parser(command, help=help_text))
+        module = importlib.import_module(module_name)
+        shared = module.parents() if hasattr(module, "parents") else []
+        module.add_arguments(top.add_parser(command, help=help_text, parents=shared))
     return parser
 
 

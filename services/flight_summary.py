@@ -5,8 +5,11 @@ Everything comes from what the recorder wrote, so the summary can be recomputed 
   its braking tail and then rest (hfmpc.common.reference.ExecutingReference: the rule the streamer flies);
 - tracking error: |measured position − reference position at the pose's capture time| over the streamed span;
 - minimum planned clearance: exact body clearance of that reference (hfmpc.common.metrics.min_clearance_m);
-- success: the reference completes the goal dwell (hfmpc.common.metrics) and the last measured pose lies in the goal ball,
-  with no measured pose of the planned span inside an obstacle or outside the workspace (body clearance ≥ 0);
+- goals: the scene's, then each the operator sent (`hfmpc goal`) that a plan may end in, with when it was sent and
+  when the reference completed its dwell there before the next one was sent;
+- success: the reference completes the dwell in the last goal (hfmpc.common.metrics) and the last measured pose
+  lies in that goal ball, with no measured pose of the planned span inside an obstacle or outside the workspace
+  (body clearance ≥ 0);
 - landing: after the planned span, the final pose, whether it is on the floor, the landing counters of the
   streamer, and the closest any pose of the way down came to a box (body radius subtracted; below 0 is a
   collision and no success): a vehicle that comes down onto a box shows here;
@@ -32,11 +35,12 @@ from hfmpc.common.geometry import box_distances, clearance
 from hfmpc.common.inbound import InboundGate
 from hfmpc.common.log_arrays import PoseLog, accepted_plans, poses
 from hfmpc.common.mcap_log import messages_on
-from hfmpc.common.messages import Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.errors import InputError
+from hfmpc.common.messages import Goal, Setpoint, Status, Trajectory, Verdict
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
 from hfmpc.common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
 from hfmpc.common.reference import plan_tail, reference_of
-from hfmpc.common.scene import Scene
+from hfmpc.common.scene import Scene, reachable_goal
 from hfmpc.common.topics import render, status_key
 
 
@@ -118,8 +122,10 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
     # Take-off and landing (high-level commander, near the floor) are outside the planned span and not judged here.
     measured_clearance = clearance(measured, scene.obstacles_lo, scene.obstacles_hi,
                                    scene.workspace_min, scene.workspace_max) - body
-    dwell_end = goal_dwell_end_s(ref_traj, goal_center=scene.goal.center, goal_radius_m=scene.goal.radius)
-    last_in_goal = bool(np.linalg.norm(pose_log.position_m[streamed][-1] - scene.goal.center) <= scene.goal.radius) \
+    goals = _goal_rows(path, vehicle, gate, scene, reference, t_first, t_last)
+    dwell_end = goals[-1]["dwell_end_s"]
+    final_goal = goals[-1]["region"]
+    last_in_goal = bool(np.linalg.norm(pose_log.position_m[streamed][-1] - final_goal.center) <= final_goal.radius) \
         if streamed.any() else False
     min_measured = float(measured_clearance.min()) if len(measured) else float("nan")
     collision = bool(len(measured) and min_measured < 0.0)
@@ -137,8 +143,35 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
         "tracking_error_m": {"rms": float(np.sqrt(np.mean(error ** 2))) if len(error) else None,
                              "max": float(error.max()) if len(error) else None, "poses": int(len(error))},
         "landing": landing,
+        "goals": [{"center_m": [float(v) for v in g["region"].center], "radius_m": float(g["region"].radius),
+                   "sent_s": g["sent_s"], "reached_s": g["reached_s"]} for g in goals],
     })
     return summary
+
+
+def _goal_rows(path, vehicle: str, gate: InboundGate, scene: Scene, reference, t_first_ns: int,
+               t_last_ns: int) -> list[dict]:
+    """The scene's goal, then each goal the operator sent that a plan may end in (a goal outside the workspace
+    or in a box was refused by the planner), in the order sent: when it was sent and when the reference completed
+    its dwell there before the next one (seconds from the first plan; None: not reached), and that instant."""
+    sent = [(scene.goal, t_first_ns)]
+    for _t, goal in messages_on(path, render("goal", vehicle=vehicle), Goal, gate):
+        try:
+            sent.append((reachable_goal(scene, goal.center_m, goal.radius_m), max(int(goal.stamp_ns), t_first_ns)))
+        except InputError:
+            continue
+    sent.sort(key=lambda item: item[1])
+    rows = []
+    for i, (region, since_ns) in enumerate(sent):
+        until_ns = sent[i + 1][1] if i + 1 < len(sent) else t_last_ns
+        dwell_end = None
+        if until_ns > since_ns:
+            window = reference.segments(reference.seconds(since_ns), reference.seconds(until_ns))
+            dwell_end = goal_dwell_end_s(window, goal_center=region.center, goal_radius_m=region.radius)
+        start_s = reference.seconds(t_first_ns)
+        rows.append({"region": region, "sent_s": (since_ns - t_first_ns) * 1e-9, "dwell_end_s": dwell_end,
+                     "reached_s": None if dwell_end is None else float(dwell_end - start_s)})
+    return rows
 
 
 LANDING_COUNTERS = ("landings_column", "landings_leg", "landing_holds", "mocap_losses")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
+import math
 import signal
 import sys
 import threading
@@ -25,18 +25,16 @@ from pathlib import Path
 import zenoh
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.envelope import EnvelopeConfig
-from hfmpc.common.inbound import InboundGate
 from hfmpc.common.mcap_log import merge_logs
-from hfmpc.common.messages import Status
 from hfmpc.common.resources import fields_dir, runs_dir, scene_argument, shipped_scene
-from hfmpc.common.runtime import Counters, admit, guarded, zenoh_config
+from hfmpc.common.runtime import zenoh_config
 from hfmpc.common.scene import load_scene
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import load_field, save_field
 from hfmpc.services.flight_summary import flight_summary
 from hfmpc.services.stack import Stack, wait_until
-from hfmpc.services.stack_config import StackConfig, endpoint, local_routing, router_ready_path
+from hfmpc.services.monitor import Monitor
+from hfmpc.services.stack_config import StackConfig, endpoint, local_routing, operator_flags, router_ready_path
 from hfmpc.services.supervisor import RestartPolicy, Supervisor
 
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
@@ -45,58 +43,6 @@ SETTLE_S = 1.0              # hover in the goal after the planner reports the mi
 # How often the supervisor looks at the services (it also wakes at once when one of them exits).
 SUPERVISION_POLL_S = 0.005
 SCRIPT_JOIN_TIMEOUT_S = 60.0    # a fault script still running this long after the mission ended has hung
-
-
-class Monitor:
-    """Latest Status per service and the set of live services, from a Zenoh session (no work in callbacks). Status
-    messages pass the inbound gate, and one whose `service` is not the one its key names is refused
-    (`status_service_mismatch`): a service speaks only for itself."""
-
-    def __init__(self, session: zenoh.Session, vehicle: str):
-        self.session = session      # fault scripts declare their own (non-blocking) subscribers on it
-        self._lock = threading.Lock()
-        self.status: dict[str, Status] = {}
-        self.alive: set[str] = set()
-        log = logging.getLogger("hfmpc.launch")
-        self.counters = Counters(log)
-        self._gate = InboundGate(EnvelopeConfig(), self.counters, log)
-        self._subs = [
-            session.declare_subscriber(f"hfmpc/{vehicle}/*/status",
-                                       guarded(self.counters, log, "reading a status", self._on_status)),
-            session.liveliness().declare_subscriber(f"hfmpc/{vehicle}/*/alive", self._on_alive, history=True),
-        ]
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        status = admit(self._gate, sample, Status)
-        if status is None:
-            return
-        if status.service != str(sample.key_expr).split("/")[2]:
-            self.counters.increment("status_service_mismatch")
-            return
-        with self._lock:
-            self.status[status.service] = status
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        service = str(sample.key_expr).split("/")[2]
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(service)
-            else:
-                self.alive.discard(service)
-
-    def is_alive(self, service: str) -> bool:
-        with self._lock:
-            return service in self.alive
-
-    def state(self, service: str) -> str | None:
-        with self._lock:
-            status = self.status.get(service)
-            return status.state if status else None
-
-    def counter(self, service: str, name: str) -> int:
-        with self._lock:
-            status = self.status.get(service)
-            return int(status.counters.get(name, 0)) if status else 0
 
 
 def _ensure_field(scene_path: Path, method: str, field_path: Path | None) -> Path:
@@ -171,7 +117,7 @@ def _start_routers(stack: Stack, stop: threading.Event) -> str:
 def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                fault_script: Callable[[Stack, Monitor, threading.Event], None] | None = None,
                before_planner: Callable[[Stack, Monitor], None] | None = None,
-               supervise: RestartPolicy | None = None) -> tuple[bool, dict]:
+               supervise: RestartPolicy | None = None, stay: bool = False) -> tuple[bool, dict]:
     """Start the stack, wait for the mission to end (or timeout/failure/stop), stop the stack, summarise.
 
     With `supervise`, dead services are restarted during the flight (hfmpc.services.supervisor; warm spares are
@@ -187,6 +133,7 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
     """
     stack = Stack(config)
     launched_s = time.monotonic()
+    mission_done = False
     supervisor = Supervisor(stack, supervise, say=lambda text: print(f"launch: {text}", file=sys.stderr)) \
         if supervise is not None else None
     failure, session = _start_routers(stack, stop), None
@@ -201,17 +148,19 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
         with session:
             monitor = Monitor(session, config.vehicle)
             script: FaultScript | None = None
-            mission_done = False
             try:
                 failure = _start_services(stack, monitor, stop, before_planner, supervisor)
                 if not failure and not stop.is_set():
                     t_start = time.monotonic()
+                    print(f"launch: new goals: hfmpc goal X,Y,Z {' '.join(operator_flags(config))}", file=sys.stderr)
                     if fault_script is not None:
                         script = FaultScript(fault_script, stack, monitor)
-                    failure = _await_mission(stack, monitor, stop, supervisor, script, timeout_s, t_start)
+                    failure = _await_mission(stack, monitor, stop, supervisor, script,
+                                             math.inf if stay else timeout_s, t_start, stay)
                     if not failure:
                         mission_done = True
-                        time.sleep(SETTLE_S)
+                        if not stay:
+                            time.sleep(SETTLE_S)
             except RuntimeError as exc:     # a spare that would not start: the stack is stopped, and said why
                 failure = str(exc)
             finally:
@@ -226,7 +175,7 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                 if "crazyflie" in stack.procs:
                     codes["crazyflie"] = stack.stop("crazyflie", timeout_s=15.0)     # lands the vehicle first
                 codes.update(stack.stop_all())
-    if stop.is_set() and not failure:
+    if stop.is_set() and not failure and not (stay and mission_done):
         failure = "interrupted"
     return _outcome(stack, codes, failure, supervisor, launched_s)
 
@@ -259,10 +208,12 @@ def _start_services(stack: Stack, monitor: Monitor, stop: threading.Event,
 
 
 def _await_mission(stack: Stack, monitor: Monitor, stop: threading.Event, supervisor: Supervisor | None,
-                   script: FaultScript | None, timeout_s: float, t_start: float) -> str:
-    """Wait for the planner to report the mission complete; '' when it did, else why the flight ends."""
+                   script: FaultScript | None, timeout_s: float, t_start: float, stay: bool = False) -> str:
+    """Wait for the planner to report the last goal sent reached; '' when it did, else why the flight ends. With
+    `stay`, the vehicle hovers there (or flies to the next goal sent) until `stop`: the mission then ends well if
+    the last goal was reached."""
     lost = _supervision(stack, supervisor)
-    done = wait_until(lambda: monitor.counter("planner", "missions_completed") > 0
+    done = wait_until(lambda: (monitor.last_goal_reached() and not stay)
                       or bool(lost()) or stop.is_set()
                       or (script is not None and script.failed), timeout_s,
                       poll_s=0.1 if supervisor is None else SUPERVISION_POLL_S,
@@ -271,6 +222,8 @@ def _await_mission(stack: Stack, monitor: Monitor, stop: threading.Event, superv
         return lost()
     if script is not None and script.failed:
         return script.error
+    if stay and stop.is_set() and monitor.last_goal_reached():
+        done = True         # asked to stay until Ctrl-C: that is the mission's end, not an interruption
     if not done:
         return f"the mission did not complete within {timeout_s:.0f} s"
     print(f"launch: mission complete after {time.monotonic() - t_start:.1f} s", file=sys.stderr)
@@ -336,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", choices=["mesh", "router"], default="mesh",
                         help="mesh: loopback peers (default); router: every service a client of one router with "
                              "usrpwd + ACL (the loopback test profile deploy/router.json5, or --secrets)")
+    parser.add_argument("--stay", action="store_true",
+                        help="hover at a reached goal until the next goal (hfmpc goal) or Ctrl-C, instead of ending "
+                             "when the last goal sent has been reached")
     parser.add_argument("--secrets", metavar="DIR",
                         help="with --profile router: a deployment from `hfmpc secrets init` (TLS with mutual TLS, "
                              "generated credentials) instead of the loopback test profile")
@@ -375,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     config = StackConfig(scene_path=scene_path, scene=scene, field_path=field_path, log_dir=log_dir,
                          method=args.method, backend=args.backend, vehicle=args.vehicle,
                          routing=routing)
-    ok, summary = run_flight(config, timeout_s, stop, supervise=RestartPolicy())
+    ok, summary = run_flight(config, timeout_s, stop, supervise=RestartPolicy(), stay=args.stay)
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     print(f"run_all: {'success' if ok else 'FAILED'}; log in {log_dir}", file=sys.stderr)

@@ -11,6 +11,7 @@ ground and vehicle in network namespaces.
 from __future__ import annotations
 
 import ipaddress
+import json
 import socket
 import sys
 from collections.abc import Sequence
@@ -204,7 +205,7 @@ def service_args(config: StackConfig, name: str, segment: int = 0, zenoh_args: l
     scene = str(config.scene_path)
     specific = {
         "recorder": ["--out", str(log_segment_path(config.log_dir, segment)), "--scene", scene],
-        "field": ["--field", f"{FIELD_ID}={config.field_path}"],
+        "field": ["--field", f"{FIELD_ID}={config.field_path}", "--scene", scene],
         "validator": ["--scene", scene],
         "mocap_sim": ["--udp", f"127.0.0.1:{config.udp_port}", f"--initial={_xyz([start[0], start[1], 0.0])}",
                       *config.mocap_args],
@@ -268,6 +269,21 @@ def spare_command(config: StackConfig, name: str, generation: int = 0) -> list[s
     argv = service_args(config, name, generation if name == "recorder" else 0, standby)
     return module_command("stack", ["spare", name, str(spare_ready_path(config.log_dir, name)), *argv, *fast_open],
                           _prefix(config, name))
+
+
+def operator_flags(config: StackConfig) -> list[str]:
+    """The Zenoh flags with which an operator tool (`hfmpc goal`) reaches this stack: through routers, the operator
+    client's config and the launcher's router; in the mesh, where peers do not forward for each other, a peer
+    config (written to the log folder) that dials every service and the launcher."""
+    if config.routing is not None:
+        return ["--config", str(config.routing.clients_dir / "operator.json5"),
+                "--connect", config.routing.monitor_endpoint]
+    ports = [*config.ports.values(), *(p for pair in config.standby_ports.values() for p in pair), config.monitor_port]
+    peer = {"mode": "peer", "connect": {"endpoints": [endpoint(p) for p in ports]}, "listen": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    path = config.log_dir / "operator-peer.json5"
+    path.write_text(json.dumps(peer, indent=1) + "\n")
+    return ["--config", str(path)]
 
 
 def router_command(config: StackConfig, host: RouterHost) -> list[str]:

@@ -8,7 +8,7 @@ import zenoh
 
 from hfmpc.common.messages import Status, encode, wall_clock_ns
 from hfmpc.common.topics import status_key
-from hfmpc.services.launch import Monitor
+from hfmpc.services.monitor import Monitor
 from loopback import free_endpoint, listening_session
 from router_rig import wait_for
 

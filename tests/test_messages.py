@@ -73,6 +73,12 @@ STRATEGIES = {
                            origin_m=vec(3), resolution_m=st.floats(1e-3, 1.0),
                            shape=st.tuples(*[st.integers(1, 500)] * 3),
                            meta_json=st.dictionaries(names, finite, max_size=4).map(json.dumps), **common_fields()),
+    m.FieldBuild: st.builds(m.FieldBuild, center_m=vec(3), radius_m=st.floats(1e-3, 10), **common_fields()),
+    m.FieldBuilt: st.one_of(
+        st.builds(m.FieldBuilt, request_seq=ints, field_id=names, error=st.just(""), build_ms=st.floats(0, 1e5),
+                  **common_fields()),
+        st.builds(m.FieldBuilt, request_seq=ints, field_id=st.just(""), error=st.text(min_size=1, max_size=40),
+                  build_ms=st.floats(0, 1e5), **common_fields())),
 }
 any_message = st.one_of(*STRATEGIES.values())
 

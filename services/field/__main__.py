@@ -1,8 +1,10 @@
-"""`python -m hfmpc.services.field --field ID=PATH [--field ID=PATH ...] [shared flags]`: the field service process.
+"""`python -m hfmpc.services.field --field ID=PATH [--field ID=PATH ...] [--scene SCENE] [shared flags]`: the field
+service process.
 
 Serves `hfmpc/field/<ID>/query` (DirectionQuery → DirectionReply) and `hfmpc/field/<ID>/info` (→ FieldInfo) for
-every loaded field, holds the liveliness token `hfmpc/<v>/field/alive`, publishes Status at 1 Hz, and exits 0
-on SIGINT/SIGTERM. Bad flags or field files: one line on stderr, exit 2.
+every loaded field and, with `--scene`, `hfmpc/field/<ID>/build` (FieldBuild → FieldBuilt: the field of ID's kind
+and grid for a new goal, then served as `<ID>-g<k>`); holds the liveliness token `hfmpc/<v>/field/alive`,
+publishes Status at 1 Hz, and exits 0 on SIGINT/SIGTERM. Bad flags or field files: one line on stderr, exit 2.
 """
 from __future__ import annotations
 
@@ -10,11 +12,18 @@ import argparse
 import contextlib
 import sys
 
-from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, run_in_background, service_flags
 from hfmpc.common.service_kit import STATUS_PERIOD_S, QueryWorker, run_service
-from hfmpc.common.topics import field_info_key, field_query_key
+from hfmpc.common.resources import scene_flag
+from hfmpc.common.scene import Scene, load_scene
+from hfmpc.common.topics import field_build_key, field_info_key, field_query_key
 from hfmpc.services.field.fieldfile import Field
+from hfmpc.services.field.goal_builds import GoalFieldBuilder
 from hfmpc.services.field.service import FieldServer, load_fields, warm_up
+
+
+BUILD_QUEUE = 4                 # build requests waiting beyond these are dropped (counted): each takes ~1 s
+BUILD_CLOSE_TIMEOUT_S = 5.0     # a build under way when the service stops may finish first
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,25 +31,47 @@ def build_parser() -> argparse.ArgumentParser:
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--field", action="append", required=True, metavar="ID=PATH",
                         help="serve the field file PATH as field ID (repeatable)")
+    parser.add_argument("--scene", type=scene_flag, metavar="SCENE",
+                        help="the scene of the fields (file or shipped name): fields for new goals are built on it")
     add_realtime_flag(parser, "field")
     return parser
 
 
-def serve(ctx: ServiceContext, fields: dict[str, Field]) -> None:
+def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) -> None:
     server = FieldServer(fields, ctx.counters)
     # Queries are answered on the worker's thread, not inside the Zenoh callback. The work itself is small (K ≤
     # ~100 points, microseconds of numba), but a callback runs on a Zenoh thread: it must never block or call back
     # into Zenoh (deadlock risk), and a bounded queue turns a flood of queries into counted drops instead of a
-    # stalled transport (which would also starve the lease keep-alives).
+    # stalled transport (which would also starve the lease keep-alives). Builds take up to seconds: they have a
+    # worker of their own, so that direction queries never wait behind one.
     worker = QueryWorker(ctx.counters, ctx.log)
+    build_worker = QueryWorker(ctx.counters, ctx.log, capacity=BUILD_QUEUE, name="field-builds")
     queryables = []
+
+    def declare(field_id: str) -> None:
+        query_key, info_key = field_query_key(field_id), field_info_key(field_id)
+        queryables.append(ctx.session.declare_queryable(query_key, worker.callback(
+            query_key, lambda payload: server.handle_query(payload, key_field_id=field_id))))
+        queryables.append(ctx.session.declare_queryable(info_key, worker.callback(
+            info_key, lambda _payload: server.handle_info(field_id))))
+
+    def serve_built(field_id: str, field: Field) -> None:
+        server.add(field_id, field)
+        declare(field_id)
+        ctx.log.info("serving %s (%s) for the goal %s", field_id, field.method, field.meta["goal_center"])
+
+    builder = GoalFieldBuilder(scene, server.fields, serve_built, ctx.counters)
+
+    def build(payload: bytes, base_id: str) -> bytes:
+        run_in_background(ctx.log)      # a build takes about a second of CPU: never at the service's priority
+        return builder.handle(payload, base_id)
+
     try:
         for field_id in server.field_ids:
-            query_key, info_key = field_query_key(field_id), field_info_key(field_id)
-            queryables.append(ctx.session.declare_queryable(query_key, worker.callback(
-                query_key, lambda payload, fid=field_id: server.handle_query(payload, key_field_id=fid))))
-            queryables.append(ctx.session.declare_queryable(info_key, worker.callback(
-                info_key, lambda _payload, fid=field_id: server.handle_info(fid))))
+            declare(field_id)
+            build_key = field_build_key(field_id)
+            queryables.append(ctx.session.declare_queryable(build_key, build_worker.callback(
+                build_key, lambda payload, fid=field_id: build(payload, fid))))
         ctx.declare_alive()     # only now: alive means the queryables are declared
         ctx.log.info("serving %s", ", ".join(f"{fid} ({fields[fid].method})" for fid in server.field_ids))
         ctx.publish_status("ok")
@@ -49,19 +80,20 @@ def serve(ctx: ServiceContext, fields: dict[str, Field]) -> None:
             ctx.publish_status("ok")
         ctx.publish_status("stopping")
     finally:
+        build_worker.close(timeout_s=BUILD_CLOSE_TIMEOUT_S)     # no field is added once the queryables go
         for queryable in queryables:
             queryable.undeclare()
         worker.close()
 
 
-def _loaded(args: argparse.Namespace, _closing: contextlib.ExitStack) -> dict[str, Field]:
+def _loaded(args: argparse.Namespace, _closing: contextlib.ExitStack) -> tuple[dict[str, Field], Scene | None]:
     fields = load_fields(args.field)
     warm_up(fields)     # before going alive: the first query must not wait for kernel compilation
-    return fields
+    return fields, load_scene(args.scene) if args.scene else None
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("field", build_parser(), argv, lambda ctx, _args, fields: serve(ctx, fields),
+    return run_service("field", build_parser(), argv, lambda ctx, _args, loaded: serve(ctx, *loaded),
                        prepare=_loaded, alive=False)
 
 

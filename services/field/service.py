@@ -64,6 +64,17 @@ class FieldServer:
     def field_ids(self) -> tuple[str, ...]:
         return tuple(self._fields)
 
+    def fields(self) -> dict[str, Field]:
+        return dict(self._fields)
+
+    def add(self, field_id: str, field: Field) -> None:
+        """Serve `field` as `field_id` from now on (a field built for a new goal); an id is never replaced."""
+        field_id = validate_id("field_id", field_id)
+        if field_id in self._fields:
+            raise InputError("field_id", field_id, "is served already")
+        field.directions(np.asarray(field.origin)[None, :] + field.h)     # loaded before its first query
+        self._fields = {**self._fields, field_id: field}     # one rebinding: a reader sees the old or the new dict
+
     def handle_query(self, payload: bytes, key_field_id: str | None = None) -> bytes:
         """DirectionReply bytes for DirectionQuery bytes. `key_field_id` is the field whose key the query came on;
         a query naming another field is refused (it would otherwise be answered by the wrong field)."""

@@ -35,7 +35,8 @@ VERDICT_GRACE_S = 0.04
 # Counters every Status carries from the start, so that a zero is visible as a zero.
 REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered", "failed_solves",
                      "field_timeouts", "field_errors", "malformed", "missed_deadlines", "mocap_stale_cycles",
-                     "missions_completed", "internal_errors", "prepared_hits", "prepared_misses")
+                     "missions_completed", "internal_errors", "prepared_hits", "prepared_misses", "goals",
+                     "goals_rejected", "goals_superseded", "goals_abandoned")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,11 +7,10 @@ import json
 import numpy as np
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.geometry import box_distances
 from hfmpc.common.messages import FieldInfo, Goal
 from hfmpc.common.metrics import SuccessRule, goal_dwell_end_s
 from hfmpc.common.reference import ExecutingReference
-from hfmpc.common.scene import GoalRegion, Scene
+from hfmpc.common.scene import GoalRegion, Scene, reachable_goal
 from hfmpc.common.topics import validate_id
 
 FIELD_METHOD = {"hf": "harmonic", "dijkstra": "dijkstra"}   # planner method -> the field it is guided by
@@ -23,16 +22,7 @@ def checked_goal(scene: Scene, goal: Goal) -> GoalRegion:
     if not isinstance(goal, Goal):
         raise InputError("goal", type(goal).__name__, "must be a hfmpc.common.messages.Goal")
     validate_id("goal.field_id", goal.field_id)
-    center = np.array(goal.center_m)
-    r = scene.vehicle.inflation
-    lo, hi = scene.workspace_min + r, scene.workspace_max - r
-    if np.any(center < lo) or np.any(center > hi):
-        raise InputError("goal.center_m", center.tolist(),
-                         f"outside the workspace shrunk by the inflation ({lo.tolist()} .. {hi.tolist()})")
-    if len(scene.obstacles_lo) and box_distances(center[None, :], scene.obstacles_lo,
-                                                 scene.obstacles_hi).min() <= r:
-        raise InputError("goal.center_m", center.tolist(), "inside an inflated obstacle")
-    return GoalRegion(center=center, radius=goal.radius_m)
+    return reachable_goal(scene, goal.center_m, goal.radius_m)
 
 
 def check_field_info(name: str, field_id: str, field_info: FieldInfo | None, method: str, goal: GoalRegion) -> None:

@@ -83,8 +83,8 @@ class PlannerNode:
     planner's, or altered),
     `accepted_verdicts_without_plan` (its plan never came), `out_of_order_verdicts`, `failed_solves`,
     `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `poses_refused_<why>` (hfmpc.common.pose_gate), `goals`,
-    `goals_rejected`, `missions_completed`, `prepared_hits` / `prepared_misses` (a cycle that found a prepared
-    plan took it / had other inputs), `measured_resyncs` (a measured start after candidates refused as
+    `goals_rejected`, `goals_abandoned` (a goal replaced before it was reached), `missions_completed`,
+    `prepared_hits` / `prepared_misses` (a cycle that found a prepared plan took it / had other inputs), `measured_resyncs` (a measured start after candidates refused as
     discontinuous, RESYNC_AFTER_DISCONTINUOUS)."""
 
     def __init__(self, scene: Scene, counters: EventCounter, *, field_id: str, method: str = "hf",
@@ -136,6 +136,8 @@ class PlannerNode:
         self._scene = dataclasses.replace(self._scene, goal=region)
         self._core = PlannerCore(self.config.planner, self.config.limits, self._scene)
         self.field_id = goal.field_id
+        if not self.mission_complete:
+            self._counters.increment("goals_abandoned")     # the goal flown so far, never reached
         self.mission_complete = False
         self._counters.increment("goals")
 

@@ -51,7 +51,7 @@ class Principal:
 
 
 ROLES: dict[str, Role] = {r.name: r for r in (
-    Role("field", serves=("field_query", "field_info")),
+    Role("field", serves=("field_query", "field_info", "field_build")),
     Role("planner", publishes=("candidate",), reads=("pose", "accepted", "verdict", "goal"),
          asks=("field_query", "field_info"), per_vehicle=True),
     Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose"), per_vehicle=True),
@@ -63,7 +63,8 @@ ROLES: dict[str, Role] = {r.name: r for r in (
     # Read-only: subscribes and queries, holds no token, publishes nothing (not even its status).
     Role("viz", reads=(ALL_KEYS,), asks=("field_info", "field_query"), watches_all=True, alive=False),
     # The launcher and the operator's tools: watch everything, send goals.
-    Role("operator", publishes=("goal",), reads=(ALL_KEYS,), asks=("field_info",), watches_all=True, alive=False),
+    Role("operator", publishes=("goal",), reads=(ALL_KEYS,), asks=("field_info", "field_build"), watches_all=True,
+         alive=False),
 )}
 
 # Where the processes of a two-host deployment run (deploy/README.md): the vehicle side (lab PC with the radio and

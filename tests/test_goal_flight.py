@@ -1,0 +1,70 @@
+"""A new goal mid-flight (the operator's `hfmpc goal`, a real process on the stack's Zenoh mesh): the field service
+builds its field, the planner switches to it before the scene's goal is reached, and the vehicle flies there
+without landing; the launcher ends the mission there. A goal outside the workspace is refused with the reason,
+and changes nothing. Asserted from the CLI's output, the log's summary and the planner's counters."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hfmpc.common.messages import wall_clock_ns
+from hfmpc.services.stack_config import operator_flags
+from fault_rig import Recording, assert_flight_succeeded, fly
+
+pytestmark = pytest.mark.process
+
+NEW_GOAL = (1.4, -1.2, 1.2)
+OUTSIDE = (5.0, 5.0, 5.0)
+
+
+def _goal(stack, center) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "hfmpc.services.cli", "goal", ",".join(map(str, center)),
+               *operator_flags(stack.config), "--timeout", "20"]
+    return subprocess.run(command, capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("goal")
+
+    def new_goals(stack, watch, log) -> None:
+        watch.flying_on_plans(0, 3)
+        refused = _goal(stack, OUTSIDE)
+        log.notes["refused"] = (refused.returncode, refused.stderr)
+        log.notes["sent_ns"] = wall_clock_ns()
+        taken = _goal(stack, NEW_GOAL)
+        log.notes["taken"] = (taken.returncode, taken.stderr)
+
+    return fly(log_dir, new_goals)
+
+
+def test_the_new_goal_is_reached_without_landing_and_ends_the_mission(flight):
+    code, err = flight.notes["taken"]
+    assert code == 0, err
+    assert "field 'main-g1' serves the goal" in err and "the planner flies to [1.4, -1.2, 1.2]" in err
+    assert_flight_succeeded(flight)
+    goals = flight.summary["goals"]
+    assert [g["center_m"] for g in goals] == [[1.4, 1.4, 1.0], list(NEW_GOAL)]
+    assert goals[0]["reached_s"] is None and goals[1]["reached_s"] > goals[1]["sent_s"] > 0
+    final = np.array(flight.summary["landing"]["final_position_m"])
+    assert np.linalg.norm(final[:2] - np.array(NEW_GOAL[:2])) < 0.3
+
+
+def test_the_planner_abandoned_the_first_goal_for_the_new_one(flight):
+    rec = Recording(flight.mcap)
+    counters = rec.statuses("planner")[-1].counters
+    assert counters["goals"] == 1 and counters["goals_abandoned"] == 1 and counters["missions_completed"] == 1
+    assert counters["goals_rejected"] == 0
+    sent_ns = flight.notes["sent_ns"]
+    after = [s for _t, s in rec.setpoints if s.t_ns > sent_ns + 3e9]
+    assert after and {s.mode for s in after} <= {"track", "brake", "hold"}, "the vehicle landed in between"
+
+
+def test_a_goal_outside_the_workspace_is_refused_with_the_reason(flight):
+    code, err = flight.notes["refused"]
+    assert code == 1
+    assert "goal: refused: FieldBuild.center_m=[5.0, 5.0, 5.0]: outside the workspace" in err
+    assert len(flight.summary["goals"]) == 2
