@@ -188,12 +188,12 @@ def apply_realtime(mode: str, fifo_priority: int, log: logging.Logger) -> str:
     return "off"
 
 
-BACKGROUND_NICE = 10    # long work inside a real-time service (a field build) runs below every ordinary process
+BACKGROUND_NICE = 0     # long work inside a real-time service (a field build) runs as an ordinary process
 
 
 def run_in_background(log: logging.Logger) -> None:
-    """Schedule the calling thread (only it: Linux schedules threads) as ordinary work at a low priority, whatever
-    its process runs at: seconds of computation at SCHED_FIFO would starve every process below it."""
+    """Schedule the calling thread (only it: Linux schedules threads) as ordinary work, whatever its process runs
+    at: a second of computation at SCHED_FIFO would starve every process below it for that second."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.setpriority(os.PRIO_PROCESS, 0, BACKGROUND_NICE)

@@ -2,7 +2,8 @@
 # Start every service of the stack as its own process on this machine, fly the scene start -> goal in real time,
 # write DIR/flight.mcap and DIR/summary.json, exit 0 on success. Ctrl-C stops every process cleanly.
 #   deploy/run_all.sh [--scene SCENE] [--log DIR] [--timeout S] [--backend sim|radio] [--method hf|dijkstra]
-#                     [--profile mesh|router]   (router: every service a client of one usrpwd + ACL router)
+#                     [--profile mesh|router [--secrets DIR]] [--stay]
+#   (router: every service a client of one usrpwd + ACL router; with --secrets over mutual TLS)
 # On first use it also builds the harmonic and Dijkstra fields of every shipped scene into fields/ (a few seconds).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

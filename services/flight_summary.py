@@ -151,16 +151,27 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
 
 def _goal_rows(path, vehicle: str, gate: InboundGate, scene: Scene, reference, t_first_ns: int,
                t_last_ns: int) -> list[dict]:
-    """The scene's goal, then each goal the operator sent that a plan may end in (a goal outside the workspace
-    or in a box was refused by the planner), in the order sent: when it was sent and when the reference completed
-    its dwell there before the next one (seconds from the first plan; None: not reached), and that instant."""
-    sent = [(scene.goal, t_first_ns)]
-    for _t, goal in messages_on(path, render("goal", vehicle=vehicle), Goal, gate):
+    """The scene's goal, then each goal the planner took, in order: when it was sent and when the reference
+    completed its dwell there before the next one (seconds from the first plan; None: not reached), and that
+    instant. A goal counts as taken when the planner's next Status shows its `goals` counter risen: the last goal
+    recorded before that Status is the one it took (goals it refused, or any other message on the key, hostile
+    ones included, do not count)."""
+    recorded = []
+    for log_ns, goal in messages_on(path, render("goal", vehicle=vehicle), Goal, gate):
         try:
-            sent.append((reachable_goal(scene, goal.center_m, goal.radius_m), max(int(goal.stamp_ns), t_first_ns)))
+            recorded.append((log_ns, reachable_goal(scene, goal.center_m, goal.radius_m), int(goal.stamp_ns)))
         except InputError:
             continue
-    sent.sort(key=lambda item: item[1])
+    sent = [(scene.goal, t_first_ns)]
+    taken_before, used = 0, -1
+    for status_ns, status in messages_on(path, status_key(vehicle, "planner"), Status, gate):
+        taken = int(status.counters.get("goals", 0)) if status.service == "planner" else taken_before
+        if taken > taken_before:
+            candidates = [i for i, (log_ns, _r, _s) in enumerate(recorded) if used < i and log_ns <= status_ns]
+            if candidates:
+                used = candidates[-1]
+                sent.append((recorded[used][1], max(recorded[used][2], t_first_ns)))
+        taken_before = max(taken_before, taken)
     rows = []
     for i, (region, since_ns) in enumerate(sent):
         until_ns = sent[i + 1][1] if i + 1 < len(sent) else t_last_ns

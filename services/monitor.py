@@ -1,5 +1,5 @@
 """What the launcher knows of a running stack (hfmpc.services.launch): the latest Status per service, the live
-services, and the goals the operator's tools sent, from a Zenoh session (no work in callbacks)."""
+services, and whether the planner has reached its last goal, from a Zenoh session (no work in callbacks)."""
 from __future__ import annotations
 
 import logging
@@ -11,7 +11,6 @@ from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.inbound import InboundGate
 from hfmpc.common.messages import Status
 from hfmpc.common.runtime import Counters, admit, guarded
-from hfmpc.common.topics import render
 
 
 class Monitor:
@@ -27,28 +26,19 @@ class Monitor:
         log = logging.getLogger("hfmpc.launch")
         self.counters = Counters(log)
         self._gate = InboundGate(EnvelopeConfig(), self.counters, log)
-        self.goals_sent = 0         # goals published by the operator's tools during the flight
         self._subs = [
             session.declare_subscriber(f"hfmpc/{vehicle}/*/status",
                                        guarded(self.counters, log, "reading a status", self._on_status)),
             session.liveliness().declare_subscriber(f"hfmpc/{vehicle}/*/alive", self._on_alive, history=True),
-            session.declare_subscriber(render("goal", vehicle=vehicle), self._on_goal),
         ]
 
-    def _on_goal(self, _sample: zenoh.Sample) -> None:
-        with self._lock:
-            self.goals_sent += 1
-
     def last_goal_reached(self) -> bool:
-        """Whether the planner has reached the goal it flies to, and has taken in (or refused) every goal sent:
-        each goal it took, and the scene's own, was either reached or abandoned for a newer one."""
-        counter = lambda name: self.counter("planner", name)     # noqa: E731
-        with self._lock:
-            sent = self.goals_sent
-        taken = counter("goals")
-        handled = taken + counter("goals_rejected") + counter("goals_superseded")
-        reached = counter("missions_completed")
-        return reached > 0 and handled >= sent and reached + counter("goals_abandoned") == 1 + taken
+        """Whether the planner has reached the goal it flies to, by its own counters: each goal it took, and the
+        scene's own, was either reached or abandoned for a newer one. (Counting goals on their key here instead
+        would let any message on it, hostile or refused, hold the mission open.)"""
+        reached = self.counter("planner", "missions_completed")
+        return reached > 0 and reached + self.counter("planner", "goals_abandoned") == 1 + self.counter("planner",
+                                                                                                         "goals")
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         status = admit(self._gate, sample, Status)
