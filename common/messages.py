@@ -26,6 +26,8 @@ SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 1 << 20      # no message comes near this; bigger payloads are refused before parsing
 MAX_QUERY_POINTS = 4096          # bounds the work one direction query can ask of the field service
 MAX_HORIZON_STAGES = 1000        # bounds a trajectory's jerk array
+MAX_MAP_BOXES = 64               # boxes added while flying (MapUpdate)
+LATEST_MAP = -1                  # FieldBuild.map_version: the newest map the field service holds
 
 PLANNER_METHODS = ("hf", "dijkstra", "ipc")
 X0_SOURCES = ("reference", "measured")      # where a candidate's initial state came from (docs/methods.md step 1)
@@ -109,6 +111,7 @@ class Trajectory(Message):
     method: str = wire_field(Str(choices=PLANNER_METHODS))
     solve_ms: float = wire_field(Float(lo=0.0))
     x0_source: str = wire_field(Str(choices=X0_SOURCES))
+    map_version: int = wire_field(Int(), default=0)     # the map the plan was made on (MapUpdate; 0: the scene's)
 
     def _check_consistency(self, name: str) -> None:
         if self.t0_ns < self.epoch_ns:
@@ -206,9 +209,11 @@ class FieldInfo(Message):
 
 @dataclass(frozen=True, eq=False)
 class FieldBuild(Message):
-    """Operator → field service: build the field of the served field's kind and grid that leads to this goal."""
+    """Operator or planner → field service: build the field of the served field's kind and grid that leads to this
+    goal, on the map of `map_version` (LATEST_MAP: the newest the field service holds)."""
     center_m: np.ndarray = wire_field(Array((3,)))
     radius_m: float = wire_field(Float(positive=True))
+    map_version: int = wire_field(Int(lo=LATEST_MAP), default=LATEST_MAP)
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,9 +229,43 @@ class FieldBuilt(Message):
             raise InputError(f"{name}.field_id", self.field_id, "a reply names either the field or the error")
 
 
+@dataclass(frozen=True, eq=False)
+class MapUpdate(Message):
+    """The obstacles added to the scene's while flying, as of `map_version` (+1 per update; 0: none, the scene's own).
+
+    It carries the whole set (`names`, `min_m`, `max_m`: raw boxes, before inflation), so that a receiver that
+    missed a version adopts the newest as it is; `added` and `removed` name what this version changed."""
+    map_version: int = wire_field(Int())
+    names: tuple[str, ...] = wire_field(StrTuple(max_items=MAX_MAP_BOXES))
+    min_m: np.ndarray = wire_field(Array((None, 3), max_rows=MAX_MAP_BOXES))
+    max_m: np.ndarray = wire_field(Array((None, 3), max_rows=MAX_MAP_BOXES))
+    added: tuple[str, ...] = wire_field(StrTuple(max_items=MAX_MAP_BOXES))
+    removed: tuple[str, ...] = wire_field(StrTuple(max_items=MAX_MAP_BOXES))
+
+    def _check_consistency(self, name: str) -> None:
+        if not len(self.names) == len(self.min_m) == len(self.max_m):
+            raise InputError(f"{name}.names", len(self.names),
+                             f"{len(self.min_m)} min_m and {len(self.max_m)} max_m rows for as many names")
+        for kind, names in (("names", self.names), ("added", self.added), ("removed", self.removed)):
+            if len(set(names)) != len(names):
+                raise InputError(f"{name}.{kind}", list(names), "names a box twice")
+        flat = np.flatnonzero(~(self.min_m < self.max_m).all(axis=1))
+        if len(flat):
+            raise InputError(f"{name}.max_m[{flat[0]}]", self.max_m[flat[0]].tolist(),
+                             f"must exceed min_m {self.min_m[flat[0]].tolist()} on every axis")
+        unknown = sorted(set(self.added) - set(self.names))
+        if unknown:
+            raise InputError(f"{name}.added", unknown[0], "is not one of the map's boxes")
+        kept = sorted(set(self.removed) & set(self.names))
+        if kept:
+            raise InputError(f"{name}.removed", kept[0], "is still one of the map's boxes")
+        if self.map_version == 0 and (self.names or self.removed):
+            raise InputError(f"{name}.map_version", 0, "version 0 is the scene's own map: no boxes added")
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     Pose, Trajectory, Verdict, Setpoint, Goal, Status, DirectionQuery, DirectionReply, FieldInfo, FieldBuild,
-    FieldBuilt)
+    FieldBuilt, MapUpdate)
 _ENVELOPE = ("schema", "type")
 
 M = TypeVar("M", bound=Message)
@@ -271,13 +310,15 @@ def decode(payload: bytes, expected_type: type[M]) -> M:
         raise InputError(f"{name}.type", wire.get("type"), f"expected message type {name}")
     specs = dataclasses.fields(expected_type)
     wanted = {spec.name for spec in specs}
-    missing = sorted(wanted - wire.keys())
+    missing = sorted(spec.name for spec in specs
+                     if spec.name not in wire and spec.default is dataclasses.MISSING)
     if missing:
         raise InputError(f"{name}.{missing[0]}", None, f"required key missing (missing: {', '.join(missing)})")
     unknown = sorted(set(wire) - wanted - set(_ENVELOPE))
     if unknown:
         raise InputError(f"{name}.{unknown[0]}", wire[unknown[0]], f"unknown key (unknown: {', '.join(unknown)})")
-    values = {spec.name: spec.metadata["codec"].from_wire(f"{name}.{spec.name}", wire[spec.name]) for spec in specs}
+    values = {spec.name: spec.metadata["codec"].from_wire(f"{name}.{spec.name}", wire[spec.name]) if spec.name in wire
+              else spec.default for spec in specs}
     return expected_type._from_checked(values)
 
 

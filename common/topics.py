@@ -9,8 +9,8 @@ import re
 from dataclasses import dataclass
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import (DirectionQuery, DirectionReply, FieldBuild, FieldBuilt, FieldInfo, Goal, Message,
-                                   Pose, Setpoint, Status, Trajectory, Verdict)
+from hfmpc.common.messages import (DirectionQuery, DirectionReply, FieldBuild, FieldBuilt, FieldInfo, Goal, MapUpdate,
+                                   Message, Pose, Setpoint, Status, Trajectory, Verdict)
 
 DEFAULT_VEHICLE = "cf1"
 RECORD_ALL = "hfmpc/**"         # what the recorder subscribes to
@@ -50,6 +50,9 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     Topic("field_info", "hfmpc/field/{field}/info", "query", None, FieldInfo, None, False),
     # A field for a new goal, of the kind and grid of the served field {field} (`hfmpc goal`).
     Topic("field_build", "hfmpc/field/{field}/build", "query", FieldBuild, FieldBuilt, None, False),
+    # Obstacles added while flying (`hfmpc map`), and the newest map version the field service holds.
+    Topic("map_update", "hfmpc/map/update", "publish", MapUpdate, None, None, True),
+    Topic("map_current", "hfmpc/map/current", "query", None, MapUpdate, None, False),
     Topic("alive", "hfmpc/{vehicle}/{service}/alive", "liveliness", None, None, None, False),
 )}
 
@@ -66,8 +69,8 @@ def validate_id(kind: str, value: object) -> str:
 
 def validate_vehicle(value: object) -> str:
     vehicle = validate_id("vehicle", value)
-    if vehicle == "field":
-        raise InputError("vehicle", value, "reserved: `hfmpc/field/...` holds the field service's keys")
+    if vehicle in ("field", "map"):
+        raise InputError("vehicle", value, f"reserved: `hfmpc/{vehicle}/...` holds keys of the whole fleet")
     return vehicle
 
 
@@ -110,6 +113,10 @@ def field_info_key(field_id: str) -> str:
 
 def field_build_key(field_id: str) -> str:
     return render("field_build", field=field_id)
+
+
+MAP_UPDATE_KEY = render("map_update")
+MAP_CURRENT_KEY = render("map_current")
 
 
 def parse(key: str) -> tuple[Topic, dict[str, str]]:

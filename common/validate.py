@@ -215,7 +215,14 @@ def _tail_geometry(tail: BrakingTail, t0_s: float, geometry: ValidatorGeometry, 
             clear = float(box_distances(p, geometry.obstacles_lo, geometry.obstacles_hi).min()) - r
             margin, violated = min(margin, clear), violated or clear < -tol
         return margin, violated
-    traj = tail.trajectory(t0_s)
+    return path_clearance(tail.trajectory(t0_s), geometry, config)
+
+
+def path_clearance(traj: Segments, geometry: ValidatorGeometry, config: ValidatorConfig = ValidatorConfig()
+                   ) -> tuple[float, bool]:
+    """(worst margin, violated?) of a path against the inflated workspace and obstacles: the workspace and obstacle
+    certificates of `validate`, for any constant-jerk segments (a braking tail, a stretch of the reference)."""
+    tol = config.geometry_tol_m
     ext_lo, ext_hi = traj.position_bounds()
     margin = _workspace_margin(ext_lo, ext_hi, geometry)
     violated = margin < -tol

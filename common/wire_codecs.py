@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -219,9 +219,12 @@ def _shape_text(shape: tuple[int | None, ...]) -> str:
     return "[" + ", ".join("K" if n is None else str(n) for n in shape) + "]"
 
 
-def wire_field(codec: Codec) -> Any:
-    """A dataclass field of a message, checked and carried by `codec`."""
-    return field(metadata={"codec": codec})
+def wire_field(codec: Codec, default: Any = MISSING) -> Any:
+    """A dataclass field of a message, checked and carried by `codec`. A field added to a message after its schema
+    was first recorded takes a `default`: a payload without the key (an older log) decodes with that value."""
+    if default is MISSING:
+        return field(metadata={"codec": codec})
+    return field(default=default, metadata={"codec": codec})
 
 
 def unit_rows(where: str, rows: np.ndarray, allow_zero: bool) -> None:

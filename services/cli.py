@@ -21,6 +21,8 @@ HANDLERS = {
     ("router",): "hfmpc.services.router.cli:run",
     ("secrets", "init"): "hfmpc.services.router.secrets:run",
     ("goal",): "hfmpc.services.goal_cli:run",
+    ("map", "add-box"): "hfmpc.services.map_cli:run",
+    ("map", "remove-box"): "hfmpc.services.map_cli:run",
     ("bench",): "hfmpc.services.experiments.cli:run",
 }
 
@@ -31,6 +33,7 @@ EXTENSIONS = {
     "router": ("hfmpc.services.router.cli", "Zenoh router with usrpwd authentication and access control"),
     "secrets": ("hfmpc.services.router.secrets", "credentials, a private CA and configs for a deployment"),
     "goal": ("hfmpc.services.goal_cli", "send the flying vehicle to a new goal (the operator's command)"),
+    "map": ("hfmpc.services.map_cli", "add or remove an obstacle box while the vehicle flies (the operator's)"),
     "bench": ("hfmpc.services.experiments.cli", "the paper's experiments: results.json, report.md, figures"),
 }
 

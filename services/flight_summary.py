@@ -9,7 +9,9 @@ Everything comes from what the recorder wrote, so the summary can be recomputed 
   when the reference completed its dwell there before the next one was sent;
 - success: the reference completes the dwell in the last goal (hfmpc.common.metrics) and the last measured pose
   lies in that goal ball, with no measured pose of the planned span inside an obstacle or outside the workspace
-  (body clearance ≥ 0);
+  (body clearance ≥ 0), the boxes added while flying included from the moment they were recorded;
+- map_versions: each map version recorded on `hfmpc/map/update` (newer than the one before), when it came and
+  its boxes;
 - landing: after the planned span, the final pose, whether it is on the floor, the landing counters of the
   streamer, and the closest any pose of the way down came to a box (body radius subtracted; below 0 is a
   collision and no success): a vehicle that comes down onto a box shows here;
@@ -36,12 +38,12 @@ from hfmpc.common.inbound import InboundGate
 from hfmpc.common.log_arrays import PoseLog, accepted_plans, poses
 from hfmpc.common.mcap_log import messages_on
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import Goal, Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.messages import Goal, MapUpdate, Setpoint, Status, Trajectory, Verdict
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
 from hfmpc.common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
 from hfmpc.common.reference import plan_tail, reference_of
 from hfmpc.common.scene import Scene, reachable_goal
-from hfmpc.common.topics import render, status_key
+from hfmpc.common.topics import MAP_UPDATE_KEY, render, status_key
 
 
 def _stats(values: np.ndarray) -> dict[str, float | None]:
@@ -122,6 +124,9 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
     # Take-off and landing (high-level commander, near the floor) are outside the planned span and not judged here.
     measured_clearance = clearance(measured, scene.obstacles_lo, scene.obstacles_hi,
                                    scene.workspace_min, scene.workspace_max) - body
+    maps = _map_versions(path, gate)
+    measured_clearance = np.minimum(measured_clearance, _added_box_clearance(
+        maps, pose_log.capture_ns[streamed], measured) - body)
     goals = _goal_rows(path, vehicle, gate, scene, reference, t_first, t_last)
     dwell_end = goals[-1]["dwell_end_s"]
     final_goal = goals[-1]["region"]
@@ -145,8 +150,34 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
         "landing": landing,
         "goals": [{"center_m": [float(v) for v in g["region"].center], "radius_m": float(g["region"].radius),
                    "sent_s": g["sent_s"], "reached_s": g["reached_s"]} for g in goals],
+        "map_versions": [{"map_version": m.map_version, "sent_s": (log_ns - t_first) * 1e-9,
+                          "boxes": {name: [m.min_m[i].tolist(), m.max_m[i].tolist()] for i, name in enumerate(m.names)},
+                          "added": list(m.added), "removed": list(m.removed)} for log_ns, m in maps],
     })
     return summary
+
+
+def _map_versions(path, gate: InboundGate) -> list[tuple[int, MapUpdate]]:
+    """The map versions recorded on `hfmpc/map/update`, each newer than the one before (as the services adopt
+    them), with their log times."""
+    versions: list[tuple[int, MapUpdate]] = []
+    for log_ns, update in messages_on(path, MAP_UPDATE_KEY, MapUpdate, gate):
+        if not versions or update.map_version > versions[-1][1].map_version:
+            versions.append((log_ns, update))
+    return versions
+
+
+def _added_box_clearance(maps: list[tuple[int, MapUpdate]], capture_ns: np.ndarray, points: np.ndarray
+                         ) -> np.ndarray:
+    """Distance (m) of each measured point to the boxes added while flying that stood when it was captured (inf:
+    none)."""
+    out = np.full(len(points), np.inf)
+    for k, (since_ns, update) in enumerate(maps):
+        until_ns = maps[k + 1][0] if k + 1 < len(maps) else np.iinfo(np.int64).max
+        inside = (capture_ns >= since_ns) & (capture_ns < until_ns)
+        if inside.any() and len(update.names):
+            out[inside] = box_distances(points[inside], update.min_m, update.max_m).min(axis=-1)
+    return out
 
 
 def _goal_rows(path, vehicle: str, gate: InboundGate, scene: Scene, reference, t_first_ns: int,

@@ -152,7 +152,10 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
                 failure = _start_services(stack, monitor, stop, before_planner, supervisor)
                 if not failure and not stop.is_set():
                     t_start = time.monotonic()
-                    print(f"launch: new goals: hfmpc goal X,Y,Z {' '.join(operator_flags(config))}", file=sys.stderr)
+                    flags = " ".join(operator_flags(config))
+                    print(f"launch: new goals: hfmpc goal X,Y,Z {flags}", file=sys.stderr)
+                    print(f"launch: map changes: hfmpc map add-box NAME --min X,Y,Z --max X,Y,Z {flags}",
+                          file=sys.stderr)
                     if fault_script is not None:
                         script = FaultScript(fault_script, stack, monitor)
                     failure = _await_mission(stack, monitor, stop, supervisor, script,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hfmpc.common.counters import Counters
-from hfmpc.common.messages import FieldBuild, FieldBuilt, decode, encode
+from hfmpc.common.messages import LATEST_MAP, FieldBuild, FieldBuilt, MapUpdate, decode, encode
 from hfmpc.common.resources import shipped_scene
 from hfmpc.common.scene import load_scene
 from hfmpc.services.field import goal_builds
@@ -37,8 +37,9 @@ class Rig:
         self.counters = Counters(logging.getLogger("test_goal_builds"))
         self.builder = GoalFieldBuilder(scene, lambda: dict(self.fields), self.fields.__setitem__, self.counters)
 
-    def ask(self, center, radius=0.3, base_id="main", seq=7) -> FieldBuilt:
-        request = FieldBuild(stamp_ns=1, seq=seq, center_m=np.asarray(center, dtype=float), radius_m=radius)
+    def ask(self, center, radius=0.3, base_id="main", seq=7, map_version=LATEST_MAP) -> FieldBuilt:
+        request = FieldBuild(stamp_ns=1, seq=seq, center_m=np.asarray(center, dtype=float), radius_m=radius,
+                             map_version=map_version)
         return decode(self.builder.handle(encode(request), base_id), FieldBuilt)
 
 
@@ -82,13 +83,14 @@ def test_a_goal_inside_an_inflated_box_is_refused(scene, base):
 def test_builds_need_the_scene_a_loaded_base_field_of_it_and_room(scene, base, monkeypatch):
     assert "was started without --scene" in Rig(None, {"main": base}).ask(NEW_GOAL).error
     rig = Rig(scene, {"main": base})
-    assert "is not a field this service loaded" in rig.ask(NEW_GOAL, base_id="other").error
+    assert "is not a field this service serves" in rig.ask(NEW_GOAL, base_id="other").error
     built = rig.ask(NEW_GOAL)
-    assert "is not a field this service loaded" in rig.ask((-1.0, 1.2, 1.0), base_id=built.field_id).error
+    from_built = rig.ask((-1.0, 1.2, 1.0), base_id=built.field_id)     # built from the field it descends from
+    assert from_built.field_id == "main-g2" and rig.fields["main-g2"].meta["base_field"] == "main"
     moved = dataclasses.replace(scene, content_hash="another scene")
     assert "was built from another scene" in Rig(moved, {"main": base}).ask(NEW_GOAL).error
     monkeypatch.setattr(goal_builds, "MAX_BUILT_FIELDS", 1)
-    refused = rig.ask((-1.0, 1.2, 1.0))
+    refused = rig.ask((-1.0, -1.2, 1.0))
     assert "serves 1 built fields already" in refused.error and rig.ask(NEW_GOAL).field_id == built.field_id
 
 
@@ -97,3 +99,21 @@ def test_an_unreadable_request_is_answered_and_counted(scene, base):
     built = decode(rig.builder.handle(b"\x93not a build", "main"), FieldBuilt)
     assert built.field_id == "" and built.error.startswith("unreadable request")
     assert rig.counters.get("malformed") == 1 and len(rig.fields) == 1
+
+
+def test_a_map_version_gets_its_own_field_and_older_or_unheard_versions_are_refused(scene, base):
+    rig = Rig(scene, {"main": base})
+    wall = MapUpdate(stamp_ns=1, seq=1, map_version=1, names=("wall",), min_m=np.array([[0.9, -2.0, 0.0]]),
+                     max_m=np.array([[1.1, -0.4, 2.0]]), added=("wall",), removed=())
+    assert rig.builder.map.apply(wall)
+    built = rig.ask(NEW_GOAL)
+    assert built.field_id == "main-g1-m1" and rig.fields["main-g1-m1"].meta["map_version"] == 1
+    assert rig.ask(NEW_GOAL, map_version=1).field_id == "main-g1-m1"       # the same goal on the same map
+    plain = build_field(dataclasses.replace(scene, goal=dataclasses.replace(scene.goal, center=NEW_GOAL,
+                                                                            radius=0.3)), "harmonic", resolution=H)
+    behind_the_wall = np.array([[0.7, -1.2, 1.2]])      # the old map's field leads straight through it
+    assert plain.directions(behind_the_wall)[0, 0] > 0.5
+    assert rig.fields["main-g1-m1"].directions(behind_the_wall)[0, 0] < plain.directions(behind_the_wall)[0, 0]
+    assert "stale: the map is at version 1" in rig.ask(NEW_GOAL, map_version=0).error
+    assert "not held yet" in rig.ask(NEW_GOAL, map_version=2).error
+    assert "inside an inflated obstacle" in rig.ask((1.0, -1.0, 1.0)).error

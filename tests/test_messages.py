@@ -51,7 +51,7 @@ STRATEGIES = {
             epoch_ns=epoch, t0_ns=epoch + offset, jerk_mps3=jerk, committed_stages=int(frac * len(jerk)), **kw),
         epoch=st.integers(0, 2 ** 62), offset=st.integers(0, 2 ** 40), jerk=rows(1, 40), frac=st.floats(0, 1),
         plan_id=ints, dt_s=st.floats(1e-4, 1.0), x0=vec(9), method=st.sampled_from(m.PLANNER_METHODS),
-        solve_ms=st.floats(0, 1e3), x0_source=st.sampled_from(m.X0_SOURCES), **common_fields()),
+        solve_ms=st.floats(0, 1e3), x0_source=st.sampled_from(m.X0_SOURCES), map_version=ints, **common_fields()),
     m.Verdict: st.builds(
         lambda failed, **kw: m.Verdict(accepted=not failed, failed=failed, **kw),
         failed=st.lists(names, max_size=5).map(tuple), plan_id=ints,
@@ -73,12 +73,22 @@ STRATEGIES = {
                            origin_m=vec(3), resolution_m=st.floats(1e-3, 1.0),
                            shape=st.tuples(*[st.integers(1, 500)] * 3),
                            meta_json=st.dictionaries(names, finite, max_size=4).map(json.dumps), **common_fields()),
-    m.FieldBuild: st.builds(m.FieldBuild, center_m=vec(3), radius_m=st.floats(1e-3, 10), **common_fields()),
+    m.FieldBuild: st.builds(m.FieldBuild, center_m=vec(3), radius_m=st.floats(1e-3, 10),
+                            map_version=st.integers(m.LATEST_MAP, 2 ** 62), **common_fields()),
     m.FieldBuilt: st.one_of(
         st.builds(m.FieldBuilt, request_seq=ints, field_id=names, error=st.just(""), build_ms=st.floats(0, 1e5),
                   **common_fields()),
         st.builds(m.FieldBuilt, request_seq=ints, field_id=st.just(""), error=st.text(min_size=1, max_size=40),
                   build_ms=st.floats(0, 1e5), **common_fields())),
+    m.MapUpdate: st.integers(0, 6).flatmap(lambda k: st.builds(
+        lambda lo, size, version, n_added, removed, **kw: m.MapUpdate(
+            map_version=version + 1, names=tuple(f"box{i}" for i in range(k)), min_m=lo, max_m=lo + size,
+            added=tuple(f"box{i}" for i in range(min(n_added, k))), removed=removed, **kw),
+        lo=hnp.arrays(np.float64, (k, 3), elements=st.floats(-100, 100)),
+        size=hnp.arrays(np.float64, (k, 3), elements=st.floats(0.01, 10)),
+        version=st.integers(0, 2 ** 62), n_added=st.integers(0, 6),
+        removed=st.lists(st.sampled_from(["gone", "went", "left"]), max_size=3, unique=True).map(tuple),
+        **common_fields())),
 }
 any_message = st.one_of(*STRATEGIES.values())
 

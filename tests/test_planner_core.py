@@ -372,3 +372,21 @@ def test_without_guidance_it_brakes_to_rest():
     speed = np.linalg.norm(starts[:, 3:6], axis=1)
     assert speed[-1] < 0.01 and speed[0] > 0.9
     assert np.all(results[0].directions == 0.0)
+
+
+def test_a_start_resting_on_an_inflated_boundary_is_infeasible_until_unstuck():
+    """A certified braking tail may rest at distance r from a box, inside the QP's tightened plane: every plan is
+    infeasible from there unless the planes the start breaks are loosened (PlannerCore.plan unstick)."""
+    wall = ((10.0, -3.0, 0.0), (10.5, 3.0, 3.0))
+    scene = make_scene(obstacles=[wall])
+    core = PlannerCore(CONFIG, LIMITS, scene)
+    x0 = np.r_[10.0 - R - 0.0004, 0.0, 1.5, 0, 0, 0, 0, 0, 0]      # 0.4 mm beyond r, inside the 1 mm margin
+    away = constant(np.array([-0.6, 0.8, 0.0]))
+    assert not core.plan(x0, None, None, away).ok
+    result = core.plan(x0, None, None, away, unstick=True)
+    assert result.ok, result.status
+    states = rollout(x0, result.jerks, CONFIG.dt_s)
+    samples = dense(states[:-1], result.jerks)
+    gaps = box_distances(samples[:, 0:3], scene.obstacles_lo, scene.obstacles_hi)[:, 0]
+    assert gaps.min() >= R + 0.0004 - 5 * CONFIG.position_margin_m      # no deeper than the loosening allows
+    assert samples[-1, 0] < x0[0]                                         # and away from the wall

@@ -3,7 +3,8 @@ service process.
 
 Serves `hfmpc/field/<ID>/query` (DirectionQuery → DirectionReply) and `hfmpc/field/<ID>/info` (→ FieldInfo) for
 every loaded field and, with `--scene`, `hfmpc/field/<ID>/build` (FieldBuild → FieldBuilt: the field of ID's kind
-and grid for a new goal, then served as `<ID>-g<k>`); holds the liveliness token `hfmpc/<v>/field/alive`,
+and grid for a new goal or map version, then served as `<ID>-g<k>[-m<v>]`) and `hfmpc/map/current` (→ the newest
+MapUpdate adopted from `hfmpc/map/update`); holds the liveliness token `hfmpc/<v>/field/alive`,
 publishes Status at 1 Hz, and exits 0 on SIGINT/SIGTERM. Bad flags or field files: one line on stderr, exit 2.
 """
 from __future__ import annotations
@@ -11,12 +12,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
+import threading
 
+from hfmpc.common.map_state import MapState
+from hfmpc.common.messages import MapUpdate, encode
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, run_in_background, service_flags
-from hfmpc.common.service_kit import STATUS_PERIOD_S, QueryWorker, run_service
+from hfmpc.common.service_kit import STATUS_PERIOD_S, Inbox, QueryWorker, run_service
 from hfmpc.common.resources import scene_flag
 from hfmpc.common.scene import Scene, load_scene
-from hfmpc.common.topics import field_build_key, field_info_key, field_query_key
+from hfmpc.common.topics import MAP_CURRENT_KEY, MAP_UPDATE_KEY, field_build_key, field_info_key, field_query_key
 from hfmpc.services.field.fieldfile import Field
 from hfmpc.services.field.goal_builds import GoalFieldBuilder
 from hfmpc.services.field.service import FieldServer, load_fields, warm_up
@@ -61,9 +65,21 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
         ctx.log.info("serving %s (%s) for the goal %s", field_id, field.method, field.meta["goal_center"])
 
     builder = GoalFieldBuilder(scene, server.fields, serve_built, ctx.counters)
+    maps = Inbox(ctx, "maps", 8)
+
+    def adopt_maps() -> None:
+        for update in maps.take_all():
+            if builder.map is not None and builder.map.apply(update):
+                ctx.counters.increment("map_updates")
+                ctx.log.info("map version %d: %d boxes added to the scene's", update.map_version, len(update.names))
+
+    def current_map(_payload: bytes) -> bytes:
+        adopt_maps()
+        return encode(builder.map.latest_update)
 
     def build(payload: bytes, base_id: str) -> bytes:
         run_in_background(ctx.log)      # a build takes about a second of CPU: never at the service's priority
+        adopt_maps()
         return builder.handle(payload, base_id)
 
     try:
@@ -72,11 +88,19 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
             build_key = field_build_key(field_id)
             queryables.append(ctx.session.declare_queryable(build_key, build_worker.callback(
                 build_key, lambda payload, fid=field_id: build(payload, fid))))
+        if builder.map is not None:
+            queryables.append(ctx.session.declare_subscriber(MAP_UPDATE_KEY, maps.callback(MapUpdate)))
+            queryables.append(ctx.session.declare_queryable(MAP_CURRENT_KEY, worker.callback(
+                MAP_CURRENT_KEY, current_map)))
         ctx.declare_alive()     # only now: alive means the queryables are declared
+        if scene is not None:
+            threading.Thread(target=_warm_builds, args=(ctx, builder), name="field-build-warm-up",
+                             daemon=True).start()
         ctx.log.info("serving %s", ", ".join(f"{fid} ({fields[fid].method})" for fid in server.field_ids))
         ctx.publish_status("ok")
         loop = RateLoop(STATUS_PERIOD_S, stop=ctx.stop)
         while loop.wait():
+            adopt_maps()
             ctx.publish_status("ok")
         ctx.publish_status("stopping")
     finally:
@@ -84,6 +108,14 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
         for queryable in queryables:
             queryable.undeclare()
         worker.close()
+
+
+def _warm_builds(ctx: ServiceContext, builder: GoalFieldBuilder) -> None:
+    run_in_background(ctx.log)
+    try:
+        builder.warm_up()
+    except Exception:       # a scene too small for the coarse grid: the first build compiles instead
+        ctx.log.warning("warming up the field builds failed", exc_info=True)
 
 
 def _loaded(args: argparse.Namespace, _closing: contextlib.ExitStack) -> tuple[dict[str, Field], Scene | None]:

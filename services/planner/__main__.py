@@ -6,7 +6,9 @@ directions from the field service (`hfmpc/field/<ID>/query`), and publishes the 
 `hfmpc/<v>/planner/candidate`. Once the candidate's answer is in, it prepares the next cycle's plan
 (PlannerNode.prepare: field query and QP), so that a cycle whose inputs are as foreseen only checks them and
 publishes. The executing plan comes from `hfmpc/<v>/validator/accepted` (what the streamer
-flies), verdicts (bookkeeping) from `hfmpc/<v>/validator/verdict`, goals from `hfmpc/<v>/mission/goal`.
+flies), verdicts (bookkeeping) from `hfmpc/<v>/validator/verdict`, goals from `hfmpc/<v>/mission/goal`, map changes from
+`hfmpc/map/update` (and the field service's `hfmpc/map/current` at start), after which the field of the goal on
+the new map is built on request and switched to when it is served.
 Liveliness `hfmpc/<v>/planner/alive`; Status at 1 Hz and on change. SIGINT/SIGTERM: exit 0. Bad flags or scene:
 one line on stderr, exit 2.
 """
@@ -20,11 +22,13 @@ import zenoh
 
 from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
-from hfmpc.common.messages import Goal, Pose, Trajectory, Verdict, encode, wall_clock_ns
+from hfmpc.common.map_client import fetch_map_in_background
+from hfmpc.common.messages import Goal, MapUpdate, Pose, Trajectory, Verdict, encode, wall_clock_ns
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.service_kit import Inbox, StatusReporter, run_service
 from hfmpc.common.field_client import FieldQueryError
+from hfmpc.common.topics import MAP_UPDATE_KEY
 from hfmpc.services.planner.fields import PlannerFields
 from hfmpc.services.planner.node import FIELD_METHOD, PlannerNode
 
@@ -36,7 +40,8 @@ VERDICT_GRACE_S = 0.04
 REPORTED_COUNTERS = ("cycles", "candidates", "accepted", "rejected", "unanswered", "failed_solves",
                      "field_timeouts", "field_errors", "malformed", "missed_deadlines", "mocap_stale_cycles",
                      "missions_completed", "internal_errors", "prepared_hits", "prepared_misses", "goals",
-                     "goals_rejected", "goals_superseded", "goals_abandoned")
+                     "goals_rejected", "goals_superseded", "goals_abandoned", "map_updates", "field_switches",
+                     "fields_stale", "map_brakes")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,13 +88,15 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
         ctx.counters.increment(name, 0)
     fields = PlannerFields(ctx.session, node, ctx.counters, ctx.log)
     fields.check_own_field()
-    answers, goals = Inbox(ctx, "answers", 64), Inbox(ctx, "goals", 4)
+    answers, goals, maps = Inbox(ctx, "answers", 64), Inbox(ctx, "goals", 4), Inbox(ctx, "maps", 8)
     # Poses come at 120 Hz and a cycle needs the newest: Zenoh keeps it without waking Python for each.
     poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
     declared = [poses,
                 ctx.session.declare_subscriber(ctx.key("accepted"), answers.callback(Trajectory)),
                 ctx.session.declare_subscriber(ctx.key("verdict"), answers.callback(Verdict)),
-                ctx.session.declare_subscriber(ctx.key("goal"), goals.callback(Goal))]
+                ctx.session.declare_subscriber(ctx.key("goal"), goals.callback(Goal)),
+                ctx.session.declare_subscriber(MAP_UPDATE_KEY, maps.callback(MapUpdate))]
+    fetch_map_in_background(ctx.session, maps.put, ctx.log)
     publisher = ctx.session.declare_publisher(ctx.key("candidate"))
     try:
         ctx.declare_alive()
@@ -103,7 +110,13 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
                 pose = admit_latest(ctx.gate, poses, Pose)
                 if pose is not None:
                     node.on_pose(pose)
+                for update in maps.take_all():
+                    if node.on_map(update):
+                        ctx.log.info("map version %d: avoiding %d added boxes", update.map_version,
+                                     len(update.names))
+                fields.take_field_versions()
                 fields.take_goals(goals.take_all())
+                fields.ask_field_version()
                 _take_answers(node, answers, 0.0)
                 candidate = node.cycle(cycle_start_ns, fields.directions)
             except Exception:   # a bug must not ground the mission: count it, say it loudly, keep cycling

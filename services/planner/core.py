@@ -16,6 +16,7 @@ import numpy as np
 
 from hfmpc.common.dynamics import stage_control_points
 from hfmpc.common.errors import InputError
+from hfmpc.common.geometry import box_distances
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.scene import Scene
 from hfmpc.services.planner.arrays import finite_array
@@ -23,6 +24,8 @@ from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.halfspaces import StageHalfspaces, hull_box_separation, stage_halfspaces
 from hfmpc.services.planner.objective import goal_distances, speed_targets, terminal_position_weight
 from hfmpc.services.planner.qp import HfMpcQp, QpInputs
+
+START_SLACK_MARGINS = 5.0
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
 
@@ -123,11 +126,12 @@ class PlannerCore:
         hull_box_separation(np.zeros((1, 1, 3)), np.ones((1, 3)), np.full((1, 3), 2.0))
 
     def plan(self, x0: np.ndarray, prev_jerks: np.ndarray | None, prev_applied_jerk: np.ndarray | None,
-             directions_fn: DirectionsFn) -> PlanResult:
+             directions_fn: DirectionsFn, *, unstick: bool = False) -> PlanResult:
         """One cycle from x0: nominal rollout, directions along it, half-spaces, QP.
 
         prev_jerks: the previous plan's (N, 3) jerks whose first committed stages end at x0 (None: no plan yet);
-        prev_applied_jerk: the jerk applied just before x0 (None: zero).
+        prev_applied_jerk: the jerk applied just before x0 (None: zero). unstick: loosen the planes the start
+        itself breaks (`_offsets_from`; the node asks after failed solves in a row).
         """
         c = self.config
         n = c.horizon_stages
@@ -143,11 +147,12 @@ class PlannerCore:
         cps = stage_control_points(nominal_states[:-1], nominal_jerks, c.dt_s)[0]
         halfspaces = stage_halfspaces(cps, self.obstacles_lo, self.obstacles_hi, self.inflation_m,
                                       c.obstacle_search_radius_m, self.reach_m, c.obstacle_slots)
+        offsets = self._offsets_from(x0, halfspaces) if unstick else halfspaces.offsets
         solution = self.qp.solve(QpInputs(
             x0=x0, nominal_jerks=nominal_jerks, directions=directions, speeds_mps=speeds,
             terminal_weight=terminal_weight, goal_position=self.goal_center, previous_jerk=previous_jerk,
             workspace_lo=self.workspace_lo, workspace_hi=self.workspace_hi,
-            halfspace_normals=halfspaces.normals, halfspace_offsets=halfspaces.offsets,
+            halfspace_normals=halfspaces.normals, halfspace_offsets=offsets,
             halfspace_active=halfspaces.active))
         return PlanResult(
             status=solution.status, ok=solution.accepted,
@@ -157,6 +162,29 @@ class PlannerCore:
             update_solve_ms=solution.update_solve_ms, nominal_jerks=nominal_jerks, nominal_states=nominal_states,
             directions=directions, speeds_mps=speeds, terminal_weight=terminal_weight, halfspaces=halfspaces,
             violations=solution.violations)
+
+    def _offsets_from(self, x0: np.ndarray, halfspaces: StageHalfspaces) -> np.ndarray:
+        """The half-space offsets, loosened where the start lies on an inflated box's boundary.
+
+        A certified braking tail may come to rest exactly at distance r from a box (the validator's tolerance is a
+        micrometre), closer than the QP's planes tightened by position_margin_m: from there every plan would be
+        infeasible and the vehicle would stay. (In flight, a start pressed against a plane is the previous
+        solution's, within OSQP's eps of it: those solve as they are, which is why this is asked for only after
+        failed solves.) For the boxes the start is that close to, no plane may ask more than
+        the start itself satisfies where it breaks the tightened plane, with START_SLACK_MARGINS margins of room: plans may barely go deeper along a
+        plane's normal than where they start, and the validator still certifies what they do."""
+        # Measured on a start at rest on a wall's boundary: planes through it left OSQP at its iteration cap;
+        # five margins of room solve in the usual ~40 iterations.
+        slack_m = START_SLACK_MARGINS * self.config.position_margin_m
+        offsets = halfspaces.offsets.copy()
+        if not len(self.obstacles_lo):
+            return offsets
+        near = box_distances(x0[None, 0:3], self.obstacles_lo, self.obstacles_hi)[0] <= self.inflation_m + slack_m
+        start_side = np.einsum("nkd,d->nk", halfspaces.normals, x0[0:3])
+        tight = start_side < offsets + self.config.position_margin_m      # the start breaks the tightened plane
+        slots = halfspaces.active & near[np.maximum(halfspaces.obstacle, 0)] & tight
+        offsets[slots] = np.minimum(offsets[slots], start_side[slots] - slack_m)
+        return offsets
 
     def _nominal(self, x0: np.ndarray, prev_jerks: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(nominal jerks, nominal states, query points) of a cycle from x0."""

@@ -1,8 +1,10 @@
 """The planner's side of the field service: its own field checked before the first cycle, the field of each new
-goal asked once, and the directions a cycle (or its preparation) asks for."""
+goal asked once, the field of its goal on a newer map version built on request (off the cycle's thread), and the
+directions a cycle (or its preparation) asks for."""
 from __future__ import annotations
 
 import logging
+import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -10,7 +12,8 @@ import numpy as np
 from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
 from hfmpc.common.field_client import FieldClient, FieldQueryError
-from hfmpc.common.messages import Goal
+from hfmpc.common.messages import FieldBuild, FieldBuilt, FieldInfo, Goal, decode, encode
+from hfmpc.common.topics import field_build_key
 from hfmpc.services.planner.node import PlannerNode
 
 if TYPE_CHECKING:
@@ -19,6 +22,7 @@ if TYPE_CHECKING:
 FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle, not the schedule
 GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
 FIELD_CHECK_TIMEOUT_S = 1.0     # the start-up check of the planner's own field (start-up may take a little)
+FIELD_BUILD_TIMEOUT_S = 15.0    # a field for a new map version: a cold build takes about a second, others may queue
 
 
 class PlannerFields:
@@ -27,6 +31,9 @@ class PlannerFields:
     def __init__(self, session: zenoh.Session, node: PlannerNode, counters: EventCounter, log: logging.Logger):
         self._session, self._node, self._counters, self._log = session, node, counters, log
         self._clients: dict[str, FieldClient] = {}
+        self._building: threading.Thread | None = None
+        self._built: list[tuple[str, FieldInfo]] = []
+        self._lock = threading.Lock()
 
     def _client(self, field_id: str) -> FieldClient:
         if field_id not in self._clients:
@@ -73,3 +80,51 @@ class PlannerFields:
                 continue
             self._log.info("new goal %s r=%.2f guided by field %r", goal.center_m.tolist(), goal.radius_m,
                            goal.field_id)
+
+    def ask_field_version(self) -> None:
+        """While the node wants the field of its goal on a newer map, ask the field service to build it, one
+        request at a time on a thread of its own: the answer is handed over by `take_field_versions`."""
+        wanted = self._node.wanted_field()
+        if wanted is None or (self._building is not None and self._building.is_alive()):
+            return
+        base_id, request = wanted
+        self._building = threading.Thread(target=self._build, args=(base_id, request), name="field-version",
+                                          daemon=True)
+        self._building.start()
+
+    def _build(self, base_id: str, request: FieldBuild) -> None:
+        try:
+            built = None
+            for reply in self._session.get(field_build_key(base_id), payload=encode(request),
+                                           timeout=FIELD_BUILD_TIMEOUT_S):
+                if reply.ok is not None:
+                    built = decode(reply.ok.payload.to_bytes(), FieldBuilt)
+                    break
+            if built is None or built.error:
+                self._counters.increment("field_builds_failed")
+                self._log.warning("field for map version %d: %s", request.map_version,
+                                  "no field service answered" if built is None else built.error)
+                return
+            info = FieldClient(self._session, built.field_id).info(timeout_s=FIELD_CHECK_TIMEOUT_S)
+        except (FieldQueryError, InputError) as exc:
+            self._counters.increment("field_builds_failed")
+            self._log.warning("field for map version %d: %s", request.map_version, exc)
+            return
+        except Exception:       # a closing session: the next cycle asks again
+            self._counters.increment("field_builds_failed")
+            self._log.debug("asking for a field failed", exc_info=True)
+            return
+        with self._lock:
+            self._built.append((built.field_id, info))
+
+    def take_field_versions(self) -> None:
+        """Hand the fields built for newer map versions to the node (one of an older version is refused there)."""
+        with self._lock:
+            built, self._built = self._built, []
+        for field_id, info in built:
+            try:
+                self._node.on_field_version(field_id, info)
+            except InputError as exc:
+                self._log.warning("field %r refused: %s", field_id, exc)
+                continue
+            self._log.info("now guided by field %r (map version %d)", field_id, self._node.map_version)

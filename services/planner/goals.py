@@ -43,6 +43,14 @@ def check_field_info(name: str, field_id: str, field_info: FieldInfo | None, met
                                          f"{center.tolist()} r={radius_m}")
 
 
+def field_map_version(field_info: FieldInfo) -> int:
+    """The map version a served field was built on (0: the scene's own, a field loaded from its file)."""
+    version = json.loads(field_info.meta_json).get("map_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 0:
+        raise InputError("field map_version", version, f"of field {field_info.field_id!r} is no integer >= 0")
+    return version
+
+
 def dwell_complete(reference: ExecutingReference, t0_s: float, goal: GoalRegion, rule: SuccessRule) -> bool:
     """The success rule on the reference up to `t0_s`: in the goal and slow at t0, and the dwell completed."""
     state = reference.state_at(t0_s)

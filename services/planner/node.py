@@ -32,11 +32,20 @@ are bit for bit those of the prepared plan, and takes its result (`prepared_hits
 (`prepared_misses`). A plan depends on its inputs only (services/planner/qp.py), so the candidate is the one the
 cycle would have computed: what moves is when the work is done, off the path from the measurement to the
 validated plan.
+
+Map changes (docs/architecture.md, "Map changes"). The node holds a MapState. A newer map version (`on_map`)
+makes the collision half-spaces avoid the union of the boxes of the field's map version and of the newest, and
+asks for the field of the goal on the newest map (`wanted_field`). `on_field_version` switches to it in one step
+(field id, map version, half-spaces on its map alone); a field of an older map version than the one in use is
+refused, for a new goal too. Candidates carry the map version of the field that guided them. A braking plan the
+validator made when a map change left the executing plan unsafe is taken as executing once the node has made it
+again from its own reference (`hfmpc.common.map_brake.is_braking_plan`).
 """
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 from typing import Callable
 
 import numpy as np
@@ -44,7 +53,9 @@ import numpy as np
 from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
 from hfmpc.common.field_client import FieldQueryError, FieldTimeout
-from hfmpc.common.messages import FieldInfo, Goal, Pose, Trajectory, Verdict
+from hfmpc.common.map_brake import is_braking_plan
+from hfmpc.common.map_state import MapState
+from hfmpc.common.messages import FieldBuild, FieldInfo, Goal, MapUpdate, Pose, Trajectory, Verdict, wall_clock_ns
 from hfmpc.common.metrics import goal_dwell_end_s
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
 from hfmpc.common.reference import ExecutingReference, at_rest
@@ -53,7 +64,8 @@ from hfmpc.common.topics import validate_id
 from hfmpc.common.trajectory import Segments
 from hfmpc.services.planner.candidates import CandidateLedger
 from hfmpc.services.planner.core import PlannerCore, aligned_previous, select_initial_state
-from hfmpc.services.planner.goals import FIELD_METHOD, check_field_info, checked_goal, dwell_complete
+from hfmpc.services.planner.goals import (FIELD_METHOD, check_field_info, checked_goal, dwell_complete,
+                                          field_map_version)
 from hfmpc.services.planner.node_config import PlannerNodeConfig
 from hfmpc.services.planner.prepared import PreparedPlan
 
@@ -74,6 +86,9 @@ def _wall_ns(name: str, value: object) -> int:
 # validator's executing plan is not ours (a restarted validator, or a plan we refused as not ours), and a measured
 # start needs no continuity with it.
 RESYNC_AFTER_DISCONTINUOUS = 2
+# After this many failed solves in a row, the planes the start itself breaks are loosened (PlannerCore.plan unstick):
+# a vehicle resting on an inflated box's boundary must not stay there.
+UNSTICK_AFTER_FAILED_SOLVES = 2
 
 
 class PlannerNode:
@@ -85,7 +100,9 @@ class PlannerNode:
     `field_timeouts`, `field_errors`, `mocap_stale_cycles`, `poses_refused_<why>` (hfmpc.common.pose_gate), `goals`,
     `goals_rejected`, `goals_abandoned` (a goal replaced before it was reached), `missions_completed`,
     `prepared_hits` / `prepared_misses` (a cycle that found a prepared plan took it / had other inputs), `measured_resyncs` (a measured start after candidates refused as
-    discontinuous, RESYNC_AFTER_DISCONTINUOUS)."""
+    discontinuous, RESYNC_AFTER_DISCONTINUOUS), `map_updates`, `field_switches` (to a field of a newer map version),
+    `fields_stale` (refused: an older map version than the one in use), `map_brakes` (the validator's braking plans
+    taken), `unstick_solves` (UNSTICK_AFTER_FAILED_SOLVES)."""
 
     def __init__(self, scene: Scene, counters: EventCounter, *, field_id: str, method: str = "hf",
                  config: PlannerNodeConfig = PlannerNodeConfig()):
@@ -99,6 +116,9 @@ class PlannerNode:
         self.method = method
         self.field_id = validate_id("field_id", field_id)
         self._scene = scene
+        self.map = MapState(scene)
+        self.map_version = 0            # the map version of the field in use
+        self.base_field = self.field_id     # the loaded field the one in use was built from (its build key)
         self._core = PlannerCore(config.planner, config.limits, scene)
         self._counters = counters
         self.reference = ExecutingReference(keep_s=config.history_s)   # the mission epoch: its first plan's
@@ -110,6 +130,7 @@ class PlannerNode:
         self._last_candidate: int | None = None
         self._silent_cycles = 0                      # consecutive cycles whose previous candidate got no verdict
         self._discontinuous_in_a_row = 0             # our candidates refused for continuity since the last accepted
+        self._failed_solves_in_a_row = 0
         self.epoch_ns: int | None = None
         self._plans_made = 0
         self._seq = itertools.count()
@@ -127,24 +148,80 @@ class PlannerNode:
     def on_goal(self, goal: Goal, field_info: FieldInfo | None) -> None:
         """Switch to `goal`, guided by the field it names; `field_info` is that field's FieldInfo (None: no field
         service answered for it). A goal outside the inflated workspace, in an inflated obstacle, or with a field
-        that is not served, is of the other method or leads elsewhere raises InputError (and is counted)."""
+        that is not served, is of the other method, leads elsewhere or is of an older map version than the field
+        in use raises InputError (and is counted)."""
         try:
             region = self._checked_goal(goal, field_info)
+            version = self._checked_version("goal.field_id", goal.field_id, field_info)
         except InputError:
             self._counters.increment("goals_rejected")
             raise
         self._scene = dataclasses.replace(self._scene, goal=region)
-        self._core = PlannerCore(self.config.planner, self.config.limits, self._scene)
-        self.field_id = goal.field_id
+        self._use_field(goal.field_id, field_info, version)
         if not self.mission_complete:
             self._counters.increment("goals_abandoned")     # the goal flown so far, never reached
         self.mission_complete = False
         self._counters.increment("goals")
 
     def _checked_goal(self, goal: Goal, field_info: FieldInfo | None) -> GoalRegion:
-        region = checked_goal(self._scene, goal)
+        region = checked_goal(self.planning_scene, goal)
         check_field_info("goal.field_id", goal.field_id, field_info, self.method, region)
         return region
+
+    def _checked_version(self, name: str, field_id: str, field_info: FieldInfo) -> int:
+        version = field_map_version(field_info)
+        if version < self.map_version:
+            self._counters.increment("fields_stale")
+            raise InputError(name, field_id, f"is a field of map version {version}; version {self.map_version} "
+                                             f"is in use")
+        if not self.map.knows(version):
+            raise InputError(name, field_id, f"is a field of map version {version}, which this planner has not "
+                                             f"received (held: {self.map.version})")
+        return version
+
+    def _use_field(self, field_id: str, field_info: FieldInfo, version: int) -> None:
+        self.field_id, self.map_version = field_id, version
+        self.base_field = json.loads(field_info.meta_json).get("base_field", field_id)
+        self._rebuild_core()
+
+    @property
+    def planning_scene(self) -> Scene:
+        """The scene the plans avoid: the boxes of the field's map version and of the newest, and the goal."""
+        return dataclasses.replace(self.map.scene_at(self.map_version, self.map.version), goal=self._scene.goal)
+
+    def _rebuild_core(self) -> None:
+        self._core = PlannerCore(self.config.planner, self.config.limits, self.planning_scene)
+        self._prepared = None
+
+    def on_map(self, update: MapUpdate) -> bool:
+        """Adopt a newer map version: the half-spaces avoid its boxes too from the next cycle on (True), or nothing
+        changes (an older or repeated version: False)."""
+        if not self.map.apply(update):
+            return False
+        self._counters.increment("map_updates")
+        if not self.map.knows(self.map_version):    # too old to be kept: the field's boxes are the newest's
+            self.map_version = self.map.version
+        self._rebuild_core()
+        return True
+
+    def wanted_field(self) -> tuple[str, FieldBuild] | None:
+        """(the build key's field, the request) of the field the goal needs on the newest map, while the field in
+        use is of an older one; None when it is of the newest."""
+        if self.map_version >= self.map.version:
+            return None
+        goal = self._scene.goal
+        return self.base_field, FieldBuild(stamp_ns=wall_clock_ns(), seq=self.map.version, center_m=goal.center,
+                                           radius_m=goal.radius, map_version=self.map.version)
+
+    def on_field_version(self, field_id: str, field_info: FieldInfo | None) -> None:
+        """Switch to the served field `field_id` of the same goal on a newer map version (field id, map version and
+        half-spaces at once); InputError (counted) for one of another kind or goal, or of an older version."""
+        check_field_info("field_id", field_id, field_info, self.method, self._scene.goal)
+        version = self._checked_version("field_id", field_id, field_info)
+        if version == self.map_version:
+            return
+        self._use_field(field_id, field_info, version)
+        self._counters.increment("field_switches")
 
     def check_field(self, field_info: FieldInfo) -> None:
         """Raise InputError (naming `field_id`) unless `field_info` is the FieldInfo of this planner's own field,
@@ -152,6 +229,7 @@ class PlannerNode:
         if not isinstance(field_info, FieldInfo):
             raise InputError("field_info", type(field_info).__name__, "must be a hfmpc.common.messages.FieldInfo")
         check_field_info("field_id", self.field_id, field_info, self.method, self._scene.goal)
+        self.base_field = json.loads(field_info.meta_json).get("base_field", self.field_id)
 
     # --- inputs -------------------------------------------------------------------------------------------------
     @property
@@ -172,6 +250,11 @@ class PlannerNode:
             raise InputError("plan", type(plan).__name__, "must be a hfmpc.common.messages.Trajectory")
         if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
             self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
+            return
+        if not self._ledger.is_ours(plan) and is_braking_plan(plan, self.reference):
+            self.reference.accept(plan)     # the validator's braking after a map change: what the streamer flies
+            self._counters.increment("map_brakes")
+            self._counters.increment("accepted")
             return
         if not self._ledger.is_ours(plan):
             # not what we sent under that id (or an id we never sent): taken, our reference would no longer be the
@@ -256,14 +339,18 @@ class PlannerNode:
             self.health = ("ok", "")
             return None
         x0, source, prev_jerks, applied_jerk = self._initial_state(t0_ns)
+        unstick = self._failed_solves_in_a_row >= UNSTICK_AFTER_FAILED_SOLVES
         try:
-            if prepared is not None and prepared.serves(self._core, t0_ns, x0, prev_jerks, applied_jerk):
+            if prepared is not None and not unstick \
+                    and prepared.serves(self._core, t0_ns, x0, prev_jerks, applied_jerk):
                 self._counters.increment("prepared_hits")
                 result = prepared.result
             else:
                 if prepared is not None:
                     self._counters.increment("prepared_misses")
-                result = self._core.plan(x0, prev_jerks, applied_jerk, directions_fn)
+                result = self._core.plan(x0, prev_jerks, applied_jerk, directions_fn, unstick=unstick)
+                if unstick:
+                    self._counters.increment("unstick_solves")
         except FieldTimeout as exc:
             self._counters.increment("field_timeouts")
             self.health = ("degraded", f"field {self.field_id!r}: {exc}")
@@ -274,13 +361,15 @@ class PlannerNode:
             return None
         if not result.ok:
             self._counters.increment("failed_solves")
+            self._failed_solves_in_a_row += 1
             self.health = ("ok", "")
             return None
+        self._failed_solves_in_a_row = 0
         candidate = Trajectory(
             stamp_ns=now_ns, seq=next(self._seq), plan_id=self._next_plan_id(), epoch_ns=self.epoch_ns,
             t0_ns=t0_ns, dt_s=self.config.planner.dt_s, x0=x0, jerk_mps3=result.jerks,
             committed_stages=self.config.planner.committed_stages, method=self.method,
-            solve_ms=result.update_solve_ms, x0_source=source)
+            solve_ms=result.update_solve_ms, x0_source=source, map_version=self.map_version)
         if source == "measured" and self._discontinuous_in_a_row >= RESYNC_AFTER_DISCONTINUOUS:
             self._counters.increment("measured_resyncs")
         if source == "measured":

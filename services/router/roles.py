@@ -51,10 +51,11 @@ class Principal:
 
 
 ROLES: dict[str, Role] = {r.name: r for r in (
-    Role("field", serves=("field_query", "field_info", "field_build")),
-    Role("planner", publishes=("candidate",), reads=("pose", "accepted", "verdict", "goal"),
-         asks=("field_query", "field_info"), per_vehicle=True),
-    Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose"), per_vehicle=True),
+    Role("field", serves=("field_query", "field_info", "field_build", "map_current"), reads=("map_update",)),
+    Role("planner", publishes=("candidate",), reads=("pose", "accepted", "verdict", "goal", "map_update"),
+         asks=("field_query", "field_info", "field_build", "map_current"), per_vehicle=True),
+    Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose", "map_update"),
+         asks=("map_current",), per_vehicle=True),
     Role("crazyflie", publishes=("setpoint",), reads=("accepted", "pose"), per_vehicle=True),
     Role("mocap_sim", publishes=("pose",), per_vehicle=True),     # simulates one vehicle and its capture
     # The bridge publishes every rigid body of the capture system: one user for the fleet.
@@ -62,8 +63,9 @@ ROLES: dict[str, Role] = {r.name: r for r in (
     Role("recorder", reads=(ALL_KEYS,), watches_all=True),
     # Read-only: subscribes and queries, holds no token, publishes nothing (not even its status).
     Role("viz", reads=(ALL_KEYS,), asks=("field_info", "field_query"), watches_all=True, alive=False),
-    # The launcher and the operator's tools: watch everything, send goals.
-    Role("operator", publishes=("goal",), reads=(ALL_KEYS,), asks=("field_info", "field_build"), watches_all=True,
+    # The launcher and the operator's tools: watch everything, send goals and map changes.
+    Role("operator", publishes=("goal", "map_update"), reads=(ALL_KEYS,),
+         asks=("field_info", "field_build", "map_current"), watches_all=True,
          alive=False),
 )}
 

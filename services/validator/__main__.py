@@ -2,7 +2,9 @@
 
 Checks every candidate on `hfmpc/<v>/planner/candidate` with ValidatorNode against the scene (loaded once),
 publishes the accepted plan on `hfmpc/<v>/validator/accepted` and then a Verdict for every candidate on
-`hfmpc/<v>/validator/verdict`. Liveliness `hfmpc/<v>/validator/alive`; Status at 1 Hz and on change. Malformed
+`hfmpc/<v>/validator/verdict`. Map changes on `hfmpc/map/update` (and, at start and when a candidate names a newer
+version, the field service's `hfmpc/map/current`) are adopted between candidates: the executing reference is
+rechecked at once, and a braking plan it needs is published as accepted. Liveliness `hfmpc/<v>/validator/alive`; Status at 1 Hz and on change. Malformed
 candidates are counted, logged and dropped. SIGINT/SIGTERM: exit 0. Bad flags or scene: one line on stderr, exit 2.
 """
 from __future__ import annotations
@@ -15,16 +17,21 @@ import zenoh
 from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, decode, encode, wall_clock_ns
+from hfmpc.common.map_client import fetch_map_in_background
+from hfmpc.common.map_state import MapState
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, MapUpdate, Pose, Trajectory, decode, encode, wall_clock_ns
 from hfmpc.common.runtime import ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.service_kit import Inbox, StatusReporter, run_service
+from hfmpc.common.topics import MAP_UPDATE_KEY
 from hfmpc.services.validator.node import ValidatorNode, readable_plan_id
 from hfmpc.common.validate import ValidatorGeometry
 
-POLL_S = 0.05               # how often the loop looks at the stop flag and the status clock while idle
+POLL_S = 0.02               # how often the loop looks at map changes, the stop flag and the status clock while idle
 INBOX_CAPACITY = 8          # candidates waiting to be checked; full, the oldest are dropped (and counted)
-REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped_candidates", "internal_errors")
+REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped_candidates", "internal_errors",
+                     "map_updates", "map_brakes", "map_brakes_uncertified")
+MAP_INBOX_CAPACITY = 8      # each update carries the whole map: dropping an older one loses nothing
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,10 +67,24 @@ def _answer(ctx: ServiceContext, node: ValidatorNode, candidate: Trajectory | in
                 for name in verdict.failed))
 
 
+def _take_maps(ctx: ServiceContext, node: ValidatorNode, maps: Inbox, accepted_pub: zenoh.Publisher) -> None:
+    for update in maps.take_all():
+        before = node.map.version
+        brake = node.on_map(update, wall_clock_ns())
+        if brake is not None:
+            accepted_pub.put(encode(brake))
+            ctx.log.warning("map version %d: the executing plan enters a new obstacle; braking from plan %d%s",
+                            update.map_version, brake.plan_id, f" ({node.fault})" if node.fault else "")
+        elif node.map.version > before:
+            ctx.log.info("map version %d adopted (%d boxes added)%s", update.map_version, len(update.names),
+                         f": {node.fault}" if node.fault else "")
+
+
 def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     for name in REPORTED_COUNTERS:
         ctx.counters.increment(name, 0)
     inbox = Inbox(ctx, "candidates", INBOX_CAPACITY)
+    maps = Inbox(ctx, "maps", MAP_INBOX_CAPACITY)
 
     # Poses come at 120 Hz and a candidate needs the newest: Zenoh keeps it without waking Python for each.
     poses = ctx.session.declare_subscriber(ctx.key("pose"), zenoh.handlers.RingChannel(1))
@@ -84,6 +105,9 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"),
                                                   guarded(ctx.counters, ctx.log, "taking a candidate", on_candidate)),
                    poses]
+    if node.map is not None:
+        subscribers.append(ctx.session.declare_subscriber(MAP_UPDATE_KEY, maps.callback(MapUpdate)))
+        fetch_map_in_background(ctx.session, maps.put, ctx.log)
     answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)
     verdict_pub = ctx.session.declare_publisher(ctx.key("verdict"))
     accepted_pub = ctx.session.declare_publisher(ctx.key("accepted"))
@@ -91,14 +115,22 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     try:
         ctx.declare_alive()
         status.publish("ok")
+        take_maps = guarded(ctx.counters, ctx.log, "adopting a map change", _take_maps)
+        asked_version = 0
         while not ctx.stop.is_set():
+            take_maps(ctx, node, maps, accepted_pub)
             candidate = inbox.get(timeout_s=min(POLL_S, status.due_in_s()))
+            take_maps(ctx, node, maps, accepted_pub)
+            if isinstance(candidate, Trajectory) and node.map is not None \
+                    and candidate.map_version > max(node.map.version, asked_version):
+                asked_version = candidate.map_version       # made on a map we have not heard of: ask for it
+                fetch_map_in_background(ctx.session, maps.put, ctx.log)
             if candidate is not None:
                 pose = admit_latest(ctx.gate, poses, Pose)
                 if pose is not None:
                     node.on_pose(pose)
                 answer(ctx, node, candidate, verdict_pub, accepted_pub)
-            status.update("ok")
+            status.update(*(("degraded", node.fault) if node.fault else ("ok",)))
         status.publish("stopping")
     finally:
         accepted_pub.undeclare()
@@ -108,7 +140,8 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
 
 
 def _serve(ctx: ServiceContext, _args: argparse.Namespace, scene: Scene) -> None:
-    node = ValidatorNode(ValidatorGeometry.from_scene(scene), ctx.counters, candidate_key=ctx.key("candidate"))
+    node = ValidatorNode(ValidatorGeometry.from_scene(scene), ctx.counters, candidate_key=ctx.key("candidate"),
+                         map_state=MapState(scene))
     node.warm_up()
     ctx.log.info("validating candidates against %s", scene.name)
     serve(ctx, node)

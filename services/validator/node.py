@@ -13,6 +13,14 @@ candidate's epoch, so `stale` compares its t0 with the present.
 A replan from the measured state skips continuity, so it is bounded otherwise: its start must lie within
 MEASURED_START_TOL_M of the latest pose (gated by `hfmpc.common.pose_gate`), carried forward to its t0; without a recent
 pose it is refused (`measured_start`).
+
+Map changes (docs/architecture.md, "Map changes"). With a MapState, a candidate made on map version v is checked
+against the union of v's obstacles and the newest version's: from the first candidate after an update arrives
+until the planner flies a field of the new version, neither the old nor the new boxes may be entered. When an
+update arrives, the executing reference is rechecked at once (`hfmpc.common.map_brake.recheck`): if it enters the
+new obstacles, the earliest certified braking plan becomes the executing plan and is published as accepted (one
+the map leaves no certified braking for is flown too, and reported in `fault`, as is a vehicle at rest inside a new
+obstacle).
 """
 from __future__ import annotations
 
@@ -25,7 +33,9 @@ import numpy as np
 
 from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import MAX_PAYLOAD_BYTES, Pose, Trajectory, Verdict, decode
+from hfmpc.common.map_brake import recheck
+from hfmpc.common.map_state import MapState
+from hfmpc.common.messages import MAX_PAYLOAD_BYTES, MapUpdate, Pose, Trajectory, Verdict, decode
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig, measured_start_problem
 from hfmpc.common.reference import ExecutingReference
 from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
@@ -36,6 +46,8 @@ MEASURED_START = "measured_start"
 # would no longer be what the planner and the streamer hold under that id (both take an id once), and every later
 # candidate would be refused as discontinuous.
 PLAN_ID_REUSED = "plan_id_reused"
+# A candidate made on a map version the validator does not hold (newer than its newest, or older than it keeps).
+MAP_VERSION = "map_version"
 MEASURED_START_TOL_M = 0.15         # a replan from the measured state starts this close to the latest pose
 MEASURED_POSE_MAX_AGE_S = 0.5       # and that pose is at most this old
 _INT64_MAX = 2 ** 63 - 1
@@ -52,7 +64,7 @@ class ValidatorNode:
 
     def __init__(self, geometry: ValidatorGeometry, counters: EventCounter, *,
                  config: ValidatorConfig = ValidatorConfig(), candidate_key: str = "candidate",
-                 pose_gate: PoseGateConfig | None = None):
+                 pose_gate: PoseGateConfig | None = None, map_state: MapState | None = None):
         if not isinstance(geometry, ValidatorGeometry):
             raise InputError("geometry", type(geometry).__name__, "must be a ValidatorGeometry")
         if not isinstance(config, ValidatorConfig):
@@ -65,6 +77,54 @@ class ValidatorNode:
         self._reference = ExecutingReference(keep_s=_KEPT_S)   # in seconds since its first plan's epoch
         self._poses = PoseGate(pose_gate or PoseGateConfig(tuple(geometry.workspace_min),
                                                            tuple(geometry.workspace_max)))
+        if map_state is not None and not isinstance(map_state, MapState):
+            raise InputError("map_state", type(map_state).__name__, "must be a hfmpc.common.map_state.MapState")
+        self.map = map_state
+        self._geometries: dict[tuple[int, int], ValidatorGeometry] = {}
+        self.fault = ""         # what the last map change left unsafe ("" when nothing)
+
+    def geometry_for(self, map_version: int) -> ValidatorGeometry | None:
+        """What a candidate made on `map_version` is checked against (None: a version this node does not hold)."""
+        if self.map is None:
+            return self.geometry if map_version == 0 else None
+        if not self.map.knows(map_version) or map_version > self.map.version:
+            return None
+        key = (map_version, self.map.version)
+        if key not in self._geometries:
+            self._geometries = {key: self.map.union_geometry(*key)}      # one pair is in use at a time
+        return self._geometries[key]
+
+    def on_map(self, update: MapUpdate, now_ns: int) -> Trajectory | None:
+        """Adopt a newer map version and recheck the executing reference against it: the braking plan to publish
+        as accepted when the reference is no longer safe, else None. Counters `map_updates`, `map_updates_old`
+        (not newer), `map_brakes`, `map_brakes_uncertified`."""
+        if self.map is None:
+            raise InputError("map_state", None, "this validator was made without a MapState")
+        if not self.map.apply(update):
+            self._counters.increment("map_updates_old")
+            return None
+        self._counters.increment("map_updates")
+        self.fault = ""
+        last = self.executing
+        if last is None:
+            return None
+        # The reference was certified against its own map: what can make it unsafe is the newest map's boxes.
+        geometry = self.map.union_geometry(self.map.version)
+        result = recheck(self._reference, int(now_ns), geometry, map_version=self.map.version, config=self.config)
+        if result.safe:
+            return None
+        if result.brake is None:
+            self.fault = (f"map version {self.map.version}: the vehicle holds inside the new obstacles "
+                          f"(clearance {result.margin_m:.3f} m)")
+            self._counters.increment("map_holds_inside")
+            return None
+        self._reference.accept(result.brake)
+        self._counters.increment("map_brakes")
+        if not result.certified:
+            self._counters.increment("map_brakes_uncertified")
+            self.fault = (f"map version {self.map.version}: no certified braking clears the new obstacles "
+                          f"(flying the earliest, clearance {result.margin_m:.3f} m)")
+        return result.brake
 
     @property
     def executing(self) -> Trajectory | None:
@@ -110,6 +170,11 @@ class ValidatorNode:
             early_s = (last.t0_ns - candidate.t0_ns) * 1e-9
             return self._reject(now_ns, candidate.plan_id, (OUT_OF_ORDER,), {OUT_OF_ORDER: early_s},
                                 time.perf_counter() - start), None
+        geometry = self.geometry_for(candidate.map_version)
+        if geometry is None:
+            held = 0 if self.map is None else self.map.version
+            return self._reject(now_ns, candidate.plan_id, (MAP_VERSION,), {MAP_VERSION: float(held)},
+                                time.perf_counter() - start), None
         if candidate.x0_source == "measured":
             problem, distance = measured_start_problem(candidate, self._poses.last, int(now_ns),
                                                        tolerance_m=MEASURED_START_TOL_M,
@@ -122,7 +187,7 @@ class ValidatorNode:
         if last is not None and candidate.x0_source == "reference":
             reference = self._reference.state_at(self._reference.seconds(candidate.t0_ns))
         now_s = (int(now_ns) - candidate.epoch_ns) * 1e-9
-        result = validate((candidate.x0, candidate.t0_s, candidate.dt_s, candidate.jerk_mps3), self.geometry,
+        result = validate((candidate.x0, candidate.t0_s, candidate.dt_s, candidate.jerk_mps3), geometry,
                           reference_state_at_t0=reference, now_s=now_s, config=self.config)
         worst = {name: value for name, value in result.worst.items() if math.isfinite(value)}
         if not result.accepted:
@@ -130,6 +195,7 @@ class ValidatorNode:
         self._reference.accept(candidate)
         self._reference.prune(self._reference.seconds(candidate.t0_ns))
         self._counters.increment("accepted")
+        self.fault = ""         # a certified plan flies again
         return self._verdict(now_ns, candidate.plan_id, (), worst, result.seconds), candidate
 
     def _reject(self, now_ns: int, plan_id: int, failed: tuple[str, ...], worst: dict[str, float],

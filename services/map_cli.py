@@ -1,0 +1,103 @@
+"""`hfmpc map add-box NAME --min X,Y,Z --max X,Y,Z` and `hfmpc map remove-box NAME` [--timeout S] [shared Zenoh
+flags]: put a box in the room, or take one away, while the vehicle flies (docs/architecture.md, "Map changes"), as
+the operator.
+
+The field service says which map version it holds (`hfmpc/map/current`); the next version, with the box added or
+removed, is published on `hfmpc/map/update`, and the command waits until the field service holds it (exit 0).
+The validator enforces it from its next candidate, the planner avoids it and flies the field rebuilt on it. A name
+already on the map (or not on it, to remove), or a box whose max is not above its min: the reason, exit 2. No field
+service answering: one line, exit 2. A coordinate < 0 needs `--min=-1,0,0`.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+import zenoh
+
+from hfmpc.common.errors import InputError
+from hfmpc.common.map_client import fetch_map
+from hfmpc.common.map_state import edited
+from hfmpc.common.messages import MapUpdate, encode
+from hfmpc.common.runtime import service_flags, zenoh_config
+from hfmpc.common.topics import MAP_UPDATE_KEY
+
+
+def _point(text: str) -> np.ndarray:
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected three finite numbers X,Y,Z in m")
+    return np.array(values)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    actions = parser.add_subparsers(dest="action", required=True)
+    add = actions.add_parser("add-box", parents=[service_flags()], help="an obstacle box appears (raw extent; the vehicle's inflation is added)")
+    add.add_argument("name", help="the box's name (one key chunk: no '/', '*', whitespace)")
+    add.add_argument("--min", dest="box_min", type=_point, required=True, metavar="X,Y,Z", help="min corner, m")
+    add.add_argument("--max", dest="box_max", type=_point, required=True, metavar="X,Y,Z", help="max corner, m")
+    remove = actions.add_parser("remove-box", parents=[service_flags()], help="a box added while flying goes away")
+    remove.add_argument("name")
+    for sub in (add, remove):
+        sub.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the field service")
+
+
+def current_map(session: zenoh.Session, timeout_s: float) -> MapUpdate:
+    """The newest map version the field service holds; InputError when none answers within `timeout_s`."""
+    current = fetch_map(session, timeout_s)
+    if current is None:
+        raise InputError("--connect", "hfmpc/map/current", f"no field service answered within {timeout_s:g} s")
+    return current
+
+
+def publish_map(session: zenoh.Session, update: MapUpdate, timeout_s: float) -> bool:
+    """Publish `update` on `hfmpc/map/update`; whether the field service confirmed holding it within `timeout_s`."""
+    publisher = session.declare_publisher(MAP_UPDATE_KEY)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not publisher.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)        # a client sends only once it knows of a subscriber
+        publisher.put(encode(update))
+        while time.monotonic() < deadline:
+            held = fetch_map(session, min(1.0, max(deadline - time.monotonic(), 0.05)))
+            if held is not None and held.map_version >= update.map_version:
+                return True
+            time.sleep(0.02)
+        return False
+    finally:
+        publisher.undeclare()
+
+
+def send(session: zenoh.Session, args: argparse.Namespace) -> int:
+    current = current_map(session, args.timeout)
+    if args.action == "add-box":
+        update = edited(current, add=(args.name, args.box_min, args.box_max))
+    else:
+        update = edited(current, remove=args.name)
+    held = publish_map(session, update, args.timeout)
+    change = f"box {args.name!r} {'added' if update.added else 'removed'}"
+    if held:
+        print(f"map: version {update.map_version} ({change}; {len(update.names)} boxes added in all)",
+              file=sys.stderr)
+        return 0
+    print(f"map: version {update.map_version} sent ({change}), but the field service did not confirm it within "
+          f"{args.timeout:g} s", file=sys.stderr)
+    return 1
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise InputError("--timeout", args.timeout, "must be a positive number of s")
+    try:
+        session = zenoh.open(zenoh_config(args))
+    except zenoh.ZError as exc:
+        raise InputError("--connect", args.connect, f"cannot open a Zenoh session: {exc}") from None
+    with session:
+        return send(session, args)
