@@ -34,7 +34,7 @@ def move_tables(padded_shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndar
     return move_offsets, block_offsets, block_sizes
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _allowed_moves(free, block_offsets, block_sizes):
     """26-bit allowed-move mask per padded flat voxel (0 for voxels outside Ω and for the padding)."""
     masks = np.zeros(free.size, dtype=np.uint32)
@@ -55,7 +55,7 @@ def _allowed_moves(free, block_offsets, block_sizes):
     return masks
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _reverse_dijkstra(masks, goal_indices, move_offsets, move_costs):
     """Cost-to-goal of every padded flat voxel (inf where unreachable), by an indexed binary heap."""
     n = masks.size
@@ -100,7 +100,7 @@ def _reverse_dijkstra(masks, goal_indices, move_offsets, move_costs):
     return cost
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _successor_directions(masks, cost, is_goal, move_offsets, move_costs, unit_moves):
     """Unit vector to the successor minimising (edge cost + its cost-to-goal); zero at goal and unreached voxels."""
     n = masks.size

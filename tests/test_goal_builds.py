@@ -117,3 +117,36 @@ def test_a_map_version_gets_its_own_field_and_older_or_unheard_versions_are_refu
     assert "stale: the map is at version 1" in rig.ask(NEW_GOAL, map_version=0).error
     assert "not held yet" in rig.ask(NEW_GOAL, map_version=2).error
     assert "inside an inflated obstacle" in rig.ask((1.0, -1.0, 1.0)).error
+
+
+def test_the_build_process_builds_what_build_field_builds_and_stops_a_build_under_way(scene):
+    import threading
+    import time
+
+    from hfmpc.common.errors import InputError
+    from hfmpc.services.field.build_process import BuildProcess
+
+    builds = BuildProcess()
+    try:
+        child = builds.build(scene, "harmonic", H)
+        here = build_field(scene, "harmonic", resolution=H)
+        assert np.array_equal(child.u, here.u) and child.meta["goal_center"] == here.meta["goal_center"]
+        with pytest.raises(InputError, match="resolution"):
+            builds.build(scene, "harmonic", -1.0)
+        outcome = []
+        waiting = threading.Thread(target=lambda: outcome.append(_reason(builds, scene)))
+        waiting.start()
+        time.sleep(0.5)         # the build is under way in the child
+    finally:
+        builds.close()
+    waiting.join(timeout=10.0)
+    assert not waiting.is_alive() and outcome and "abandoned" in outcome[0]
+
+
+def _reason(builds, scene) -> str:
+    from hfmpc.common.errors import InputError
+    try:
+        builds.build(scene, "harmonic", 0.02)        # a fine grid: still under way when the pool stops
+    except InputError as exc:
+        return exc.reason
+    return "built"

@@ -16,18 +16,20 @@ import threading
 
 from hfmpc.common.map_state import MapState
 from hfmpc.common.messages import MapUpdate, encode
-from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, run_in_background, service_flags
+from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags
 from hfmpc.common.service_kit import STATUS_PERIOD_S, Inbox, QueryWorker, run_service
 from hfmpc.common.resources import scene_flag
 from hfmpc.common.scene import Scene, load_scene
 from hfmpc.common.topics import MAP_CURRENT_KEY, MAP_UPDATE_KEY, field_build_key, field_info_key, field_query_key
 from hfmpc.services.field.fieldfile import Field
+from hfmpc.services.field.build import build_field
+from hfmpc.services.field.build_process import BuildProcess
 from hfmpc.services.field.goal_builds import GoalFieldBuilder
 from hfmpc.services.field.service import FieldServer, load_fields, warm_up
 
 
 BUILD_QUEUE = 4                 # build requests waiting beyond these are dropped (counted): each takes ~1 s
-BUILD_CLOSE_TIMEOUT_S = 5.0     # a build under way when the service stops may finish first
+BUILD_CLOSE_TIMEOUT_S = 5.0     # the worker answers a build the stop abandoned, then ends
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,7 +66,9 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
         declare(field_id)
         ctx.log.info("serving %s (%s) for the goal %s", field_id, field.method, field.meta["goal_center"])
 
-    builder = GoalFieldBuilder(scene, server.fields, serve_built, ctx.counters)
+    builds = BuildProcess() if scene is not None else None
+    builder = GoalFieldBuilder(scene, server.fields, serve_built, ctx.counters,
+                               build=builds.build if builds is not None else build_field)
     maps = Inbox(ctx, "maps", 8)
 
     def adopt_maps() -> None:
@@ -78,7 +82,6 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
         return encode(builder.map.latest_update)
 
     def build(payload: bytes, base_id: str) -> bytes:
-        run_in_background(ctx.log)      # a build takes about a second of CPU: never at the service's priority
         adopt_maps()
         return builder.handle(payload, base_id)
 
@@ -104,6 +107,8 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
             ctx.publish_status("ok")
         ctx.publish_status("stopping")
     finally:
+        if builds is not None:
+            builds.close()      # a build under way ends here: its request gets no answer
         build_worker.close(timeout_s=BUILD_CLOSE_TIMEOUT_S)     # no field is added once the queryables go
         for queryable in queryables:
             queryable.undeclare()
@@ -111,11 +116,10 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
 
 
 def _warm_builds(ctx: ServiceContext, builder: GoalFieldBuilder) -> None:
-    run_in_background(ctx.log)
     try:
         builder.warm_up()
-    except Exception:       # a scene too small for the coarse grid: the first build compiles instead
-        ctx.log.warning("warming up the field builds failed", exc_info=True)
+    except Exception:       # a scene too small for the coarse grid, or stopped: the first build compiles instead
+        ctx.log.warning("warming up the field builds failed: %s", sys.exc_info()[1])
 
 
 def _loaded(args: argparse.Namespace, _closing: contextlib.ExitStack) -> tuple[dict[str, Field], Scene | None]:

@@ -22,7 +22,7 @@ from hfmpc.services.field._harmonic_kernels import NEG_INF
 # This is P^T A P of the symmetric H-space operator, row-scaled, so it stays an M-matrix and the correction is an
 # energy-norm projection.
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _coarse_weights(live_f, log_s_f, live_c, log_s_c):
     """log S of each coarse cell (logsumexp of its live children); live_c = has a live child."""
     nx, ny, nz = live_f.shape
@@ -67,7 +67,7 @@ def _accumulate(parity, d, beta, coef, dg_and_c):
         dg_and_c[1 + d] += beta * coef
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _aggregate_fine(s, live, coef, beta_f, live_c, log_s_c, c_c, dg_c):
     """Level 1 from the fine level (w = 1, so S_i = exp(2 s_i), and Dg_i = 1); writes beta_f."""
     nx, ny, nz = s.shape
@@ -80,13 +80,13 @@ def _aggregate_fine(s, live, coef, beta_f, live_c, log_s_c, c_c, dg_c):
     _galerkin(live, log_s, coef, np.ones((1, 1, 1)), True, beta_f, live_c, log_s_c, c_c, dg_c)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _aggregate(live_f, log_s_f, c_f, dg_f, beta_f, live_c, log_s_c, c_c, dg_c):
     """Level L+1 from level L ≥ 1; writes beta_f."""
     _galerkin(live_f, log_s_f, c_f, dg_f, False, beta_f, live_c, log_s_c, c_c, dg_c)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _galerkin(live_f, log_s_f, c_f, dg_f, unit_diagonal, beta_f, live_c, log_s_c, c_c, dg_c):
     """The coarse rows (dg_c, c_c) and weights beta_f of the level below live_f (dg_f unused with `unit_diagonal`).
     Couplings towards non-live cells are dropped: on the fine level they reach fixed cells, whose correction is zero;
@@ -126,7 +126,7 @@ def _galerkin(live_f, log_s_f, c_f, dg_f, unit_diagonal, beta_f, live_c, log_s_c
 # ---------------------------------------------------------------------------------------------------------------
 # Coarse-level relaxation and transfer (relative-error units).
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _coarse_smooth(e, f, c, dg, live, nsweeps, first_color):
     nx, ny, nz = e.shape
     for _ in range(nsweeps):
@@ -143,7 +143,7 @@ def _coarse_smooth(e, f, c, dg, live, nsweeps, first_color):
                             e[i, j, k] = (f[i, j, k] + g) / dg[i, j, k]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _coarse_residual(e, f, c, dg, live, beta, f_coarse):
     """f_coarse[parent] += beta_i (f_i + Σ C e_nb − Dg_i e_i) over live cells (f_coarse zeroed by the caller)."""
     nx, ny, nz = e.shape
@@ -158,7 +158,7 @@ def _coarse_residual(e, f, c, dg, live, beta, f_coarse):
                         f[i, j, k] + g - dg[i, j, k] * e[i, j, k])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _coarse_prolong(e_coarse, e, live, alpha):
     """e_i += alpha · e_parent (piecewise-constant aggregation prolongation)."""
     nx, ny, nz = e.shape

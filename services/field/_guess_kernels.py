@@ -19,7 +19,7 @@ _LINEAR_SPAN = 0.5      # corner spread in u below which the guess interpolates 
 # Max-plus closure s_i ≥ max_nb s_j − log 6 on free cells: a lower bound of the solution wherever s was one, it fills
 # cells a coarse guess missed and bounds every coefficient c_ij ≤ 1 (no overflow). A binary max-heap, lazy deletion.
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _heap_push(keys, vals, n, key, val):
     if n == keys.size:
         bigger_keys = np.empty(2 * keys.size)
@@ -41,7 +41,7 @@ def _heap_push(keys, vals, n, key, val):
     return keys, vals, n + 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _heap_pop(keys, vals, n):
     key = keys[0]
     val = vals[0]
@@ -64,7 +64,7 @@ def _heap_pop(keys, vals, n):
     return key, val, n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _closure(s, free):
     """In place: s_q ← max(s_q, s_p − log 6) for every free q next to p, propagated to a fixed point."""
     nx, ny, nz = s.shape
@@ -102,7 +102,7 @@ def _closure(s, free):
 # ---------------------------------------------------------------------------------------------------------------
 # Geometric coarsening for the nested-iteration initial guess.
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _coarsen_problem(val, free, cval, cfree):
     """A 2×2×2 block is free when all 8 children are free (the coarse domain never crosses a wall); otherwise it is
     fixed at the log-mean H of its fixed children (children beyond the array count as H = 0)."""
@@ -141,7 +141,7 @@ def _coarsen_problem(val, free, cval, cfree):
                 cval[ci, cj, ck] = m + math.log(t / n_fixed)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _prolong_log(cu, s, free):
     """s at fine free cells = log of the trilinear interpolant of coarse H = exp(cu), rescaled by the local max
     (−inf corners count as H = 0, so the guess falls towards walls); −inf where all 8 corners are −inf. Where the 8

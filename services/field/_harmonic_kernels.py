@@ -9,9 +9,6 @@ Fast solver notation (see harmonic.py for the method): `s` is a per-cell log sca
 the linear system w_i = Σ_j c_ij w_j with c_ij = exp(s_j − s_i) / 6. Its fine-level coefficients coef[i, j, k, d]
 are one contiguous record per cell in direction order d = (−x, +x, −y, +y, −z, +z); beta[i, j, k] (float32: it
 shapes the coarse correction, not the fixed point) is each cell's aggregation weight into its 2×2×2 parent.
-
-The kernels release the GIL (here and in the guess, Galerkin and Dijkstra kernels): a field the field service
-builds on a worker thread while flying must not hold up the direction queries of the flight.
 """
 from __future__ import annotations
 
@@ -38,7 +35,7 @@ def _log_mean6(a0, a1, a2, a3, a4, a5):
     return m + math.log(t) - LOG6
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _reference_sweep(u, free):
     """One in-place lexicographic Gauss-Seidel sweep u_i ← logsumexp(u_nb) − log 6 (ix slowest). Returns max |Δu|
     (inf while a voxel first becomes finite)."""
@@ -60,7 +57,7 @@ def _reference_sweep(u, free):
     return max_du
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _log_residual(u, free):
     """max over free voxels with H > 0 of |H_i − mean(H_nb)| / H_i = |expm1(log mean(H_nb) − u_i)|."""
     nx, ny, nz = u.shape
@@ -81,7 +78,7 @@ def _log_residual(u, free):
 # ---------------------------------------------------------------------------------------------------------------
 # Fine level of the fast solver.
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fine_coefficients(s, live, coef):
     """coef[i, j, k, d] = exp(s_nb(d) − s_i) / 6 for live cells (0 towards H = 0 neighbours), 0 elsewhere. Each face
     factor is computed once; its reciprocal serves the opposite cell (c_ij c_ji = 1/36)."""
@@ -128,7 +125,7 @@ def _log_value(s, w, i, j, k):
     return s[i, j, k] + math.log(w[i, j, k]) if w[i, j, k] > 0.0 else NEG_INF
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fold_into_scale(s, w, coef, live, i, j, k):
     """Gauss-Seidel update of one live cell done in log space, s_i = log mean(H_nb), w_i = 1, and the 6 + 6
     coefficients involving it recomputed: exact at any magnitude, where w itself would overflow or underflow."""
@@ -148,7 +145,7 @@ def _fold_into_scale(s, w, coef, live, i, j, k):
             coef[ni, nj, nk, d ^ 1] = math.exp(si - sn) / 6.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fine_smooth(s, w, coef, live, nsweeps, first_octant):
     """Lexicographic Gauss-Seidel sweeps w_i ← Σ c_ij w_j in the orderings _OCTANTS[first_octant], [+1], …: a sweep
     carries information the whole length of a corridor segment running its way (red-black ordering moves it two
@@ -172,7 +169,7 @@ def _fine_smooth(s, w, coef, live, nsweeps, first_octant):
     return folded
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fine_residual(w, coef, beta, live, f_coarse):
     """Relative residual r_i = (Σ c_ij w_j − w_i) / w_i of every live cell, restricted into f_coarse[parent] +=
     beta_i r_i (f_coarse must be zeroed by the caller, and may be a dummy (1,1,1) array when there is no coarse
@@ -199,7 +196,7 @@ def _fine_residual(w, coef, beta, live, f_coarse):
     return r_max, r_sum, w_min, w_max
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _fine_prolong(e_coarse, w, live, alpha, lo, hi):
     """Relative coarse correction: w_i ← w_i · clip(1 + alpha · e_parent, lo, hi)."""
     nx, ny, nz = w.shape
@@ -211,7 +208,7 @@ def _fine_prolong(e_coarse, w, live, alpha, lo, hi):
                     w[i, j, k] *= min(max(factor, lo), hi)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def _recenter(s, w, live):
     """Fold the solved relative factor into the scale: s ← s + log w, w ← 1 on live cells."""
     nx, ny, nz = s.shape

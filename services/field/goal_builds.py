@@ -34,11 +34,14 @@ _SAME_GOAL_TOL_M = 1e-9
 
 class GoalFieldBuilder:
     """Builds fields for new goals over `scene`, of the kind and grid of the base fields in `served` (id → Field),
-    and hands each new one to `serve(field_id, field)` before it answers."""
+    with `build` (`build_field`'s signature; the service's runs in a child process, `build_process.py`), and hands
+    each new one to `serve(field_id, field)` before it answers."""
 
     def __init__(self, scene: Scene | None, served: Callable[[], dict[str, Field]],
-                 serve: Callable[[str, Field], None], counters: EventCounter, map_state: MapState | None = None):
+                 serve: Callable[[str, Field], None], counters: EventCounter, map_state: MapState | None = None,
+                 build: Callable[..., Field] = build_field):
         self._scene, self._served, self._serve, self._counters = scene, served, serve, counters
+        self._build_field = build
         self.map = map_state if map_state is not None or scene is None else MapState(scene)
         # new id → (base id, goal center, radius, map version)
         self._built: dict[str, tuple[str, np.ndarray, float, int]] = {}
@@ -50,7 +53,7 @@ class GoalFieldBuilder:
         if self._scene is None:
             return
         for method, h in {(f.method, f.h) for f in self._served().values()}:
-            build_field(self._scene, method, resolution=2.0 * h)
+            self._build_field(self._scene, method, resolution=2.0 * h)
 
     def handle(self, payload: bytes, base_id: str) -> bytes:
         """FieldBuild bytes asking to build from `base_id` (the key's field) → FieldBuilt bytes."""
@@ -87,7 +90,7 @@ class GoalFieldBuilder:
                 return field_id, True
         if len(self._built) >= MAX_BUILT_FIELDS:
             raise InputError("field service", len(self._built), f"serves {MAX_BUILT_FIELDS} built fields already")
-        field = build_field(dataclasses.replace(scene, goal=goal), base.method, resolution=base.h)
+        field = self._build_field(dataclasses.replace(scene, goal=goal), base.method, resolution=base.h)
         field = dataclasses.replace(field, meta={**field.meta, "map_version": version, "base_field": base_id})
         field_id = f"{base_id}-g{len(self._built) + 1}" + (f"-m{version}" if version else "")
         self._serve(field_id, field)
