@@ -13,7 +13,7 @@ goal, from wall-clock stamps of one host:
 - request → first accepted plan: the sum, the figure the target is about (≤ 1.0 s on 2 cores);
 - the same field built cold offline afterwards (`build_field`), which is what the service's build costs.
 
-Map changes (a second flight): N times, a box appears 0.7 m ahead of the vehicle across its heading (inside the
+Map changes (a second flight): N times, a box appears 1.0 m ahead of the vehicle across its heading (inside the
 executing reference, beyond the braking distance), through `hfmpc map`'s own functions on an operator session, and
 is removed once the planner flies the field of its map. Per box, from wall-clock stamps of one host (arrival at
 the benchmark's subscriber):
@@ -61,7 +61,7 @@ VEHICLE = "cf1"
 GOALS = ((1.4, -1.2, 1.2), (-1.2, 1.2, 1.0), (1.2, 0.2, 0.8))
 TARGET_S = 1.0
 ENFORCING_TARGET_S = 0.1
-BOX_AHEAD_M = 0.7
+BOX_AHEAD_M = 1.0
 STRUCTURED_BOX = (np.array([4.0, -1.0, 0.0]), np.array([4.3, 1.0, 2.0]))     # one wall-like box, h = 0.08
 
 

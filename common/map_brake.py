@@ -47,41 +47,60 @@ class Recheck:
     tried: int              # braking starts examined
 
 
+@dataclass(frozen=True)
+class BrakeChoice:
+    """`earliest_brake`'s answer, in reference seconds: `safe` (nothing to change), or the braking start `t_s`
+    (None: at rest already) with the reference state there, and whether its path is certified."""
+    safe: bool
+    t_s: float | None
+    state: np.ndarray | None
+    certified: bool
+    margin_m: float
+    tried: int
+
+
+def earliest_brake(reference: ExecutingReference, now_s: float, grid_t0_s: float, dt_s: float,
+                   geometry: ValidatorGeometry, config: ValidatorConfig = ValidatorConfig()) -> BrakeChoice:
+    """The module docstring's search on `reference` at `now_s`, braking starts on the grid `grid_t0_s + k dt_s`."""
+    start_s, rest_s = max(now_s, reference.start_s), reference.rest_s
+    if rest_s <= start_s + BRAKE_LEAD_S:        # at rest by the time a brake could start: nothing to brake
+        hold = at_rest(reference.hold_position_m)
+        margin, violated = path_clearance(Segments(np.array([start_s]), np.array([BRAKE_STAGE_S]), hold[None, :],
+                                                   np.zeros((1, 3))), geometry, config)
+        return BrakeChoice(not violated, None, None, not violated, margin, 0)
+    margin, violated = path_clearance(reference.segments(start_s, rest_s), geometry, config)
+    if not violated:
+        return BrakeChoice(True, None, None, True, margin, 0)
+    first = max(math.ceil((now_s + BRAKE_LEAD_S - grid_t0_s) / dt_s - 1e-9), 0)
+    last = max(math.floor((rest_s - grid_t0_s) / dt_s + 1e-9), first)
+    worst = -math.inf
+    for tried, k in enumerate(range(first, last + 1), 1):
+        t_b = grid_t0_s + k * dt_s
+        state = reference.state_at(t_b)
+        tail = braking_tail(state, config.braking)
+        margin, violated = _brake_path_clearance(reference, start_s, t_b, tail, geometry, config)
+        if not violated and tail.within_limits:
+            return BrakeChoice(False, t_b, state, True, margin, tried)
+        if tried == 1:
+            worst = margin
+    t_b = grid_t0_s + first * dt_s
+    return BrakeChoice(False, t_b, reference.state_at(t_b), False, worst, last + 1 - first)
+
+
 def recheck(reference: ExecutingReference, now_ns: int, geometry: ValidatorGeometry, *, map_version: int,
             config: ValidatorConfig = ValidatorConfig()) -> Recheck:
     """Recheck `reference` (the validator's) against `geometry` at wall time `now_ns` (module docstring)."""
     latest = reference.latest
     if latest is None or reference.rest_s is None:
         return Recheck(True, None, True, math.inf, 0)
-    now_s = reference.seconds(now_ns)
-    start_s, rest_s = max(now_s, reference.start_s), reference.rest_s
-    if rest_s <= start_s + BRAKE_LEAD_S:        # at rest by the time a brake could start: nothing to brake
-        hold = at_rest(reference.hold_position_m)
-        margin, violated = path_clearance(Segments(np.array([start_s]), np.array([BRAKE_STAGE_S]), hold[None, :],
-                                                   np.zeros((1, 3))), geometry, config)
-        return Recheck(not violated, None, not violated, margin, 0)
-    margin, violated = path_clearance(reference.segments(start_s, rest_s), geometry, config)
-    if not violated:
-        return Recheck(True, None, True, margin, 0)
+    choice = earliest_brake(reference, reference.seconds(now_ns), latest.t0_s, latest.dt_s, geometry, config)
+    if choice.t_s is None:
+        return Recheck(choice.safe, None, choice.certified, choice.margin_m, 0)
     dt_ns = round(latest.dt_s * 1e9)
-    lead_ns = now_ns + round(BRAKE_LEAD_S * 1e9)
-    first = max(-(-(lead_ns - latest.t0_ns) // dt_ns), 0)
-    last = max(int((reference.epoch_ns + rest_s * 1e9 - latest.t0_ns) // dt_ns), first)
-    starts = [latest.t0_ns + k * dt_ns for k in range(first, last + 1)]
-    worst = -math.inf
-    for tried, t_b_ns in enumerate(starts, 1):
-        t_b = reference.seconds(t_b_ns)
-        state = reference.state_at(t_b)
-        tail = braking_tail(state, config.braking)
-        margin, violated = _brake_path_clearance(reference, start_s, t_b, tail, geometry, config)
-        if not violated and tail.within_limits:
-            return Recheck(False, braking_plan(state, tail, reference.epoch_ns, t_b_ns, latest.method, map_version),
-                           True, margin, tried)
-        if tried == 1:
-            worst = margin
-    state = reference.state_at(reference.seconds(starts[0]))
-    return Recheck(False, braking_plan(state, braking_tail(state, config.braking), reference.epoch_ns, starts[0],
-                                       latest.method, map_version), False, worst, len(starts))
+    t_b_ns = latest.t0_ns + round((choice.t_s - latest.t0_s) / latest.dt_s) * dt_ns
+    plan = braking_plan(choice.state, braking_tail(choice.state, config.braking), reference.epoch_ns, t_b_ns,
+                        latest.method, map_version)
+    return Recheck(False, plan, choice.certified, choice.margin_m, choice.tried)
 
 
 def _brake_path_clearance(reference: ExecutingReference, start_s: float, t_b: float, tail: BrakingTail,

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--field", help="field file for hf/dijkstra (default: built in memory from the scene)")
     parser.add_argument("--json", required=True, metavar="OUT")
     parser.add_argument("--traj", metavar="OUT.npz")
+    parser.add_argument("--events", metavar="EVENTS.toml",
+                        help="timed goal changes and box adds/removes (hf and dijkstra; docs/reference.md)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--method", args.method, f"must be one of {', '.join(METHODS)}")
     if args.method == "ipc" and args.field is not None:
         raise InputError("--field", args.field, "Adapted IPC plans on the scene's own map; it takes no field")
+    if args.method == "ipc" and args.events is not None:
+        raise InputError("--events", args.events, "goal and map changes run with hf and dijkstra")
     start, start_index = _start_of(scene, args)
     progress = _progress_printer(scene.timeout_s)
     if args.method == "ipc":
@@ -51,8 +55,14 @@ def run(args: argparse.Namespace) -> int:
 
         field = _field_for(scene, args.method, args.field)
         build_domain(scene, field.h).require_in_omega(start, _start_name(start_index))
+        events = None
+        if args.events is not None:
+            from hfmpc.services.planner.events import load_events
+
+            events = load_events(args.events)
         result = run_episode(scene, field.directions, start, method=args.method, start_index=start_index,
-                             progress=progress)
+                             progress=progress, events=events,
+                             build=lambda changed: _build_for(changed, field).directions)
     print(file=sys.stderr)
     _write_json(args.json, result.report)
     if args.traj:
@@ -62,7 +72,23 @@ def run(args: argparse.Namespace) -> int:
           f"{r['outcome']} in {r['duration_s']:.2f} s, path {r['path_length_m']:.2f} m, clearance "
           f"{r['min_clearance_m']:.3f} m, RMS jerk {r['rms_jerk']:.3f}, rejected {r['rejected']}, "
           f"failed solves {r['failed_solves']}, QP median {r['qp_ms']['median']:.2f} ms")
+    for event in r.get("events", []):
+        print(f"  event at {event['t_s']:.2f} s: {event['kind']} {event.get('name', event.get('center_m'))}: "
+              f"{event['outcome']}{_event_details(event)}")
     return 0 if r["success"] else 1
+
+
+def _event_details(event: dict) -> str:
+    parts = []
+    if "brake" in event:
+        brake = event["brake"]
+        parts.append(f"braked{'' if brake['certified'] else ' (uncertified)'}, clearance {brake['clearance_m']:.3f} m")
+    field = event.get("field", {})
+    if "in_use_s" in field:
+        parts.append(f"field of map {field['map_version']} in use at {field['in_use_s']:.2f} s")
+    elif "outcome" in field:
+        parts.append(f"field {field['outcome']}")
+    return "; " + "; ".join(parts) if parts else ""
 
 
 def _start_name(start_index: int | None) -> str:
@@ -83,6 +109,13 @@ def _field_for(scene, method: str, path: str | None):
         raise InputError("--field", path, f"was built for another scene or version of it "
                                           f"({field.meta.get('scene_name')!r}); rebuild it")
     return field
+
+
+def _build_for(scene, like):
+    """The field of `like`'s kind and grid for a scene the events changed."""
+    from hfmpc.services.field.build import build_field
+
+    return build_field(scene, like.method, resolution=like.h)
 
 
 def _start_of(scene, args: argparse.Namespace):

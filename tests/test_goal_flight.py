@@ -4,19 +4,24 @@ without landing; the launcher ends the mission there. A goal outside the workspa
 and changes nothing. Asserted from the CLI's output, the log's summary and the planner's counters."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 
+from hfmpc.common.map_state import edited
 from hfmpc.common.messages import wall_clock_ns
+from hfmpc.services.map_cli import current_map, publish_map
 from hfmpc.services.stack_config import operator_flags
 from fault_rig import Recording, assert_flight_succeeded, fly
 
 pytestmark = pytest.mark.process
 
 NEW_GOAL = (1.4, -1.2, 1.2)
+CRATE = (np.array([0.0, -1.6, 0.0]), np.array([0.3, -1.0, 0.8]))      # on the way there, low enough to fly over
 OUTSIDE = (5.0, 5.0, 5.0)
 
 
@@ -32,11 +37,17 @@ def flight(tmp_path_factory):
 
     def new_goals(stack, watch, log) -> None:
         watch.flying_on_plans(0, 3)
+        log.notes["sent_ns"] = wall_clock_ns()
+        taken = []
+        goal = threading.Thread(target=lambda: taken.append(_goal(stack, NEW_GOAL)))
+        goal.start()
+        # A box appears while the new goal's field is built: the goal and the map change arrive together.
+        log.notes["box"] = publish_map(watch.session, edited(current_map(watch.session, 10.0),
+                                                             add=("crate", *CRATE)), 20.0)
+        goal.join()
+        log.notes["taken"] = (taken[0].returncode, taken[0].stderr)
         refused = _goal(stack, OUTSIDE)
         log.notes["refused"] = (refused.returncode, refused.stderr)
-        log.notes["sent_ns"] = wall_clock_ns()
-        taken = _goal(stack, NEW_GOAL)
-        log.notes["taken"] = (taken.returncode, taken.stderr)
 
     return fly(log_dir, new_goals)
 
@@ -44,13 +55,23 @@ def flight(tmp_path_factory):
 def test_the_new_goal_is_reached_without_landing_and_ends_the_mission(flight):
     code, err = flight.notes["taken"]
     assert code == 0, err
-    assert "field 'main-g1' serves the goal" in err and "the planner flies to [1.4, -1.2, 1.2]" in err
+    # built on the map with or without the crate, whichever the field service held first
+    assert re.search(r"field 'main-g\d(-m1)?' serves the goal", err) and "the planner flies to [1.4, -1.2, 1.2]" in err
     assert_flight_succeeded(flight)
     goals = flight.summary["goals"]
     assert [g["center_m"] for g in goals] == [[1.4, 1.4, 1.0], list(NEW_GOAL)]
     assert goals[0]["reached_s"] is None and goals[1]["reached_s"] > goals[1]["sent_s"] > 0
     final = np.array(flight.summary["landing"]["final_position_m"])
     assert np.linalg.norm(final[:2] - np.array(NEW_GOAL[:2])) < 0.3
+
+
+def test_a_box_sent_with_the_goal_is_flown_around_on_the_new_goals_field(flight):
+    assert flight.notes["box"] is True
+    assert flight.summary["map_versions"][0]["boxes"] == {"crate": [list(CRATE[0]), list(CRATE[1])]}
+    rec = Recording(flight.mcap)
+    counters = rec.statuses("planner")[-1].counters
+    assert counters["map_updates"] == 1 and counters["field_switches"] >= 1
+    assert rec.accepted[-1][1].map_version == 1         # the last plans were made on the map with the crate
 
 
 def test_the_planner_abandoned_the_first_goal_for_the_new_one(flight):

@@ -3,7 +3,7 @@
    that no braking clears the box, and the vehicle stops (never a silent collision);
 2. the box is removed (`remove-box`): the planner flies the field rebuilt on the new map and goes on;
 3. a wall appears across the path 1.5 m ahead: the vehicle flies around it to the goal, on the field rebuilt for
-   it.
+   it; a goal naming the field of an older map version is refused as stale meanwhile.
 The boxes appear through the functions of `hfmpc map` on the test's own session (placed from the newest setpoint
 a few milliseconds before they are sent); the removal runs the CLI itself, a real process.
 Asserted from the CLI's output, the MCAP log (an independent reader) and the services' counters."""
@@ -19,7 +19,8 @@ from hfmpc.common.braking import braking_tail
 from hfmpc.common.dynamics import step
 from hfmpc.common.geometry import box_distances
 from hfmpc.common.map_brake import BRAKE_PLAN_ID_BASE
-from hfmpc.common.messages import wall_clock_ns
+from hfmpc.common.messages import Goal, encode, wall_clock_ns
+from hfmpc.common.topics import render
 from hfmpc.common.scene import load_scene
 from hfmpc.services.field.fieldfile import load_field
 from hfmpc.common.map_state import edited
@@ -115,6 +116,14 @@ def flight(tmp_path_factory):
             return thin_wall(center, path[-1] - path[-5])
 
         log.notes["wall"] = add_box(watch, "wall", wall_ahead)
+        watch.wait(lambda: watch.counter("planner", "field_switches") >= 3, "the field around the wall")
+        # A goal naming the field of map version 1 while version 3 is in use: refused as stale.
+        publisher = watch.session.declare_publisher(render("goal", vehicle=stack.config.vehicle))
+        scene = load_scene(ARENA)
+        publisher.put(encode(Goal(stamp_ns=wall_clock_ns(), seq=1, center_m=scene.goal.center,
+                                  radius_m=scene.goal.radius, field_id="main-g1-m1")))
+        watch.wait(lambda: watch.counter("planner", "goals_rejected") >= 1, "the stale goal refused")
+        publisher.undeclare()
 
     return fly(log_dir, map_changes)
 
@@ -142,7 +151,8 @@ def test_plans_after_the_wall_avoid_it_and_are_made_on_its_map(flight):
     after = [p for t, p in rec.accepted if t > sent_ns + 200_000_000]
     assert after and after[-1].map_version == 3
     counters = rec.statuses("planner")[-1].counters
-    assert counters["map_updates"] == 3 and counters["field_switches"] == 3 and counters["fields_stale"] == 0
+    assert counters["map_updates"] == 3 and counters["field_switches"] == 3
+    assert counters["fields_stale"] == 1 and counters["goals_rejected"] == 1 and counters["goals"] == 0
     validator = rec.statuses("validator")[-1].counters
     assert validator["map_updates"] == 3 and validator["map_brakes"] == 1     # only for the close box
 

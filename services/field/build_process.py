@@ -16,18 +16,18 @@ import multiprocessing
 import os
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.runtime import BACKGROUND_NICE
 from hfmpc.common.scene import Scene
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import Field
 
-BUILD_NICE = 10     # the child's nice value: the flight's processes come first
 _POLL_S = 0.1       # how often a waiting build looks whether the service stops
 
 
 def _lower_priority() -> None:
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        os.setpriority(os.PRIO_PROCESS, 0, BUILD_NICE)
+        os.setpriority(os.PRIO_PROCESS, 0, BACKGROUND_NICE)
     except OSError:
         pass        # builds at the inherited priority: slower for the others, still correct
 

@@ -7,6 +7,10 @@ stages the planner produced and the validator accepted, so every metric is compu
 certified. When a candidate is rejected (or the QP fails) the vehicle keeps executing the future of the last
 accepted plan and, once that runs out, its braking tail and then the hold where the tail ends; planning goes on
 from there.
+
+With events (`hfmpc sim --events`), goals and boxes change at their times (`episode_updates.py`): the planner and
+the validator are made again on the scene they change to, a collision is judged against the boxes standing, and
+the report gains `events` (each with its outcome) and `map_versions`.
 """
 from __future__ import annotations
 
@@ -27,6 +31,8 @@ from hfmpc.common.scene import Scene
 from hfmpc.common.trajectory import Segments
 from hfmpc.services.planner.config import PlannerConfig
 from hfmpc.services.planner.core import PlannerCore, aligned_previous
+from hfmpc.services.planner.episode_updates import EpisodeUpdates, FieldBuilder
+from hfmpc.services.planner.events import Events
 from hfmpc.common.validate import ValidatorConfig, ValidatorGeometry, validate
 
 DirectionsFn = Callable[[np.ndarray], np.ndarray]
@@ -55,18 +61,22 @@ class EpisodeResult:
 
 def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *, method: str,
                 start_index: int | None = None, config: EpisodeConfig = EpisodeConfig(),
-                progress: Callable[[float], None] | None = None) -> EpisodeResult:
-    """Fly from `start` (at rest) to the scene's goal with the given direction provider."""
+                progress: Callable[[float], None] | None = None, events: Events | None = None,
+                build: FieldBuilder | None = None) -> EpisodeResult:
+    """Fly from `start` (at rest) to the scene's goal with the given direction provider; with `events`, the goal
+    and map changes they hold, the fields of the changed scenes made by `build`."""
     start = checked_start(start)
+    if events is not None and build is None:
+        raise InputError("build", None, "events need a field builder for the changed scenes")
     pc = config.planner
     timeout_s = scene.timeout_s if config.timeout_s is None else float(config.timeout_s)
     n, dt, commit = pc.horizon_stages, pc.dt_s, pc.committed_stages
     cycle_s = commit * dt
     core = PlannerCore(pc, config.limits, scene)
     geometry = ValidatorGeometry.from_scene(scene)
-    clearance_geometry = dict(obstacles_lo=scene.obstacles_lo, obstacles_hi=scene.obstacles_hi,
-                              workspace_min=scene.workspace_min, workspace_max=scene.workspace_max,
-                              body_radius_m=scene.vehicle.body_radius)
+    clearance_geometry = _clearance_geometry(scene)
+    updates = None if events is None else EpisodeUpdates(scene, events, build, directions_fn, dt, config.validator)
+    goal_scene = scene
     reference = ExecutingReference(braking=BrakingConfig(config.limits))     # in episode seconds
     x, t = np.concatenate([start, np.zeros(6)]), 0.0
     applied_jerk = np.zeros(3)
@@ -76,6 +86,10 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
     outcome = "timeout"
     for cycle in range(1, int(math.ceil(timeout_s / cycle_s)) + 1):
         counts["cycles"] = cycle
+        if updates is not None and updates.advance(t, reference):
+            core = PlannerCore(pc, config.limits, updates.planning_scene)
+            geometry, goal_scene, directions_fn = updates.geometry, updates.goal_scene, updates.directions
+            clearance_geometry = _clearance_geometry(updates.present_scene)
         tic = time.perf_counter()
         # The nominal is the executing plan's future aligned so that the core's shift by `commit` lands on x.
         # An executing plan used up exactly to its end leaves no future to shift: plan from a cold nominal.
@@ -106,16 +120,26 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
         if min_clearance_m(piece, **clearance_geometry) < 0.0:
             outcome = "collision"
             break
-        if _dwell_possible(x, scene) and _succeeded(segments, scene, config.success):
+        if _dwell_possible(x, goal_scene) and _succeeded(segments, goal_scene, config.success):
             outcome = "success"
             break
 
     if not segments:
         raise InputError("start", start.tolist(), f"no plan could be made from it ({outcome})")
     traj = Segments.concatenate(segments)
-    report = episode_report(scene, traj, config.success, method=method, start_index=start_index, start=start,
+    report = episode_report(goal_scene, traj, config.success, method=method, start_index=start_index, start=start,
                             outcome=outcome, counts=counts, log=log)
+    if updates is not None:
+        report["events"] = updates.log
+        report["map_versions"] = [e["map_version"] for e in updates.log if "map_version" in e]
+        report["collision"] = report["collision"] or outcome == "collision"
+        report["success"] = report["success"] and outcome != "collision"
     return EpisodeResult(report, traj, {**log.arrays(), "accepted": np.array(log.accepted)})
+
+
+def _clearance_geometry(scene: Scene) -> dict:
+    return dict(obstacles_lo=scene.obstacles_lo, obstacles_hi=scene.obstacles_hi, workspace_min=scene.workspace_min,
+                workspace_max=scene.workspace_max, body_radius_m=scene.vehicle.body_radius)
 
 
 @dataclass

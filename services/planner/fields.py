@@ -12,8 +12,10 @@ import numpy as np
 from hfmpc.common.counters import EventCounter
 from hfmpc.common.errors import InputError
 from hfmpc.common.field_client import FieldClient, FieldQueryError
+from hfmpc.common.map_client import fetch_map
 from hfmpc.common.messages import FieldBuild, FieldBuilt, FieldInfo, Goal, decode, encode
 from hfmpc.common.topics import field_build_key
+from hfmpc.services.planner.goals import field_map_version
 from hfmpc.services.planner.node import PlannerNode
 
 if TYPE_CHECKING:
@@ -73,6 +75,8 @@ class PlannerFields:
             except (FieldQueryError, InputError) as exc:    # no answer, or an id that is no key: the node refuses it
                 self._log.warning("goal field %r: %s", goal.field_id, exc)
                 info = None
+            if info is not None:
+                self._catch_up_map(info)
             try:
                 self._node.on_goal(goal, info)
             except InputError as exc:
@@ -80,6 +84,19 @@ class PlannerFields:
                 continue
             self._log.info("new goal %s r=%.2f guided by field %r", goal.center_m.tolist(), goal.radius_m,
                            goal.field_id)
+
+    def _catch_up_map(self, info: FieldInfo) -> None:
+        """A goal's field built on a map version this planner has not received yet (the update is on its way, or
+        was lost): ask the field service for its map before judging the goal."""
+        try:
+            version = field_map_version(info)
+        except InputError:
+            return      # the node refuses the field
+        if version <= self._node.map.version:
+            return
+        update = fetch_map(self._session, GOAL_INFO_TIMEOUT_S)
+        if update is not None and self._node.on_map(update):
+            self._log.info("map version %d from the field service, for a goal's field", update.map_version)
 
     def ask_field_version(self) -> None:
         """While the node wants the field of its goal on a newer map, ask the field service to build it, one
