@@ -18,7 +18,7 @@ from foxglove.messages import (ArrowPrimitive, Color, CubePrimitive, Duration, K
 
 from hfmpc.common import trajectory
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import Goal, Pose, Trajectory
+from hfmpc.common.messages import Goal, MapUpdate, Pose, Trajectory
 from hfmpc.common.scene import Scene
 
 FRAME_ID = "world"
@@ -26,6 +26,7 @@ IDENTITY_XYZW = (0.0, 0.0, 0.0, 1.0)
 _MAX_TIMESTAMP_S = 2 ** 32     # foxglove Timestamp seconds are uint32
 
 OBSTACLE_RGBA = (0.55, 0.55, 0.6, 0.8)
+ADDED_RGBA = (0.69, 0.36, 0.84, 0.7)        # boxes that appeared while flying (hfmpc map)
 WORKSPACE_RGBA = (0.2, 0.2, 0.2, 1.0)
 GOAL_RGBA = (0.1, 0.8, 0.2, 0.5)
 PLANNED_RGBA = (0.1, 0.4, 1.0, 1.0)
@@ -129,6 +130,14 @@ def scene_entities(scene: Scene, stamp_ns: int) -> list[SceneEntity]:
         entity("workspace", stamp_ns, lines=[edges]),
         entity("goal", stamp_ns, spheres=[goal_sphere(scene.goal.center, scene.goal.radius)]),
     ]
+
+
+def added_boxes_entity(update: MapUpdate, stamp_ns: int) -> SceneEntity:
+    """`added_boxes`: a cube per box the map version `update` holds beyond the scene's."""
+    cubes = [CubePrimitive(pose=pose((lo + hi) / 2.0), size=vector3(hi - lo), color=color(ADDED_RGBA))
+             for lo, hi in zip(update.min_m, update.max_m)]
+    return entity("added_boxes", stamp_ns, cubes=cubes,
+                  metadata={"map_version": str(update.map_version), "boxes": ", ".join(update.names)})
 
 
 def goal_entity(goal: Goal) -> SceneEntity:

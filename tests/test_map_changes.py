@@ -282,3 +282,12 @@ def test_a_reference_at_rest_is_not_braked_again_and_a_hold_inside_a_new_box_is_
     assert node.on_map(update(2, {"far": BOX_FAR, "here": around}), rest_ns) is None
     assert "holds inside the new obstacles" in node.fault and counters.get("map_holds_inside") == 1
     assert counters.get("map_brakes") == 0
+
+
+def test_the_live_view_draws_the_newest_maps_boxes():
+    from hfmpc.services.viz.live import LiveView
+
+    view = LiveView("cf1", "main")
+    [out] = view.on_message("map_update", None, update(2, {"crate": BOX_AHEAD, "shelf": BOX_FAR}), EPOCH_NS)
+    assert (out.stream, out.key, out.latched) == ("scene", "added_boxes", True)
+    assert view.on_message("map_update", None, update(1, {"old": BOX_FAR}), EPOCH_NS) == []

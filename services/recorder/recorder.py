@@ -29,7 +29,7 @@ from hfmpc.common.envelope import EnvelopeConfig, check_values, warm_up_value_ch
 from hfmpc.common.errors import InputError
 from hfmpc.common.mcap_log import (JSON_ENCODING, JSON_SCHEMA_ENCODING, LIVELINESS_SCHEMA, LIVELINESS_TOPIC,
                                    PROTOBUF_ENCODING, RAW_ENCODING, VIZ_SCENE_TOPIC, schema_name, viz_topic)
-from hfmpc.common.messages import Goal, Message, Pose, Trajectory, decode
+from hfmpc.common.messages import Goal, MapUpdate, Message, Pose, Trajectory, decode
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import Topic, parse
 from hfmpc.common import viz_scene as viz
@@ -96,6 +96,7 @@ class McapRecorder:
         self._viz = viz_config
         self._clock = clock
         self._log = log or logging.getLogger("hfmpc.recorder")
+        self._map_version = 0
         try:
             self._file = open(self.path, "wb")
         except OSError as exc:
@@ -316,6 +317,10 @@ class McapRecorder:
                           viz.scene_update([viz.planned_path_entity(msg, self._viz)]))
         elif isinstance(msg, Goal):
             self._add_viz(viz_topic(vehicle, "goal"), log_time_ns, msg, viz.scene_update([viz.goal_entity(msg)]))
+        elif isinstance(msg, MapUpdate) and msg.map_version > self._map_version:
+            self._map_version = msg.map_version     # the boxes of the newest version, beside the scene's
+            self._add_viz(VIZ_SCENE_TOPIC, log_time_ns, msg,
+                          viz.scene_update([viz.added_boxes_entity(msg, log_time_ns)]))
 
     def _add_viz(self, topic: str, log_time_ns: int, source: Message, message: Any) -> None:
         self._add_protobuf(topic, log_time_ns, source.stamp_ns, message)

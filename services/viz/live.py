@@ -14,7 +14,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hfmpc.common.errors import InputError
-from hfmpc.common.messages import FieldInfo, Goal, Message, Pose, Setpoint, Status, Trajectory, Verdict
+from hfmpc.common.messages import (FieldInfo, Goal, MapUpdate, Message, Pose, Setpoint, Status, Trajectory,
+                                   Verdict)
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import validate_id, validate_vehicle
 from hfmpc.common import viz_scene as viz
@@ -60,6 +61,7 @@ class LiveView:
         self.vehicle = validate_vehicle(vehicle)
         self.field_id = validate_id("field_id", field_id)
         self._scene = scene
+        self._map_version = 0
         self._viz = viz_config
         self._slice = slice_config
         self._executed = viz.ExecutedPath(viz_config)
@@ -83,6 +85,7 @@ class LiveView:
         key's service id for `status`."""
         handler = {"pose": self._pose, "candidate": self._candidate_plan, "verdict": self._verdict,
                    "accepted": self._accepted, "setpoint": self._setpoint, "goal": self._goal,
+                   "map_update": self._map,
                    "status": lambda m, t: self._status(m, t, service)}.get(topic_name)
         if handler is None:
             raise InputError("topic_name", topic_name, "not a topic the viz shows")
@@ -132,6 +135,14 @@ class LiveView:
             self._domain = None         # another field: its extent is asked for again
         entity = viz.goal_entity(goal)
         return [Output("goal", "goal", viz.scene_update([entity]), receive_ns, True)]
+
+    def _map(self, update: MapUpdate, receive_ns: int) -> list[Output]:
+        """The boxes added while flying, as of the newest map version (an older one changes nothing)."""
+        if update.map_version <= self._map_version:
+            return []
+        self._map_version = update.map_version
+        entity = viz.added_boxes_entity(update, receive_ns)
+        return [Output("scene", "added_boxes", viz.scene_update([entity]), receive_ns, True)]
 
     def _status(self, status: Status, receive_ns: int, service: str | None) -> list[Output | Problem]:
         if service is None:

@@ -30,11 +30,12 @@ from mcap.stream_reader import StreamReader
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.log_arrays import PlanLog, PoseLog, accepted_plans, poses
-from hfmpc.common.mcap_log import is_complete
+from hfmpc.common.mcap_log import is_complete, messages_on
+from hfmpc.common.messages import MapUpdate
 from hfmpc.common.reference import reference_of
 from hfmpc.common.resources import scenes_dir
 from hfmpc.common.scene import Scene, load_scene
-from hfmpc.common.topics import DEFAULT_VEHICLE
+from hfmpc.common.topics import DEFAULT_VEHICLE, MAP_UPDATE_KEY
 from hfmpc.common.trajectory import Segments
 
 SCENE_METADATA = "hfmpc.scene"
@@ -50,6 +51,7 @@ PLANNED_COLOR = "#1a66ff"
 HORIZON_COLOR = "#9bb8f0"
 EXECUTED_COLOR = "#ff7300"
 GOAL_COLOR = "#1fcc33"
+ADDED_COLOR = "#b05cd6"      # boxes that appeared while flying (hfmpc map)
 TOP_RAW_ALPHA = 0.8
 SIDE_RAW_ALPHA = 0.3    # side projections stack many boxes: translucent, so that depth still shows
 
@@ -64,6 +66,7 @@ class FlightLog:
     poses: PoseLog
     plans: PlanLog
     reference: Segments | None      # the planned reference, seconds since t_ref_ns (None: no accepted plan)
+    added_boxes: tuple[tuple[str, np.ndarray, np.ndarray, int], ...] = ()  # (name, min, max, map version) appeared
 
     def pose_times_s(self) -> np.ndarray:
         return (self.poses.capture_ns - self.t_ref_ns) * 1e-9
@@ -133,7 +136,18 @@ def load_flight(mcap_path: str | os.PathLike, *, vehicle: str = DEFAULT_VEHICLE,
         raise InputError("mcap", str(path), f"{len(pose_log)} poses of vehicle {vehicle!r} recorded (need ≥ 2)")
     plans = accepted_plans(path, vehicle)
     t_ref_ns = int(min(pose_log.capture_ns.min(), plans.t0_ns.min() if len(plans) else pose_log.capture_ns.min()))
-    return FlightLog(scene, vehicle, t_ref_ns, pose_log, plans, reference_segments(plans, t_ref_ns))
+    return FlightLog(scene, vehicle, t_ref_ns, pose_log, plans, reference_segments(plans, t_ref_ns),
+                     added_boxes(path))
+
+
+def added_boxes(path: Path) -> tuple[tuple[str, np.ndarray, np.ndarray, int], ...]:
+    """Every box a recorded map version added, once, with the first version that held it."""
+    seen: dict[tuple, tuple[str, np.ndarray, np.ndarray, int]] = {}
+    for _t, update in messages_on(path, MAP_UPDATE_KEY, MapUpdate):
+        for i, name in enumerate(update.names):
+            key = (name, update.min_m[i].tobytes(), update.max_m[i].tobytes())
+            seen.setdefault(key, (name, update.min_m[i], update.max_m[i], update.map_version))
+    return tuple(seen.values())
 
 
 # ---------------------------------------------------------------------------------------------- geometry
@@ -199,6 +213,16 @@ def _draw_scene(ax: plt.Axes, scene: Scene, axes: tuple[int, int], raw_alpha: fl
     ax.set_ylabel("xyz"[j] + " [m]")
 
 
+def _draw_added(ax: plt.Axes, log: FlightLog, axes: tuple[int, int]) -> None:
+    i, j = axes
+    for name, lo, hi, version in log.added_boxes:
+        ax.add_patch(Rectangle(lo[[i, j]], *(hi[[i, j]] - lo[[i, j]]), facecolor=ADDED_COLOR, alpha=0.45,
+                               edgecolor=ADDED_COLOR, hatch="//"))
+        ax.add_patch(Polygon(rounded_rectangle(lo[[i, j]], hi[[i, j]], log.scene.vehicle.inflation), closed=True,
+                             fill=False, edgecolor=ADDED_COLOR, linestyle="--", linewidth=0.8))
+        ax.annotate(f"{name} (m{version})", (lo[i], hi[j]), fontsize=6, color=ADDED_COLOR)
+
+
 def _draw_paths(ax: plt.Axes, log: FlightLog, axes: tuple[int, int]) -> None:
     i, j = axes
     for plan in log.plans.messages:
@@ -218,6 +242,8 @@ def _legend_handles(ax: plt.Axes) -> None:
     extra = [Line2D([], [], color=HORIZON_COLOR, linewidth=0.8, label="plan horizons"),
              Line2D([], [], color=INFLATED_COLOR, linestyle="--", label="inflated (body + margin)"),
              Rectangle((0, 0), 1, 1, color=RAW_COLOR, label="raw obstacles")]
+    if any(isinstance(p, Rectangle) and p.get_hatch() == "//" for p in ax.patches):
+        extra.append(Rectangle((0, 0), 1, 1, color=ADDED_COLOR, alpha=0.45, label="appeared while flying"))
     handles, _labels = ax.get_legend_handles_labels()
     ax.legend(handles=handles + extra, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
 
@@ -225,6 +251,7 @@ def _legend_handles(ax: plt.Axes) -> None:
 def top_view(log: FlightLog, out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(9, 7))
     _draw_scene(ax, log.scene, _VIEWS["top"], TOP_RAW_ALPHA)
+    _draw_added(ax, log, _VIEWS["top"])
     _draw_paths(ax, log, _VIEWS["top"])
     _legend_handles(ax)
     ax.set_title(f"{log.scene.name}: top view (vehicle {log.vehicle}, {len(log.plans)} accepted plans)")
@@ -235,6 +262,7 @@ def side_view(log: FlightLog, out: Path) -> Path:
     fig, axes = plt.subplots(2, 1, figsize=(10, 7))
     for ax, view in zip(axes, ("side_xz", "side_yz")):
         _draw_scene(ax, log.scene, _VIEWS[view], SIDE_RAW_ALPHA)
+        _draw_added(ax, log, _VIEWS[view])
         _draw_paths(ax, log, _VIEWS[view])
     _legend_handles(axes[0])
     axes[0].set_title(f"{log.scene.name}: side views")

@@ -12,7 +12,7 @@ from hfmpc.common.field_client import FieldClient, FieldQueryError, FieldTimeout
 from hfmpc.common.messages import wall_clock_ns
 from hfmpc.common.runtime import ServiceContext
 from hfmpc.common.service_kit import STATUS_PERIOD_S, Inbox
-from hfmpc.common.topics import SERVICES, parse, render, status_key
+from hfmpc.common.topics import MAP_UPDATE_KEY, SERVICES, parse, render, status_key
 from hfmpc.services.viz.live import LiveView, Problem
 from hfmpc.services.viz.server import VizServer
 
@@ -25,7 +25,8 @@ _VEHICLE_TOPICS = ("pose", "candidate", "verdict", "accepted", "setpoint", "goal
 def subscribed_keys(vehicle: str) -> list[str]:
     """Every key the viz reads: exact keys, no wildcards (an ACL'd router delivers nothing to a subscription
     broader than the role may read)."""
-    return [render(name, vehicle=vehicle) for name in _VEHICLE_TOPICS] + [status_key(vehicle, s) for s in SERVICES]
+    return ([render(name, vehicle=vehicle) for name in _VEHICLE_TOPICS] + [status_key(vehicle, s) for s in SERVICES]
+            + [MAP_UPDATE_KEY])
 
 
 class Viz:
