@@ -93,13 +93,17 @@ def recheck(reference: ExecutingReference, now_ns: int, geometry: ValidatorGeome
     latest = reference.latest
     if latest is None or reference.rest_s is None:
         return Recheck(True, None, True, math.inf, 0)
-    choice = earliest_brake(reference, reference.seconds(now_ns), latest.t0_s, latest.dt_s, geometry, config)
+    # The reference counts from its first plan's epoch; the latest plan may be of a newer mission (a restarted
+    # planner): the grid is the latest plan's, placed on the reference's clock, and the plan is of its mission.
+    grid_t0_s = reference.seconds(latest.t0_ns)
+    choice = earliest_brake(reference, reference.seconds(now_ns), grid_t0_s, latest.dt_s, geometry, config)
     if choice.t_s is None:
         return Recheck(choice.safe, None, choice.certified, choice.margin_m, 0)
     dt_ns = round(latest.dt_s * 1e9)
-    t_b_ns = latest.t0_ns + round((choice.t_s - latest.t0_s) / latest.dt_s) * dt_ns
-    plan = braking_plan(choice.state, braking_tail(choice.state, config.braking), reference.epoch_ns, t_b_ns,
-                        latest.method, map_version)
+    t_b_ns = latest.t0_ns + round((choice.t_s - grid_t0_s) / latest.dt_s) * dt_ns
+    state = reference.state_at(reference.seconds(t_b_ns))
+    plan = braking_plan(state, braking_tail(state, config.braking), latest.epoch_ns, t_b_ns, latest.method,
+                        map_version)
     return Recheck(False, plan, choice.certified, choice.margin_m, choice.tried)
 
 

@@ -1,6 +1,7 @@
-"""Asking the field service which map version it holds (`hfmpc/map/current`): what a service started or restarted
-after a map change adopts, and what `hfmpc map` edits. Replies are decoded like every message (trusted for nothing
-but being a valid MapUpdate); the newest version among them wins."""
+"""Which map version the fleet holds (`hfmpc/map/current`): the field service, the planner and the validator each
+answer with the newest they adopted, so that one restarted after a map change adopts it again, and `hfmpc map`
+edits the newest any of them holds. Replies are decoded like every message (trusted for nothing but being a valid
+MapUpdate); the newest version among them wins."""
 from __future__ import annotations
 
 import logging
@@ -31,6 +32,18 @@ def fetch_map(session: zenoh.Session, timeout_s: float = MAP_FETCH_TIMEOUT_S) ->
         if newest is None or update.map_version > newest.map_version:
             newest = update
     return newest
+
+
+def serve_map(session: zenoh.Session, current: Callable[[], MapUpdate], counters, log: logging.Logger):
+    """Answer `hfmpc/map/current` with `current()` (on a worker thread, never in the Zenoh callback): (queryable,
+    worker), both to be closed by the caller."""
+    from hfmpc.common.messages import encode
+    from hfmpc.common.service_kit import QueryWorker
+
+    worker = QueryWorker(counters, log, capacity=8, name="map-current")
+    queryable = session.declare_queryable(MAP_CURRENT_KEY, worker.callback(MAP_CURRENT_KEY,
+                                                                          lambda _payload: encode(current())))
+    return queryable, worker
 
 
 def fetch_map_in_background(session: zenoh.Session, take: Callable[[MapUpdate], None], log: logging.Logger,

@@ -20,7 +20,7 @@ from hfmpc.common.scene import Scene
 from hfmpc.common.topics import validate_id
 from hfmpc.common.validate import ValidatorGeometry
 
-KEPT_VERSIONS = 8
+KEPT_VERSIONS = 64      # a few kB each: enough that the version in use is never forgotten while flying
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

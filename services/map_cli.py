@@ -2,8 +2,9 @@
 flags]: put a box in the room, or take one away, while the vehicle flies (docs/architecture.md, "Map changes"), as
 the operator.
 
-The field service says which map version it holds (`hfmpc/map/current`); the next version, with the box added or
-removed, is published on `hfmpc/map/update`, and the command waits until the field service holds it (exit 0).
+The field service, the planner and the validator say which map version they hold (`hfmpc/map/current`); the next
+version after the newest, with the box added or removed, is published on `hfmpc/map/update`, and the command waits
+until the newest map held is it (exit 0; another edit that took the same version first: exit 1, run it again).
 The validator enforces it from its next candidate, the planner avoids it and flies the field rebuilt on it. A name
 already on the map (or not on it, to remove), or a box whose max is not above its min: the reason, exit 2. No field
 service answering: one line, exit 2. A coordinate < 0 needs `--min=-1,0,0`.
@@ -50,15 +51,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def current_map(session: zenoh.Session, timeout_s: float) -> MapUpdate:
-    """The newest map version the field service holds; InputError when none answers within `timeout_s`."""
+    """The newest map version a service holds; InputError when none answers within `timeout_s`."""
     current = fetch_map(session, timeout_s)
     if current is None:
         raise InputError("--connect", "hfmpc/map/current", f"no field service answered within {timeout_s:g} s")
     return current
 
 
+def holds(held: MapUpdate, update: MapUpdate) -> bool:
+    """`held` (a version as new or newer) has `update`'s change: its added boxes as sent, its removed ones gone.
+    Two edits that took the same version number each find only one of them held."""
+    if held.map_version < update.map_version:
+        return False
+    boxes = {name: (held.min_m[i].tolist(), held.max_m[i].tolist()) for i, name in enumerate(held.names)}
+    for i, name in enumerate(update.names):
+        if name in update.added and boxes.get(name) != (update.min_m[i].tolist(), update.max_m[i].tolist()):
+            return False
+    return not any(name in boxes for name in update.removed)
+
+
 def publish_map(session: zenoh.Session, update: MapUpdate, timeout_s: float) -> bool:
-    """Publish `update` on `hfmpc/map/update`; whether the field service confirmed holding it within `timeout_s`."""
+    """Publish `update` on `hfmpc/map/update`; whether the fleet's newest map (`hfmpc/map/current`) holds its
+    change within `timeout_s`."""
     publisher = session.declare_publisher(MAP_UPDATE_KEY)
     try:
         deadline = time.monotonic() + timeout_s
@@ -67,8 +81,10 @@ def publish_map(session: zenoh.Session, update: MapUpdate, timeout_s: float) -> 
         publisher.put(encode(update))
         while time.monotonic() < deadline:
             held = fetch_map(session, min(1.0, max(deadline - time.monotonic(), 0.05)))
-            if held is not None and held.map_version >= update.map_version:
+            if held is not None and holds(held, update):
                 return True
+            if held is not None and held.map_version >= update.map_version:
+                return False        # another edit took the version: ours is not what the fleet holds
             time.sleep(0.02)
         return False
     finally:
@@ -87,8 +103,8 @@ def send(session: zenoh.Session, args: argparse.Namespace) -> int:
         print(f"map: version {update.map_version} ({change}; {len(update.names)} boxes added in all)",
               file=sys.stderr)
         return 0
-    print(f"map: version {update.map_version} sent ({change}), but the field service did not confirm it within "
-          f"{args.timeout:g} s", file=sys.stderr)
+    print(f"map: version {update.map_version} sent ({change}), but the fleet's map does not hold it (another edit "
+          f"took the version, or no service confirmed within {args.timeout:g} s): run it again", file=sys.stderr)
     return 1
 
 

@@ -21,6 +21,7 @@ from hfmpc.services.planner.events import load_events
 START = np.array([-1.5, -1.5, 0.5])
 WALL = ([-1.8, 0.95, 0.0], [-0.9, 1.05, 1.2])       # across the path, ~1.5 m ahead at t = 1.5 s
 CLOSE = ([-1.8, 0.1, 0.0], [-0.9, 0.3, 2.0])        # 0.23 m ahead at t = 2 s, inside the braking distance
+AHEAD = ([-1.8, 0.55, 0.0], [-0.9, 0.65, 2.0])      # inside the executing reference, beyond the braking distance
 NEW_GOAL = [1.4, -1.2, 1.2]
 
 
@@ -89,6 +90,13 @@ def test_a_box_inside_the_braking_distance_brakes_at_once_and_reports_it(tmp_pat
     assert brake["certified"] is False and brake["clearance_m"] < 0.0
     assert 2.0 < brake["t_s"] <= 2.0 + 0.03 + 0.05         # the first stage start after the lead
     assert report["outcome"] == "collision" and report["collision"] and not report["success"]
+
+
+def test_a_box_across_the_executing_reference_is_braked_for_certified_and_flown_around(tmp_path, scene, field):
+    report = fly(scene, field, load_events(events_file(tmp_path, box_event(2.0, "mid", AHEAD)))).report
+    brake = report["events"][0]["brake"]
+    assert brake["certified"] is True and brake["clearance_m"] > 0.0
+    assert report["success"] and not report["collision"], report
 
 
 def test_a_goal_and_a_box_together_reach_the_new_goal(tmp_path, scene, field):

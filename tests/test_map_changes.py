@@ -291,3 +291,36 @@ def test_the_live_view_draws_the_newest_maps_boxes():
     [out] = view.on_message("map_update", None, update(2, {"crate": BOX_AHEAD, "shelf": BOX_FAR}), EPOCH_NS)
     assert (out.stream, out.key, out.latched) == ("scene", "added_boxes", True)
     assert view.on_message("map_update", None, update(1, {"old": BOX_FAR}), EPOCH_NS) == []
+
+
+def test_an_edit_counts_as_held_only_with_its_own_change():
+    from hfmpc.services.map_cli import holds
+
+    ours = update(3, {"crate": BOX_AHEAD}, added=("crate",))
+    theirs = update(3, {"shelf": BOX_FAR}, added=("shelf",))
+    assert holds(ours, ours) and not holds(theirs, ours)
+    later = update(4, {"crate": BOX_AHEAD, "shelf": BOX_FAR}, added=("shelf",))
+    assert holds(later, ours)
+    gone = update(5, {"shelf": BOX_FAR}, removed=("crate",))
+    assert holds(gone, gone) and not holds(later, gone) and not holds(ours, later)
+
+
+def test_the_braking_plan_is_on_the_latest_plans_mission_after_a_planner_restart(scene):
+    from hfmpc.common.reference import plan_state_at
+
+    reference = flying_reference()
+    restart_ns = EPOCH_NS + 700_000_000 + 13_000_000         # a new mission epoch, off the old stage grid
+    state = reference.state_at(reference.seconds(restart_ns))
+    restarted = Trajectory(stamp_ns=restart_ns, seq=0, plan_id=restart_ns, epoch_ns=restart_ns, t0_ns=restart_ns,
+                           dt_s=DT_S, x0=state, jerk_mps3=np.zeros((12, 3)), committed_stages=2, method="hf",
+                           solve_ms=0.1, x0_source="measured")
+    reference.accept(restarted)
+    shifted = (tuple(np.add(BOX_AHEAD[0], (0.35, 0, 0))), tuple(np.add(BOX_AHEAD[1], (0.35, 0, 0))))
+    geometry = geometry_with(scene, shifted)
+    now_ns = restart_ns + 10_000_000
+    result = recheck(reference, now_ns, geometry, map_version=1)
+    brake = result.brake
+    assert brake is not None and brake.epoch_ns == restarted.epoch_ns
+    assert 0.03 <= (brake.t0_ns - now_ns) * 1e-9 <= 0.03 + DT_S
+    assert (brake.t0_ns - restarted.t0_ns) % 50_000_000 == 0          # on the restarted plan's stage grid
+    assert np.abs(brake.x0 - plan_state_at(restarted, brake.t0_ns)).max() < 1e-9

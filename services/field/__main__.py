@@ -14,7 +14,7 @@ import contextlib
 import sys
 import threading
 
-from hfmpc.common.map_state import MapState
+from hfmpc.common.map_client import fetch_map_in_background
 from hfmpc.common.messages import MapUpdate, encode
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags
 from hfmpc.common.service_kit import STATUS_PERIOD_S, Inbox, QueryWorker, run_service
@@ -70,12 +70,15 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
     builder = GoalFieldBuilder(scene, server.fields, serve_built, ctx.counters,
                                build=builds.build if builds is not None else build_field)
     maps = Inbox(ctx, "maps", 8)
+    adopting = threading.Lock()     # one taker at a time: a build never judges a version another thread holds
 
     def adopt_maps() -> None:
-        for update in maps.take_all():
-            if builder.map is not None and builder.map.apply(update):
-                ctx.counters.increment("map_updates")
-                ctx.log.info("map version %d: %d boxes added to the scene's", update.map_version, len(update.names))
+        with adopting:
+            for update in maps.take_all():
+                if builder.map is not None and builder.map.apply(update):
+                    ctx.counters.increment("map_updates")
+                    ctx.log.info("map version %d: %d boxes added to the scene's", update.map_version,
+                                 len(update.names))
 
     def current_map(_payload: bytes) -> bytes:
         adopt_maps()
@@ -95,6 +98,7 @@ def serve(ctx: ServiceContext, fields: dict[str, Field], scene: Scene | None) ->
             queryables.append(ctx.session.declare_subscriber(MAP_UPDATE_KEY, maps.callback(MapUpdate)))
             queryables.append(ctx.session.declare_queryable(MAP_CURRENT_KEY, worker.callback(
                 MAP_CURRENT_KEY, current_map)))
+            fetch_map_in_background(ctx.session, maps.put, ctx.log)    # restarted: the map the others hold
         ctx.declare_alive()     # only now: alive means the queryables are declared
         if scene is not None:
             threading.Thread(target=_warm_builds, args=(ctx, builder), name="field-build-warm-up",

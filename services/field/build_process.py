@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import time
 
 from hfmpc.common.errors import InputError
 from hfmpc.common.runtime import BACKGROUND_NICE
@@ -22,6 +23,7 @@ from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import Field
 
 _POLL_S = 0.1       # how often a waiting build looks whether the service stops
+BUILD_TIMEOUT_S = 120.0     # a child that died mid-build leaves its task unanswered: the pool is made anew
 
 
 def _lower_priority() -> None:
@@ -46,15 +48,21 @@ def _build_values(scene: Scene, method: str, resolution: float) -> dict:
 class BuildProcess:
     """One child process that builds fields, one at a time (callers wait their turn)."""
 
-    def __init__(self):
-        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_lower_priority)
+    def __init__(self, timeout_s: float = BUILD_TIMEOUT_S):
+        self._timeout_s = timeout_s
+        self._pool = self._new_pool()
         self._closed = False
+
+    @staticmethod
+    def _new_pool():
+        return multiprocessing.get_context("spawn").Pool(1, initializer=_lower_priority)
 
     def build(self, scene: Scene, method: str, resolution: float) -> Field:
         """The field `build_field(scene, method, resolution=resolution)` makes; InputError as it raises them, or
         when the service stops first."""
         try:
             pending = self._pool.apply_async(_build_values, (scene, method, resolution))
+            deadline = time.monotonic() + self._timeout_s
             while True:
                 try:
                     values = pending.get(timeout=_POLL_S)
@@ -62,6 +70,11 @@ class BuildProcess:
                 except multiprocessing.TimeoutError:
                     if self._closed:        # a terminated pool never completes what it held
                         raise InputError("field service", "build", "stopping: the build was abandoned") from None
+                    if time.monotonic() > deadline:
+                        self._pool.terminate()
+                        self._pool = self._new_pool()
+                        raise InputError("field service", "build", f"no answer from the build process within "
+                                                                   f"{self._timeout_s:g} s: it was restarted") from None
         except InputError:
             raise
         except (ValueError, OSError, multiprocessing.ProcessError) as exc:    # the pool is closed or broken

@@ -22,7 +22,7 @@ import zenoh
 
 from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
-from hfmpc.common.map_client import fetch_map_in_background
+from hfmpc.common.map_client import fetch_map_in_background, serve_map
 from hfmpc.common.messages import Goal, MapUpdate, Pose, Trajectory, Verdict, encode, wall_clock_ns
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, admit_latest, service_flags
 from hfmpc.common.scene import Scene, load_scene
@@ -96,6 +96,8 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
                 ctx.session.declare_subscriber(ctx.key("verdict"), answers.callback(Verdict)),
                 ctx.session.declare_subscriber(ctx.key("goal"), goals.callback(Goal)),
                 ctx.session.declare_subscriber(MAP_UPDATE_KEY, maps.callback(MapUpdate))]
+    map_queryable, map_worker = serve_map(ctx.session, lambda: node.map.latest_update, ctx.counters, ctx.log)
+    declared.append(map_queryable)
     fetch_map_in_background(ctx.session, maps.put, ctx.log)
     publisher = ctx.session.declare_publisher(ctx.key("candidate"))
     try:
@@ -139,6 +141,7 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
         publisher.undeclare()
         for subscriber in declared:
             subscriber.undeclare()
+        map_worker.close()
 
 
 def _serve(ctx: ServiceContext, args: argparse.Namespace, scene: Scene) -> None:

@@ -90,21 +90,24 @@ def run_episode(scene: Scene, directions_fn: DirectionsFn, start: np.ndarray, *,
             core = PlannerCore(pc, config.limits, updates.planning_scene)
             geometry, goal_scene, directions_fn = updates.geometry, updates.goal_scene, updates.directions
             clearance_geometry = _clearance_geometry(updates.present_scene)
-        tic = time.perf_counter()
-        # The nominal is the executing plan's future aligned so that the core's shift by `commit` lands on x.
-        # An executing plan used up exactly to its end leaves no future to shift: plan from a cold nominal.
-        future = reference.plan_future(t)
-        prev = None if future is None or len(future) == 0 else aligned_previous(future, n, commit)
-        result = core.plan(x, prev, applied_jerk, directions_fn)
-        accepted = result.ok and validate((x, t, dt, result.jerks), geometry, reference_state_at_t0=x, now_s=t,
-                                          config=config.validator).accepted
-        if accepted:
-            reference.follow(Segments.from_plan(x, t, dt, result.jerks), cycle)
-        elif result.ok:
-            counts["rejected"] += 1
-        else:
-            counts["failed_solves"] += 1
-        log.record(result.update_solve_ms, 1e3 * (time.perf_counter() - tic), result.iterations, accepted)
+        # A braking the map change started ahead of this cycle is what the vehicle flies now: the next cycle
+        # plans from it (a plan from t would start before it).
+        if updates is None or t >= updates.braking_from_s - 1e-9:
+            tic = time.perf_counter()
+            # The nominal is the executing plan's future aligned so that the core's shift by `commit` lands on x.
+            # An executing plan used up exactly to its end leaves no future to shift: plan from a cold nominal.
+            future = reference.plan_future(t)
+            prev = None if future is None or len(future) == 0 else aligned_previous(future, n, commit)
+            result = core.plan(x, prev, applied_jerk, directions_fn)
+            accepted = result.ok and validate((x, t, dt, result.jerks), geometry, reference_state_at_t0=x, now_s=t,
+                                              config=config.validator).accepted
+            if accepted:
+                reference.follow(Segments.from_plan(x, t, dt, result.jerks), cycle)
+            elif result.ok:
+                counts["rejected"] += 1
+            else:
+                counts["failed_solves"] += 1
+            log.record(result.update_solve_ms, 1e3 * (time.perf_counter() - tic), result.iterations, accepted)
 
         if not reference.has_plan:
             outcome = "no_plan"

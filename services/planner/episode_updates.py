@@ -58,6 +58,7 @@ class EpisodeUpdates:
         self._pending: list[_Pending] = []
         self._next = 0
         self.log: list[dict] = []
+        self.braking_from_s = -np.inf      # the start of the last braking a map change made
 
     @property
     def goal_scene(self) -> Scene:
@@ -123,6 +124,7 @@ class EpisodeUpdates:
                                   "clearance_m": float(choice.margin_m)}
                 if choice.t_s is not None:
                     reference.follow(_brake(choice.t_s, choice.state, reference), -1)
+                    self.braking_from_s = choice.t_s
         try:
             goal = reachable_goal(self.map.scene_at(self.map.version), self._wanted_goal.center,
                                   self._wanted_goal.radius, "goal")

@@ -117,7 +117,13 @@ def _event(entry: dict, where: str) -> Event:
 
 
 def _number(value: object, where: str, *, minimum: float | None = None, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(where, value, "must be a finite number")
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:       # an integer beyond float64
+        finite = False
+    if not finite:
         raise InputError(where, value, "must be a finite number")
     if positive and value <= 0:
         raise InputError(where, value, "must be > 0")

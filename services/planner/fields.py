@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,6 +26,7 @@ FIELD_TIMEOUT_S = 0.05      # a direction query slower than this costs the cycle
 GOAL_INFO_TIMEOUT_S = 0.2   # checking a new goal's field: rare, so it may take a little longer
 FIELD_CHECK_TIMEOUT_S = 1.0     # the start-up check of the planner's own field (start-up may take a little)
 FIELD_BUILD_TIMEOUT_S = 15.0    # a field for a new map version: a cold build takes about a second, others may queue
+FIELD_BUILD_RETRY_S = 2.0       # after a refused or unanswered build, wait this long before asking again
 
 
 class PlannerFields:
@@ -36,6 +38,8 @@ class PlannerFields:
         self._building: threading.Thread | None = None
         self._built: list[tuple[str, FieldInfo]] = []
         self._lock = threading.Lock()
+        self._retry_at = 0.0        # time.monotonic() before which no build is asked again
+        self._maps: list = []       # map versions fetched off the cycle's thread, for the node
 
     def _client(self, field_id: str) -> FieldClient:
         if field_id not in self._clients:
@@ -102,7 +106,8 @@ class PlannerFields:
         """While the node wants the field of its goal on a newer map, ask the field service to build it, one
         request at a time on a thread of its own: the answer is handed over by `take_field_versions`."""
         wanted = self._node.wanted_field()
-        if wanted is None or (self._building is not None and self._building.is_alive()):
+        if wanted is None or (self._building is not None and self._building.is_alive()) \
+                or time.monotonic() < self._retry_at:
             return
         base_id, request = wanted
         self._building = threading.Thread(target=self._build, args=(base_id, request), name="field-version",
@@ -118,26 +123,38 @@ class PlannerFields:
                     built = decode(reply.ok.payload.to_bytes(), FieldBuilt)
                     break
             if built is None or built.error:
-                self._counters.increment("field_builds_failed")
+                self._failed()
                 self._log.warning("field for map version %d: %s", request.map_version,
                                   "no field service answered" if built is None else built.error)
+                if built is not None and "stale" in built.error:     # a map update this planner missed
+                    update = fetch_map(self._session, GOAL_INFO_TIMEOUT_S)
+                    with self._lock:
+                        self._maps += [update] if update is not None else []
                 return
             info = FieldClient(self._session, built.field_id).info(timeout_s=FIELD_CHECK_TIMEOUT_S)
         except (FieldQueryError, InputError) as exc:
-            self._counters.increment("field_builds_failed")
+            self._failed()
             self._log.warning("field for map version %d: %s", request.map_version, exc)
             return
         except Exception:       # a closing session: the next cycle asks again
-            self._counters.increment("field_builds_failed")
+            self._failed()
             self._log.debug("asking for a field failed", exc_info=True)
             return
         with self._lock:
             self._built.append((built.field_id, info))
 
+    def _failed(self) -> None:
+        self._counters.increment("field_builds_failed")
+        self._retry_at = time.monotonic() + FIELD_BUILD_RETRY_S
+
     def take_field_versions(self) -> None:
         """Hand the fields built for newer map versions to the node (one of an older version is refused there)."""
         with self._lock:
             built, self._built = self._built, []
+            maps, self._maps = self._maps, []
+        for update in maps:
+            if self._node.on_map(update):
+                self._log.info("map version %d from the fleet (an update missed)", update.map_version)
         for field_id, info in built:
             try:
                 self._node.on_field_version(field_id, info)

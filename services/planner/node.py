@@ -251,6 +251,10 @@ class PlannerNode:
         if self.epoch_ns is None or plan.epoch_ns != self.epoch_ns:
             self._counters.increment("foreign_accepted")    # another planner's (e.g. before a restart)
             return
+        latest = self.reference.latest
+        if latest is not None and latest.plan_id == plan.plan_id:
+            self._counters.increment("repeated_accepted")   # the validator said again which plan it holds
+            return
         if not self._ledger.is_ours(plan) and is_braking_plan(plan, self.reference):
             self.reference.accept(plan)     # the validator's braking after a map change: what the streamer flies
             self._counters.increment("map_brakes")
@@ -260,10 +264,6 @@ class PlannerNode:
             # not what we sent under that id (or an id we never sent): taken, our reference would no longer be the
             # validator's, and every later candidate would be refused as discontinuous
             self._counters.increment("foreign_accepted")
-            return
-        latest = self.reference.latest
-        if latest is not None and latest.plan_id == plan.plan_id:
-            self._counters.increment("repeated_accepted")   # the validator said again which plan it holds
             return
         state = self._ledger.state(plan.plan_id)
         if state == "sent":

@@ -51,11 +51,13 @@ class Principal:
 
 
 ROLES: dict[str, Role] = {r.name: r for r in (
-    Role("field", serves=("field_query", "field_info", "field_build", "map_current"), reads=("map_update",)),
-    Role("planner", publishes=("candidate",), reads=("pose", "accepted", "verdict", "goal", "map_update"),
+    Role("field", serves=("field_query", "field_info", "field_build", "map_current"), reads=("map_update",),
+         asks=("map_current",)),
+    Role("planner", publishes=("candidate",), serves=("map_current",),
+         reads=("pose", "accepted", "verdict", "goal", "map_update"),
          asks=("field_query", "field_info", "field_build", "map_current"), per_vehicle=True),
-    Role("validator", publishes=("verdict", "accepted"), reads=("candidate", "pose", "map_update"),
-         asks=("map_current",), per_vehicle=True),
+    Role("validator", publishes=("verdict", "accepted"), serves=("map_current",),
+         reads=("candidate", "pose", "map_update"), asks=("map_current",), per_vehicle=True),
     Role("crazyflie", publishes=("setpoint",), reads=("accepted", "pose"), per_vehicle=True),
     Role("mocap_sim", publishes=("pose",), per_vehicle=True),     # simulates one vehicle and its capture
     # The bridge publishes every rigid body of the capture system: one user for the fleet.

@@ -10,14 +10,16 @@ candidates are counted, logged and dropped. SIGINT/SIGTERM: exit 0. Bad flags or
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+import time
 
 import zenoh
 
 from hfmpc.common.resources import scene_flag
 from hfmpc.common.envelope import EnvelopeConfig
 from hfmpc.common.errors import InputError
-from hfmpc.common.map_client import fetch_map_in_background
+from hfmpc.common.map_client import fetch_map_in_background, serve_map
 from hfmpc.common.map_state import MapState
 from hfmpc.common.messages import MAX_PAYLOAD_BYTES, MapUpdate, Pose, Trajectory, decode, encode, wall_clock_ns
 from hfmpc.common.runtime import ServiceContext, add_realtime_flag, admit, admit_latest, guarded, service_flags
@@ -31,6 +33,7 @@ POLL_S = 0.02               # how often the loop looks at map changes, the stop 
 INBOX_CAPACITY = 8          # candidates waiting to be checked; full, the oldest are dropped (and counted)
 REPORTED_COUNTERS = ("candidates", "accepted", "rejected", "malformed", "dropped_candidates", "internal_errors",
                      "map_updates", "map_brakes", "map_brakes_uncertified")
+MAP_ASK_EVERY_S = 1.0       # a candidate of an unknown map version asks the fleet for it at most this often
 MAP_INBOX_CAPACITY = 8      # each update carries the whole map: dropping an older one loses nothing
 
 
@@ -105,8 +108,11 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
     subscribers = [ctx.session.declare_subscriber(ctx.key("candidate"),
                                                   guarded(ctx.counters, ctx.log, "taking a candidate", on_candidate)),
                    poses]
+    map_worker = None
     if node.map is not None:
         subscribers.append(ctx.session.declare_subscriber(MAP_UPDATE_KEY, maps.callback(MapUpdate)))
+        queryable, map_worker = serve_map(ctx.session, lambda: node.map.latest_update, ctx.counters, ctx.log)
+        subscribers.append(queryable)
         fetch_map_in_background(ctx.session, maps.put, ctx.log)
     answer = guarded(ctx.counters, ctx.log, "validating a candidate", _answer)
     verdict_pub = ctx.session.declare_publisher(ctx.key("verdict"))
@@ -116,14 +122,14 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
         ctx.declare_alive()
         status.publish("ok")
         take_maps = guarded(ctx.counters, ctx.log, "adopting a map change", _take_maps)
-        asked_version = 0
+        asked_at = -math.inf
         while not ctx.stop.is_set():
             take_maps(ctx, node, maps, accepted_pub)
             candidate = inbox.get(timeout_s=min(POLL_S, status.due_in_s()))
             take_maps(ctx, node, maps, accepted_pub)
             if isinstance(candidate, Trajectory) and node.map is not None \
-                    and candidate.map_version > max(node.map.version, asked_version):
-                asked_version = candidate.map_version       # made on a map we have not heard of: ask for it
+                    and candidate.map_version > node.map.version and time.monotonic() - asked_at > MAP_ASK_EVERY_S:
+                asked_at = time.monotonic()         # made on a map we have not heard of: ask for it
                 fetch_map_in_background(ctx.session, maps.put, ctx.log)
             if candidate is not None:
                 pose = admit_latest(ctx.gate, poses, Pose)
@@ -137,6 +143,8 @@ def serve(ctx: ServiceContext, node: ValidatorNode) -> None:
         verdict_pub.undeclare()
         for subscriber in subscribers:
             subscriber.undeclare()
+        if map_worker is not None:
+            map_worker.close()
 
 
 def _serve(ctx: ServiceContext, _args: argparse.Namespace, scene: Scene) -> None:
