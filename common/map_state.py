@@ -3,8 +3,9 @@ map version. No Zenoh: the field service, the planner and the validator each hol
 
 A version is adopted only when it is newer than the one held (an older or repeated update changes nothing), and
 each MapUpdate carries the whole set of added boxes, so a receiver that missed versions is right again with the
-next one. Thread-safe: a Zenoh callback may adopt while a worker reads. The last KEPT_VERSIONS versions stay known, so that a plan made on an older map can be checked against
-the union of its map and the newest (`union_geometry`).
+next one. Thread-safe: a Zenoh callback may adopt while a worker reads. The last KEPT_VERSIONS versions stay
+known, so that a plan made on an older map can be checked against the union of its map and the newest
+(`union_geometry`).
 """
 from __future__ import annotations
 

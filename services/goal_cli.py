@@ -15,10 +15,10 @@ import math
 import sys
 import time
 
-import numpy as np
 import zenoh
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.flags import xyz_type
 from hfmpc.common.field_client import FieldClient, FieldQueryError
 from hfmpc.common.messages import FieldBuild, FieldBuilt, Goal, Status, decode, encode, wall_clock_ns
 from hfmpc.common.runtime import service_flags, zenoh_config
@@ -29,24 +29,13 @@ DEFAULT_RADIUS_M = 0.3
 PLANNER_COUNTERS = ("goals", "goals_rejected", "goals_superseded")
 
 
-def _center(text: str) -> np.ndarray:
-    parts = text.split(",")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = []
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"goal center {text!r}: expected three finite numbers X,Y,Z in m")
-    return np.array(values)
-
-
 def parents() -> list[argparse.ArgumentParser]:
     """The shared Zenoh flags, as every service has them."""
     return [service_flags()]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("center", type=_center, metavar="X,Y,Z", help="goal center in m (scene frame)")
+    parser.add_argument("center", type=xyz_type("goal center"), metavar="X,Y,Z", help="goal center in m (scene frame)")
     parser.add_argument("--radius", type=float, default=DEFAULT_RADIUS_M, help="goal radius in m (default 0.3)")
     parser.add_argument("--method", choices=sorted(FIELD_KINDS), help="refuse unless the field is of this kind")
     parser.add_argument("--field", default="main", help="the served field to build from (default main)")

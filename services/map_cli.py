@@ -16,10 +16,10 @@ import math
 import sys
 import time
 
-import numpy as np
 import zenoh
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.flags import xyz_type
 from hfmpc.common.map_client import fetch_map
 from hfmpc.common.map_state import edited
 from hfmpc.common.messages import MapUpdate, encode
@@ -27,23 +27,15 @@ from hfmpc.common.runtime import service_flags, zenoh_config
 from hfmpc.common.topics import MAP_UPDATE_KEY
 
 
-def _point(text: str) -> np.ndarray:
-    parts = text.split(",")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = []
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected three finite numbers X,Y,Z in m")
-    return np.array(values)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     actions = parser.add_subparsers(dest="action", required=True)
-    add = actions.add_parser("add-box", parents=[service_flags()], help="an obstacle box appears (raw extent; the vehicle's inflation is added)")
+    add = actions.add_parser("add-box", parents=[service_flags()],
+                             help="an obstacle box appears (raw extent; the vehicle's inflation is added)")
     add.add_argument("name", help="the box's name (one key chunk: no '/', '*', whitespace)")
-    add.add_argument("--min", dest="box_min", type=_point, required=True, metavar="X,Y,Z", help="min corner, m")
-    add.add_argument("--max", dest="box_max", type=_point, required=True, metavar="X,Y,Z", help="max corner, m")
+    add.add_argument("--min", dest="box_min", type=xyz_type("--min"), required=True, metavar="X,Y,Z",
+                     help="min corner, m")
+    add.add_argument("--max", dest="box_max", type=xyz_type("--max"), required=True, metavar="X,Y,Z",
+                     help="max corner, m")
     remove = actions.add_parser("remove-box", parents=[service_flags()], help="a box added while flying goes away")
     remove.add_argument("name")
     for sub in (add, remove):
@@ -54,7 +46,8 @@ def current_map(session: zenoh.Session, timeout_s: float) -> MapUpdate:
     """The newest map version a service holds; InputError when none answers within `timeout_s`."""
     current = fetch_map(session, timeout_s)
     if current is None:
-        raise InputError("--connect", "hfmpc/map/current", f"no field service answered within {timeout_s:g} s")
+        raise InputError("--connect", "hfmpc/map/current",
+                         f"no service holding the map answered within {timeout_s:g} s")
     return current
 
 

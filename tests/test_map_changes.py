@@ -324,3 +324,19 @@ def test_the_braking_plan_is_on_the_latest_plans_mission_after_a_planner_restart
     assert 0.03 <= (brake.t0_ns - now_ns) * 1e-9 <= 0.03 + DT_S
     assert (brake.t0_ns - restarted.t0_ns) % 50_000_000 == 0          # on the restarted plan's stage grid
     assert np.abs(brake.x0 - plan_state_at(restarted, brake.t0_ns)).max() < 1e-9
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["add-box", "b", "--min", "1,2", "--max", "1,2,3"], "argument --min: --min '1,2': expected X,Y,Z"),
+    (["add-box", "b", "--min", "0,0,0", "--max", "1,1,1", "--timeout", "0.3"], "no service holding the map"),
+    (["remove-box", "b", "--timeout", "-1"], "--timeout=-1.0: must be a positive number of s"),
+])
+def test_the_map_cli_refuses_bad_input_in_one_line(argv, says):
+    import subprocess
+    import sys
+
+    from hfmpc.services.stack_config import endpoint, free_tcp_port
+
+    done = subprocess.run([sys.executable, "-m", "hfmpc.services.cli", "map", *argv,
+                           "--connect", endpoint(free_tcp_port())], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr

@@ -170,9 +170,9 @@ class PlannerCore:
         micrometre), closer than the QP's planes tightened by position_margin_m: from there every plan would be
         infeasible and the vehicle would stay. (In flight, a start pressed against a plane is the previous
         solution's, within OSQP's eps of it: those solve as they are, which is why this is asked for only after
-        failed solves.) For the boxes the start is that close to, no plane may ask more than
-        the start itself satisfies where it breaks the tightened plane, with START_SLACK_MARGINS margins of room: plans may barely go deeper along a
-        plane's normal than where they start, and the validator still certifies what they do."""
+        failed solves.) For the boxes the start is that close to, no plane may ask more than the start itself
+        satisfies where it breaks the tightened plane, with START_SLACK_MARGINS margins of room: plans may barely go
+        deeper along a plane's normal than where they start, and the validator still certifies what they do."""
         # Measured on a start at rest on a wall's boundary: planes through it left OSQP at its iteration cap;
         # five margins of room solve in the usual ~40 iterations.
         slack_m = START_SLACK_MARGINS * self.config.position_margin_m
