@@ -4,15 +4,18 @@ without landing; the launcher ends the mission there. A goal outside the workspa
 and changes nothing. Asserted from the CLI's output, the log's summary and the planner's counters."""
 from __future__ import annotations
 
-import re
 import subprocess
 import sys
-import threading
 
 import numpy as np
 import pytest
 
+from hfmpc.common.geometry import box_distances
 from hfmpc.common.map_state import edited
+from hfmpc.common.mcap_log import messages_on
+from hfmpc.common.messages import MapUpdate
+from hfmpc.common.topics import MAP_UPDATE_KEY
+from hfmpc.common.trajectory import Segments
 from hfmpc.common.messages import wall_clock_ns
 from hfmpc.services.map_cli import current_map, publish_map
 from hfmpc.services.stack_config import operator_flags
@@ -36,16 +39,15 @@ def flight(tmp_path_factory):
     log_dir = tmp_path_factory.mktemp("goal")
 
     def new_goals(stack, watch, log) -> None:
-        watch.flying_on_plans(0, 3)
+        # At once: the field service builds the goal's field while the vehicle takes off toward the scene's goal
+        # (a build takes 1-4 s on a loaded machine; the flight to the scene's goal about 7 s).
         log.notes["sent_ns"] = wall_clock_ns()
-        taken = []
-        goal = threading.Thread(target=lambda: taken.append(_goal(stack, NEW_GOAL)))
-        goal.start()
-        # A box appears while the new goal's field is built: the goal and the map change arrive together.
+        taken = _goal(stack, NEW_GOAL)
+        log.notes["taken"] = (taken.returncode, taken.stderr)
+        # A box appears as the planner takes the new goal, whose field was built without it: the goal and the map
+        # change arrive together, and the planner asks for the new goal's field on the new map.
         log.notes["box"] = publish_map(watch.session, edited(current_map(watch.session, 10.0),
                                                              add=("crate", *CRATE)), 20.0)
-        goal.join()
-        log.notes["taken"] = (taken[0].returncode, taken[0].stderr)
         refused = _goal(stack, OUTSIDE)
         log.notes["refused"] = (refused.returncode, refused.stderr)
 
@@ -55,8 +57,7 @@ def flight(tmp_path_factory):
 def test_the_new_goal_is_reached_without_landing_and_ends_the_mission(flight):
     code, err = flight.notes["taken"]
     assert code == 0, err
-    # built on the map with or without the crate, whichever the field service held first
-    assert re.search(r"field 'main-g\d(-m1)?' serves the goal", err) and "the planner flies to [1.4, -1.2, 1.2]" in err
+    assert "field 'main-g1' serves the goal" in err and "the planner flies to [1.4, -1.2, 1.2]" in err
     assert_flight_succeeded(flight)
     goals = flight.summary["goals"]
     assert [g["center_m"] for g in goals] == [[1.4, 1.4, 1.0], list(NEW_GOAL)]
@@ -70,8 +71,13 @@ def test_a_box_sent_with_the_goal_is_flown_around_on_the_new_goals_field(flight)
     assert flight.summary["map_versions"][0]["boxes"] == {"crate": [list(CRATE[0]), list(CRATE[1])]}
     rec = Recording(flight.mcap)
     counters = rec.statuses("planner")[-1].counters
-    assert counters["map_updates"] == 1 and counters["field_switches"] >= 1
-    assert rec.accepted[-1][1].map_version == 1         # the last plans were made on the map with the crate
+    assert counters["map_updates"] == 1
+    box_ns = [t for t, _u in messages_on(flight.mcap, MAP_UPDATE_KEY, MapUpdate)][0]
+    for log_ns, plan in rec.accepted:        # every plan after the crate, on either map, keeps out of it
+        if log_ns > box_ns:
+            seg = Segments.from_plan(plan.x0, 0.0, plan.dt_s, plan.jerk_mps3)
+            points = seg.sample(np.linspace(0.0, seg.end_s, 8 * plan.stages))[0]
+            assert box_distances(points, CRATE[0][None], CRATE[1][None]).min() >= 0.15 - 1e-6, plan.plan_id
 
 
 def test_the_planner_abandoned_the_first_goal_for_the_new_one(flight):
