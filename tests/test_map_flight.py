@@ -1,5 +1,8 @@
 """Map changes mid-flight on the six-process stack (docs/architecture.md, "Map changes"), one arena flight:
-1. a wall appears across the path 1.5 m ahead: the vehicle flies around it, on the field rebuilt for it;
+1. a wall appears across the path 2.5 m ahead: the vehicle flies around it, on the field rebuilt for it (1.5 m
+   ahead is the in-process test's, tests/test_episode_events.py: here the rebuild takes 2-3 s on a loaded 2-core
+   machine, the vehicle can reach the wall before it, stop on its inflated boundary and stay there, which
+   docs/architecture.md names as a known limit);
 2. a box appears inside the braking distance: the validator brakes at once on the earliest braking plan, says
    that no braking clears the box, and the vehicle stops (never a silent collision);
 3. the box is removed (`remove-box`): the planner flies the field rebuilt on the new map to the goal; a goal
@@ -35,7 +38,7 @@ INFLATION_M, BODY_M = 0.15, 0.10
 # The close box's face beyond the predicted stop: well inside the inflation r = 0.15 m, so that no braking start
 # clears it whatever the few centimetres the stop moves with the instant the validator takes the update.
 CLOSE_GAP_M = 0.07
-WALL_AHEAD_M = 1.5
+WALL_AHEAD_M = 2.5
 
 
 def streamline(field, start: np.ndarray, length_m: float, step_m: float = 0.02) -> np.ndarray:
