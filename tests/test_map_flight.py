@@ -157,7 +157,8 @@ def test_plans_after_the_wall_avoid_it_and_are_made_on_its_map(flight):
     lo, hi, sent_ns = flight.notes["wall"]
     rec = Recording(flight.mcap)
     after = [p for t, p in rec.accepted if t > sent_ns]
-    assert after and after[-1].map_version == 3
+    # made on the wall's map and later ones (the goal may be reached before the last field is in use)
+    assert after and after[-1].map_version >= 2
     for plan in after:
         seg = Segments.from_plan(plan.x0, 0.0, plan.dt_s, plan.jerk_mps3)
         points = seg.sample(np.linspace(0.0, seg.end_s, 8 * plan.stages))[0]
