@@ -19,7 +19,7 @@ from hfmpc.common.trajectory import Segments
 from hfmpc.common.messages import wall_clock_ns
 from hfmpc.services.map_cli import current_map, publish_map
 from hfmpc.services.stack_config import operator_flags
-from fault_rig import Recording, assert_flight_succeeded, fly
+from fault_rig import Recording, fly
 
 pytestmark = pytest.mark.process
 
@@ -58,7 +58,9 @@ def test_the_new_goal_is_reached_without_landing_and_ends_the_mission(flight):
     code, err = flight.notes["taken"]
     assert code == 0, err
     assert "field 'main-g1' serves the goal" in err and "the planner flies to [1.4, -1.2, 1.2]" in err
-    assert_flight_succeeded(flight)
+    summary = flight.summary        # one mission, or two when the scene's goal was reached before the new one
+    assert summary["success"] is True and summary["collision"] is False, flight.describe()
+    assert summary["min_measured_clearance_m"] > 0.0 and summary["missions_completed"] in (1, 2), flight.describe()
     goals = flight.summary["goals"]
     assert [g["center_m"] for g in goals] == [[1.4, 1.4, 1.0], list(NEW_GOAL)]
     # the field may take longer to build (a fresh machine compiles its kernels) than the scene's goal to reach
