@@ -28,17 +28,24 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.mcap_log import merge_logs
 from hfmpc.common.resources import fields_dir, runs_dir, scene_argument, shipped_scene
 from hfmpc.common.runtime import zenoh_config
-from hfmpc.common.scene import load_scene
+from hfmpc.common.scene import load_scene, reachable_goal
+from hfmpc.common.vehicles import load_vehicles
 from hfmpc.services.field.build import build_field
 from hfmpc.services.field.fieldfile import load_field, save_field
 from hfmpc.services.flight_summary import flight_summary
 from hfmpc.services.stack import Stack, wait_until
 from hfmpc.services.monitor import Monitor
-from hfmpc.services.stack_config import StackConfig, endpoint, local_routing, operator_flags, router_ready_path
+from hfmpc.services.mocap.source import SYSTEM_TYPES, parse_options
+from hfmpc.services.mocap_sim.mocap import MocapConfig
+from hfmpc.services.stack_config import (MOCAP_MODES, MocapBridge, StackConfig, endpoint, local_routing, operator_flags,
+                                         router_ready_path)
 from hfmpc.services.supervisor import RestartPolicy, Supervisor
 
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
 TAKEOFF_TIMEOUT_S = 30.0    # streamer: first mocap pose, estimator, high-level take-off to the start
+# Services that need none of each other to come up (the bridge waits for its system by itself): started one after
+# the other without waiting, then awaited together.
+START_TOGETHER = ("validator", "mocap_sim", "mocap")
 SETTLE_S = 1.0              # hover in the goal after the planner reports the mission complete
 # How often the supervisor looks at the services (it also wakes at once when one of them exits).
 SUPERVISION_POLL_S = 0.005
@@ -185,10 +192,13 @@ def run_flight(config: StackConfig, timeout_s: float, stop: threading.Event,
 
 def _start_services(stack: Stack, monitor: Monitor, stop: threading.Event,
                     before_planner: Callable[[Stack, Monitor], None] | None, supervisor: Supervisor | None) -> str:
-    """Start the services in the configured order, each until it is alive; '' when all are up (or stopped)."""
-    for name in stack.config.order:
+    """Start the services in the configured order, each until it is alive (a run of START_TOGETHER services:
+    started together, then awaited); '' when all are up (or stopped)."""
+    order = stack.config.order
+    unawaited: list[str] = []
+    for index, name in enumerate(order):
         # (A custom order that starts the vehicle side after the planner opts out of this wait.)
-        if name == "planner" and {"crazyflie", "mocap_sim"} <= set(stack.procs) and not wait_until(
+        if name == "planner" and {"crazyflie", *stack.config.pose_sources} <= set(stack.procs) and not wait_until(
                 lambda: monitor.state("crazyflie") not in (None, "starting") or stop.is_set()
                 or not stack.alive("crazyflie"), TAKEOFF_TIMEOUT_S):
             # Plans are only flown once the streamer streams (after its take-off to the start); a planner started
@@ -200,11 +210,17 @@ def _start_services(stack: Stack, monitor: Monitor, stop: threading.Event,
             supervisor.prepare_spares()
         stack.start(name)
         print(f"launch: started {name} (pid {stack.procs[name].pid})", file=sys.stderr)
-        if not wait_until(lambda: monitor.is_alive(name) or not stack.alive(name) or stop.is_set(),
-                          START_TIMEOUT_S):
-            return f"{name} did not come up within {START_TIMEOUT_S:.0f} s"
-        if not stack.alive(name):
-            return f"{name} exited with code {stack.procs[name].returncode} at start-up"
+        unawaited.append(name)
+        following = order[index + 1] if index + 1 < len(order) else ""
+        if name in START_TOGETHER and following in START_TOGETHER:
+            continue        # the next one starts at once; both are awaited together
+        for waited in unawaited:
+            if not wait_until(lambda: monitor.is_alive(waited) or not stack.alive(waited) or stop.is_set(),
+                              START_TIMEOUT_S):
+                return f"{waited} did not come up within {START_TIMEOUT_S:.0f} s"
+            if not stack.alive(waited):
+                return f"{waited} exited with code {stack.procs[waited].returncode} at start-up"
+        unawaited.clear()
         if stop.is_set():
             break
     return ""
@@ -280,12 +296,56 @@ def _merge_segments(stack: Stack) -> list[Path]:
     return segments
 
 
+def _mocap_bridge(args: argparse.Namespace, backend: str) -> MocapBridge | None:
+    given = {"--mocap-type": args.mocap_type != "optitrack", "--mocap-host": args.mocap_host is not None,
+             "--mocap-option": bool(args.mocap_option), "--mocap-latency-ms": args.mocap_latency_ms is not None}
+    if args.mocap == "sim":
+        for flag, set_ in given.items():
+            if set_:
+                raise InputError(flag, getattr(args, flag[2:].replace("-", "_")), "needs --mocap motioncapture")
+        return None
+    if args.mocap_type not in SYSTEM_TYPES:
+        raise InputError("--mocap-type", args.mocap_type, f"must be one of {', '.join(SYSTEM_TYPES)}")
+    if backend == "sim" and args.mocap_host not in (None, "127.0.0.1"):
+        raise InputError("--mocap-host", args.mocap_host, "the simulated vehicle is streamed on 127.0.0.1")
+    if backend == "radio" and args.mocap_host is None and args.mocap_type != "mock":
+        raise InputError("--mocap-host", None, f"the {args.mocap_type} system's host is needed")
+    options = tuple(parse_options(args.mocap_option, "--mocap-option").items())
+    default_latency_ms = MocapConfig.latency_s * 1e3 if backend == "sim" else 0.0
+    latency_ms = default_latency_ms if args.mocap_latency_ms is None else args.mocap_latency_ms
+    return MocapBridge(args.mocap_type, args.mocap_host or "127.0.0.1", options, latency_ms)
+
+
+def _check_start(config: StackConfig) -> None:
+    """The vehicle's start, when the vehicles file gives one, lies where a plan may be: inside the inflated
+    workspace, clear of inflated obstacles."""
+    spec = config.vehicle_spec
+    if spec is not None and spec.start_m is not None:
+        reachable_goal(config.scene, spec.start_m, 0.0, field=f"vehicles.{spec.vehicle}.start_m")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="hfmpc fly", description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default=str(shipped_scene("arena")), help="scene file or shipped scene name")
     parser.add_argument("--log", help="output folder (default runs/<UTC time>)")
     parser.add_argument("--timeout", type=float, help="mission timeout in s (default: the scene's episode timeout)")
-    parser.add_argument("--backend", choices=["sim", "radio"], default="sim")
+    parser.add_argument("--backend", choices=["sim", "radio"],
+                        help="sim (default) or radio; with --vehicles, the file's backend of --vehicle")
+    parser.add_argument("--vehicles", metavar="FILE",
+                        help="vehicles file (deploy/vehicles.toml, docs/hardware.md): the backend, link, rigid body, "
+                             "start and motion-capture frame of --vehicle")
+    parser.add_argument("--mocap", choices=MOCAP_MODES, default="sim",
+                        help="sim: mocap_sim publishes the simulated vehicle's poses (default); motioncapture: the "
+                             "bridge does, from a motion-capture system (with the sim backend: mocap_sim streamed "
+                             "as an OptiTrack server over NatNet on loopback)")
+    parser.add_argument("--mocap-type", default="optitrack", metavar="TYPE",
+                        help="libmotioncapture backend of --mocap motioncapture (default optitrack)")
+    parser.add_argument("--mocap-host", metavar="HOST", help="the motion-capture system's host (default 127.0.0.1)")
+    parser.add_argument("--mocap-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a libmotioncapture option of the bridge (repeatable)")
+    parser.add_argument("--mocap-latency-ms", type=float, metavar="MS",
+                        help="capture-to-hand-over latency of the system (default: mocap_sim's 4 ms with the sim "
+                             "backend; measure a real system's)")
     parser.add_argument("--method", choices=["hf", "dijkstra"], default="hf")
     parser.add_argument("--field", help="field file (default fields/<scene>.<method>.npz, built if missing)")
     parser.add_argument("--vehicle", default="cf1")
@@ -322,18 +382,24 @@ def main(argv: list[str] | None = None) -> int:
             routing.check_vehicle(args.vehicle)
         scene_path = scene_argument(args.scene).resolve()
         scene = load_scene(scene_path)
-        field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         log_dir = Path(args.log or runs_dir() / stamp).resolve()
         timeout_s = args.timeout if args.timeout is not None else scene.timeout_s
         if not timeout_s > 0:
             raise InputError("--timeout", args.timeout, "must be > 0")
+        vehicles = load_vehicles(args.vehicles) if args.vehicles else None     # errors name the path as given
+        backend = args.backend or (vehicles.get(args.vehicle).backend if vehicles else "sim")
+        vehicle_setup = dict(method=args.method, backend=backend, vehicle=args.vehicle, routing=routing,
+                             vehicles_path=vehicles.path.resolve() if vehicles else None,
+                             mocap=_mocap_bridge(args, backend))
+        _check_start(StackConfig(scene_path=scene_path, scene=scene, field_path=scene_path, log_dir=log_dir,
+                                 **vehicle_setup))
+        field_path = _ensure_field(scene_path, args.method, Path(args.field).resolve() if args.field else None)
+        config = StackConfig(scene_path=scene_path, scene=scene, field_path=field_path, log_dir=log_dir,
+                             **vehicle_setup)
     except InputError as exc:
         print(f"run_all: error: {exc}", file=sys.stderr)
         return 2
-    config = StackConfig(scene_path=scene_path, scene=scene, field_path=field_path, log_dir=log_dir,
-                         method=args.method, backend=args.backend, vehicle=args.vehicle,
-                         routing=routing)
     ok, summary = run_flight(config, timeout_s, stop, supervise=RestartPolicy(), stay=args.stay)
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))

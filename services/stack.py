@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from hfmpc.services.stack_config import (SERVICE_ORDER, STANDBY_SERVICES, StackConfig, log_segment_path,
+from hfmpc.services.stack_config import (ROUTER_PREFIX, STACK_SERVICES, STANDBY_SERVICES, StackConfig, log_segment_path,
                                          router_command, router_ready_path, service_command, spare_command,
                                          spare_ready_path)
 
@@ -200,16 +200,23 @@ class Stack:
         if proc.poll() is None:
             proc.send_signal(signal.SIGCONT)     # a stalled process must be able to handle SIGTERM
             proc.terminate()
-            try:
-                proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            _wait_or_kill(proc, timeout_s)
         return proc.returncode
 
     def stop_all(self, timeout_s: float = 10.0) -> dict[str, int | None]:
+        """Stop every process: the services together (each closing its session takes most of a second), then the
+        recorder, which records their last words, then the routers that carried them."""
+        names = list(reversed(list(self.procs)))
+        last = [n for n in names if n == "recorder" or n.startswith(ROUTER_PREFIX)]
+        together = [self.procs[n] for n in names if n not in last and self.procs[n].poll() is None]
+        deadline = time.monotonic() + timeout_s
+        for proc in together:
+            proc.send_signal(signal.SIGCONT)
+            proc.terminate()        # once: a second SIGTERM after its handlers are restored would kill it
         self._discard_spares()
-        codes = {name: self.stop(name, timeout_s) for name in reversed(list(self.procs))}
+        for proc in together:
+            _wait_or_kill(proc, max(0.0, deadline - time.monotonic()))
+        codes = {name: self.stop(name, timeout_s) if name in last else self.procs[name].returncode for name in names}
         self._close_pidfds()
         return codes
 
@@ -234,6 +241,14 @@ class Stack:
         self.spares.clear()
 
 
+def _wait_or_kill(proc: subprocess.Popen, timeout_s: float) -> None:
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05,
                sleep: Callable[[float], object] = time.sleep) -> bool:
     deadline = time.monotonic() + timeout_s
@@ -253,7 +268,7 @@ def _run_spare(name: str, ready_path: Path, service_argv: list[str]) -> int:
     """The standby process: import the service (and run its argument-free warm-up), say ready (touch
     `ready_path`), wait for the word on stdin, then run the service's main with `service_argv`. Stdin closed
     without the word: exit 0."""
-    if name not in SERVICE_ORDER:
+    if name not in STACK_SERVICES:
         print(f"stack: error: unknown service {name!r}", file=sys.stderr)
         return 2
     module = importlib.import_module(f"hfmpc.services.{name}.__main__")

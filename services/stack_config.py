@@ -24,11 +24,15 @@ from hfmpc.common import resources
 from hfmpc.common.errors import InputError
 from hfmpc.common.scene import Scene
 from hfmpc.common.topics import validate_vehicle
+from hfmpc.common.vehicles import VehicleSpec, load_vehicles
 from hfmpc.services.router.profiles import client_path, listen_certificate_names
 
 # Start order: the recorder first so that it sees everything; the field before its clients; the vehicle side before
 # the planner so that the first plan finds the streamer ready.
 SERVICE_ORDER = ("recorder", "field", "validator", "mocap_sim", "crazyflie", "planner")
+# Every service a stack may run: the default ones, and the motion-capture bridge of `StackConfig.mocap`.
+STACK_SERVICES = (*SERVICE_ORDER, "mocap")
+MOCAP_MODES = ("sim", "motioncapture")
 # Services whose __main__ has `standby(argv, ready, go)`: their spare opens its session and subscribes before the
 # word (see there), on a standby port of its own (StackConfig.standby_ports).
 STANDBY_SERVICES = ("recorder", "crazyflie")
@@ -79,9 +83,9 @@ class Routing:
     clients_dir: Path                   # <user>.json5 client configs (hfmpc.services.router.profiles.client_path)
     monitor_endpoint: str               # where the launcher (role operator) reaches a router
 
-    def check_vehicle(self, vehicle: str) -> None:
+    def check_vehicle(self, vehicle: str, services: Sequence[str] = SERVICE_ORDER) -> None:
         """Every service has a client config for `vehicle`; InputError naming --vehicle otherwise."""
-        for name in SERVICE_ORDER:
+        for name in services:
             path = client_path(self.clients_dir, name, validate_vehicle(vehicle))
             if not path.is_file():
                 raise InputError("--vehicle", vehicle, f"has no user for {name} ({path} is missing): the "
@@ -136,7 +140,7 @@ def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bi
     if secrets is None:
         folder = deploy_dir or resources.deploy_dir()
         at = _locator("tcp", ip, port)
-        host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (at,), at)
+        host = RouterHost("local", STACK_SERVICES, folder / "router.json5", (at,), at)
         return Routing((host,), folder / "clients", at)
     folder = checked_secrets(secrets)
     dial = ip
@@ -146,9 +150,22 @@ def local_routing(port: int | None = None, deploy_dir: Path | None = None, *, bi
     if str(dial) not in names:
         raise InputError("--router-bind", bind, f"the ground router's certificate names {', '.join(names)}, not "
                          f"{dial}: run `hfmpc secrets init --ground-host {dial}`")
-    host = RouterHost("local", SERVICE_ORDER, folder / "router.json5", (_locator("tls", ip, port),),
+    host = RouterHost("local", STACK_SERVICES, folder / "router.json5", (_locator("tls", ip, port),),
                       _locator("tls", dial, port))
     return Routing((host,), folder / "clients", host.local_endpoint)
+
+
+@dataclass(frozen=True)
+class MocapBridge:
+    """The stack's motion-capture bridge (`python -m hfmpc.services.mocap`): the system it reads. With the sim
+    backend, mocap_sim streams its vehicle as an OptiTrack server (NatNet on loopback, these ports) and the bridge
+    reads it there: the real bridge, the real backend and a real wire in the loop."""
+    system_type: str = "optitrack"
+    host: str = "127.0.0.1"
+    options: tuple[tuple[str, str], ...] = ()
+    latency_ms: float = 0.0
+    natnet_port: int = field(default_factory=lambda: free_udp_port())
+    natnet_data_port: int = field(default_factory=lambda: free_udp_port())
 
 
 @dataclass(frozen=True)
@@ -165,27 +182,73 @@ class StackConfig:
     planner_args: tuple[str, ...] = ()  # extra planner flags (e.g. --no-prepare for the runtime benchmark)
     monitor_port: int = field(default_factory=free_tcp_port)
     udp_port: int = field(default_factory=free_udp_port)
-    ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in SERVICE_ORDER})
+    ports: dict = field(default_factory=lambda: {name: free_tcp_port() for name in STACK_SERVICES})
     # Where the standbys of the recorder and the streamer listen, in turn (the one replaced last is dead by then):
     # a service dials the standby ports of those it dials, so that a standby has every link before it is needed
     # and a restarted service has one at once.
     standby_ports: dict = field(default_factory=lambda: {name: (free_tcp_port(), free_tcp_port())
                                                          for name in STANDBY_SERVICES})
-    # Start order; tests change it (e.g. mocap_sim last, so that its clock starts with the flight).
-    order: tuple[str, ...] = SERVICE_ORDER
+    # Start order (default: `services` in SERVICE_ORDER's order); tests change it (e.g. mocap_sim last, so that
+    # its clock starts with the flight).
+    order: tuple[str, ...] | None = None
     routing: Routing | None = None      # None: the loopback mesh of peers
+    # The vehicles file (docs/hardware.md): this vehicle's backend, link, rigid body, start and frame.
+    vehicles_path: Path | None = None
+    # Poses from a motion-capture system through the bridge (`mocap`) instead of mocap_sim's own.
+    mocap: MocapBridge | None = None
+    vehicle_spec: VehicleSpec | None = field(default=None, init=False, compare=False)
 
     def __post_init__(self) -> None:
-        if sorted(self.order) != sorted(SERVICE_ORDER):
-            raise InputError("order", self.order, f"must be an ordering of {', '.join(SERVICE_ORDER)}")
+        if self.vehicles_path is not None:
+            spec = load_vehicles(self.vehicles_path).get(self.vehicle)
+            object.__setattr__(self, "vehicle_spec", spec)
+            if spec.backend != self.backend:
+                raise InputError("--backend", self.backend, f"the vehicles file flies {self.vehicle} with the "
+                                 f"{spec.backend} backend")
+        if self.backend == "radio" and self.mocap is None:
+            raise InputError("--mocap", "sim", "a real vehicle (backend radio) is seen by a real motion-capture "
+                             "system: --mocap motioncapture")
+        if self.backend == "sim" and self.mocap is not None and self.mocap.system_type != "optitrack":
+            raise InputError("--mocap-type", self.mocap.system_type, "the simulated vehicle is seen over NatNet: "
+                             "--mocap-type optitrack")
+        services = self.services
+        if self.order is None:
+            object.__setattr__(self, "order", services)
+        if sorted(self.order) != sorted(services):
+            raise InputError("order", self.order, f"must be an ordering of {', '.join(services)}")
         if self.routing is not None:
-            placed = sorted(s for host in self.routing.hosts for s in host.services)
-            if placed != sorted(SERVICE_ORDER):
-                raise InputError("routing", placed, f"every service on exactly one host: {', '.join(SERVICE_ORDER)}")
-            if self.routing.host_of("mocap_sim") != self.routing.host_of("crazyflie"):
+            placed = [s for host in self.routing.hosts for s in host.services if s in services]
+            if sorted(placed) != sorted(services):
+                raise InputError("routing", sorted(placed), f"every service on exactly one host: "
+                                                            f"{', '.join(services)}")
+            vehicle_side = [s for s in ("mocap_sim", "crazyflie") if s in services]
+            if len({self.routing.host_of(s).name for s in vehicle_side}) > 1:
                 raise InputError("routing", "mocap_sim, crazyflie", "must share a host (their CRTP link is UDP on "
                                                                     "127.0.0.1)")
-            self.routing.check_vehicle(self.vehicle)
+            self.routing.check_vehicle(self.vehicle, services)
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        """The processes of this stack, in start order: with a bridge it follows mocap_sim (the vehicle it sees,
+        simulated) or stands in its place (a real vehicle)."""
+        if self.mocap is None:
+            return SERVICE_ORDER
+        if self.backend == "radio":
+            return tuple("mocap" if s == "mocap_sim" else s for s in SERVICE_ORDER)
+        at = SERVICE_ORDER.index("mocap_sim") + 1
+        return (*SERVICE_ORDER[:at], "mocap", *SERVICE_ORDER[at:])
+
+    @property
+    def pose_sources(self) -> tuple[str, ...]:
+        """The services the streamer's poses come through."""
+        return tuple(s for s in ("mocap_sim", "mocap") if s in self.services)
+
+    @property
+    def start_m(self) -> np.ndarray:
+        spec = self.vehicle_spec
+        if spec is not None and spec.start_m is not None:
+            return spec.start_m
+        return np.asarray(self.scene.starts[0], dtype=np.float64)
 
 
 def _xyz(p: np.ndarray) -> str:
@@ -201,20 +264,47 @@ def log_segment_path(log_dir: Path, segment: int) -> Path:
 def service_args(config: StackConfig, name: str, segment: int = 0, zenoh_args: list[str] | None = None) -> list[str]:
     """The flags of one service of the stack (its command line after `python -m hfmpc.services.<name>`); `segment`:
     the recorder's log segment; `zenoh_args`: instead of the service's own endpoints."""
-    start = np.asarray(config.scene.starts[0], dtype=np.float64)
+    start = config.start_m
     scene = str(config.scene_path)
+    spec, vehicles = config.vehicle_spec, str(config.vehicles_path) if config.vehicles_path else None
+    if config.backend == "sim":
+        link = ["--uri", f"udp://127.0.0.1:{config.udp_port}"]
+    else:
+        link = ["--uri", spec.uri] if spec is not None else []
+    heading = [f"--yaw-deg={spec.yaw_deg}"] if spec is not None else []
     specific = {
         "recorder": ["--out", str(log_segment_path(config.log_dir, segment)), "--scene", scene],
         "field": ["--field", f"{FIELD_ID}={config.field_path}", "--scene", scene],
         "validator": ["--scene", scene],
         "mocap_sim": ["--udp", f"127.0.0.1:{config.udp_port}", f"--initial={_xyz([start[0], start[1], 0.0])}",
-                      *config.mocap_args],
-        "crazyflie": ["--backend", config.backend, "--scene", scene, f"--start={_xyz(start)}"]
-                     + (["--uri", f"udp://127.0.0.1:{config.udp_port}"] if config.backend == "sim" else []),
+                      *_natnet_flags(config), *config.mocap_args],
+        "mocap": _bridge_flags(config, scene) if name == "mocap" else [],
+        "crazyflie": ["--backend", config.backend, "--scene", scene, f"--start={_xyz(start)}", *heading, *link],
         "planner": ["--scene", scene, "--field-id", FIELD_ID, "--method", config.method, *config.planner_args],
     }[name]
+    if vehicles is not None and name in ("mocap_sim", "mocap"):
+        specific = [*specific, "--vehicles", vehicles]
     zenoh_args = _zenoh_args(config, name) if zenoh_args is None else zenoh_args
     return ["--vehicle", config.vehicle, "--log-level", config.log_level, *zenoh_args, *specific]
+
+
+def _natnet_flags(config: StackConfig) -> list[str]:
+    """mocap_sim as an OptiTrack server for the stack's bridge (sim backend with a bridge)."""
+    if config.mocap is None:
+        return []
+    return ["--natnet", f"127.0.0.1:{config.mocap.natnet_port}", "--natnet-data-port",
+            str(config.mocap.natnet_data_port)]
+
+
+def _bridge_flags(config: StackConfig, scene: str) -> list[str]:
+    bridge = config.mocap
+    if bridge is None:
+        raise InputError("mocap", None, "this stack has no motion-capture bridge (StackConfig.mocap)")
+    options = dict(bridge.options)
+    if config.backend == "sim":
+        options.setdefault("port_command", str(bridge.natnet_port))
+    return ["--type", bridge.system_type, "--host", bridge.host, "--scene", scene,
+            f"--latency-ms={bridge.latency_ms}", *(arg for k, v in options.items() for arg in ("--option", f"{k}={v}"))]
 
 
 def _zenoh_args(config: StackConfig, name: str) -> list[str]:

@@ -8,10 +8,11 @@ process starts. Spares used up are prepared again on a thread of their own, so t
 
 Which services: the planner, validator and field hold no state the flight needs (the planner starts a new mission
 from where the vehicle is; the streamer holds on its certified braking tail meanwhile), the recorder opens a new
-log segment, and the streamer finds the vehicle airborne and holds where it is. The simulated vehicle (mocap_sim)
-and the routers are not restarted: a new simulator would put a new vehicle on the floor, a router's death is a
-network outage (the services reconnect when it is back). Their exit fails the flight. So does a streamer that
-exits with EXIT_LANDED: it landed the vehicle after losing motion capture, and the mission is over.
+log segment, the streamer finds the vehicle airborne and holds where it is, and the motion-capture bridge starts
+its tracks afresh (the streamer flies its certified braking tail without poses meanwhile). The simulated vehicle
+(mocap_sim) and the routers are not restarted: a new simulator would put a new vehicle on the floor, a router's
+death is a network outage (the services reconnect when it is back). Their exit fails the flight. So does a streamer
+that exits with EXIT_LANDED: it landed the vehicle after losing motion capture, and the mission is over.
 
 No Zenoh here: the Stack is processes and files.
 """
@@ -26,7 +27,7 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.runtime import EXIT_LANDED
 from hfmpc.services.stack import Stack
 
-SUPERVISED = ("planner", "validator", "field", "recorder", "crazyflie")
+SUPERVISED = ("planner", "validator", "field", "recorder", "crazyflie", "mocap")
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,8 @@ class Supervisor:
     def prepare_spares(self) -> None:
         """Start a spare of every supervised service in `policy.spares` that has none, and wait until all are
         ready (they warm up in parallel)."""
-        names = [n for n in self.policy.spares if n in self.policy.services and n not in self.stack.spares]
+        names = [n for n in self.policy.spares if n in self.policy.services and n in self.stack.config.services
+                 and n not in self.stack.spares]
         self.stack.prepare_spares(names)
 
     def count(self, service: str) -> int:

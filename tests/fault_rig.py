@@ -193,14 +193,21 @@ def arena_config(log_dir: Path, **changes) -> StackConfig:
 
 
 def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
-        before_planner: Callable[[Stack, ScriptLog], None] | None = None,
+        before_planner: Callable[[Stack, Watch, ScriptLog], None] | None = None,
         supervise: launch.RestartPolicy | None = None, **config_changes) -> Flight:
     """One flight of the arena with `script(stack, watch, log)` running from the moment every service is up;
-    `before_planner(stack, log)` runs once the streamer holds its start, before the planner starts; `supervise`:
+    `before_planner(stack, watch, log)` runs once the streamer holds its start, before the planner starts (what a
+    script needs ready before take-off, a witness recording, is prepared there); `supervise`:
     the main job's supervisor restarts dead services (launch.run_flight)."""
     config = arena_config(log_dir, **config_changes)
     log = ScriptLog()
-    prepare = None if before_planner is None else (lambda stack, _monitor: before_planner(stack, log))
+
+    def prepare(stack: Stack, monitor: launch.Monitor) -> None:
+        watch = Watch(monitor.session, threading.Event(), config.vehicle)
+        try:
+            before_planner(stack, watch, log)
+        finally:
+            watch.close()
 
     def fault_script(stack: Stack, monitor: launch.Monitor, flight_over: threading.Event) -> None:
         watch = Watch(monitor.session, flight_over, config.vehicle)
@@ -209,7 +216,8 @@ def fly(log_dir: Path, script: Script, *, timeout_s: float = FLIGHT_TIMEOUT_S,
         finally:
             watch.close()
 
-    ok, summary = launch.run_flight(config, timeout_s, threading.Event(), fault_script, prepare, supervise)
+    ok, summary = launch.run_flight(config, timeout_s, threading.Event(), fault_script,
+                                    None if before_planner is None else prepare, supervise)
     (log_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return Flight(config, ok, summary, log.faults, log.notes)
 

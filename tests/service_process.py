@@ -17,10 +17,10 @@ from pathlib import Path
 
 from hfmpc.services import stack_config
 from hfmpc.services.stack import wait_until
-from hfmpc.services.stack_config import SERVICE_ORDER
+from hfmpc.services.stack_config import STACK_SERVICES
 
 REPO = Path(__file__).resolve().parents[1]
-SERVICES = (*SERVICE_ORDER, "router", "viz")
+SERVICES = (*STACK_SERVICES, "router", "viz")
 START_TIMEOUT_S = 30.0          # a cold start (interpreter, imports, numba cache) on a loaded 2-core machine
 STOP_TIMEOUT_S = 10.0           # a hang guard for a clean exit, not a performance bound
 

@@ -1,6 +1,8 @@
 """`hfmpc bench` end to end on a reduced set (structured starts 0,1 × every method, maze start 0, one real
 distributed flight), through the subcommand's own parser: every artefact exists and parses, the tables agree with
-the stored episodes, a rerun reuses everything, and `--flight-logs` reads the flight back."""
+the stored episodes, a rerun reuses everything, and `--flight-logs` reads the flight back. The end-to-end run takes
+about 90 s of the two cores: it is in the slow tier (`-m slow`), beside the benchmarks; the parts it assembles are
+tested on their own (test_experiments_jobs, _lists, _stats, _tables), and its arguments here."""
 from __future__ import annotations
 
 import argparse
@@ -42,6 +44,7 @@ def results(out) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_results_json_has_every_table(results):
     assert RESULT_KEYS <= set(results), sorted(RESULT_KEYS - set(results))
@@ -58,6 +61,7 @@ def test_results_json_has_every_table(results):
     assert all(e["error"] for e in results["errors"])
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_tables_agree_with_the_stored_episodes(out, results):
     s = results["structured"]
@@ -72,6 +76,7 @@ def test_tables_agree_with_the_stored_episodes(out, results):
             [s["passages"]["per_start"][str(i)][method] for i in (0, 1)]
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_report_has_every_section_and_figures_are_pngs(out, results):
     report = (out / "report.md").read_text()
@@ -90,6 +95,7 @@ def test_report_has_every_section_and_figures_are_pngs(out, results):
         assert f"]({Path(where).relative_to(out)})" in report
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_rerun_reuses_everything_and_flight_logs_read_back(out, results, tmp_path):
     assert bench("all", "--out", str(out), "--starts", "0,1", "--maze-starts", "0", "--flights", "1") in (0, 1)

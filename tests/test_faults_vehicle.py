@@ -24,18 +24,22 @@ WATCHDOG_LATE_S = 0.4           # a loaded core may delay the simulator's tick a
 RECORDER_LOSS_S = 1.0           # docs/architecture.md: a killed recorder loses at most this much
 
 
-def prepare(stack, log) -> None:
+def prepare(stack, watch, log) -> None:
     """Before the mission starts (a standby process takes seconds to get ready on a loaded machine, longer than a
-    part of the arena flight): the spare streamer and the witness recorder."""
-    log.notes["witness_process"] = WitnessRecorder(stack.config, stack.config.log_dir / "witness.mcap")
-    log.notes["witness"] = log.notes["witness_process"].out
+    part of the arena flight): the spare streamer and the witness recorder, recording."""
+    witness = WitnessRecorder(stack.config, stack.config.log_dir / "witness.mcap")
+    log.notes["witness_process"], log.notes["witness"] = witness, witness.out
     stack.prepare_spare("crazyflie")
+    try:
+        witness.wait_recording(watch)
+    except BaseException:
+        witness.stop()
+        raise
 
 
 def vehicle_faults(stack, watch, log) -> None:
     witness = log.notes.pop("witness_process")
     try:
-        witness.wait_recording(watch)
         log.notes["witness_ready_ns"] = wall_clock_ns()
 
         watch.flying_on_plans(log.notes["witness_ready_ns"], plans=10)
@@ -65,7 +69,10 @@ def vehicle_faults(stack, watch, log) -> None:
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    return fly(tmp_path_factory.mktemp("vehicle_faults"), vehicle_faults, before_planner=prepare)
+    flight = fly(tmp_path_factory.mktemp("vehicle_faults"), vehicle_faults, before_planner=prepare)
+    if "witness_process" in flight.notes:       # the script never ran
+        flight.notes["witness_exit"] = flight.notes.pop("witness_process").stop()
+    return flight
 
 
 @pytest.fixture(scope="module")

@@ -98,10 +98,18 @@ def vehicle_recorder(stack, out) -> WitnessRecorder:
 def flight(hosts, tmp_path_factory):
     log_dir = tmp_path_factory.mktemp("two_hosts")
 
-    def uplink_outage(stack, watch, log) -> None:
-        blackbox = vehicle_recorder(stack, log_dir / "vehicle.mcap")
+    def start_blackbox(stack, watch, log) -> None:
+        """Recording before take-off: started mid-flight, a loaded machine may finish the mission first."""
+        log.notes["blackbox"] = blackbox = vehicle_recorder(stack, log_dir / "vehicle.mcap")
         try:
             blackbox.wait_recording(watch)
+        except BaseException:
+            log.notes["blackbox_exit"] = log.notes.pop("blackbox").stop()
+            raise
+
+    def uplink_outage(stack, watch, log) -> None:
+        blackbox = log.notes.pop("blackbox")
+        try:
             watch.flying_on_plans(wall_clock_ns(), 5)
             start_ns = wall_clock_ns()
             _ip("link", "set", UPLINK_VEHICLE, "down", ns=VEHICLE_NS)
@@ -118,7 +126,10 @@ def flight(hosts, tmp_path_factory):
             log.notes["blackbox_exit"] = blackbox.stop()
 
     secrets = make_secrets(log_dir / "secrets", vehicles=("cf1",), ground_hosts=(GROUND_IP, f"{OPERATOR_NET}.2"))
-    return fly(log_dir, uplink_outage, routing=two_host_routing(secrets))
+    flight = fly(log_dir, uplink_outage, before_planner=start_blackbox, routing=two_host_routing(secrets))
+    if "blackbox" in flight.notes:      # the script never ran
+        flight.notes["blackbox_exit"] = flight.notes.pop("blackbox").stop()
+    return flight
 
 
 def test_the_two_host_flight_reaches_the_goal_and_every_process_exits_0(flight):

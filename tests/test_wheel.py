@@ -14,8 +14,6 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.process
-
 CHECKOUT = Path(__file__).resolve().parents[1]
 OUTSIDE_THE_SOURCE = (".git", ".venv", "build", "fields", "runs", "out", "*.egg-info", "__pycache__", ".pytest_cache",
                       ".hypothesis")
@@ -67,6 +65,7 @@ def test_scene_check_field_build_and_sim_run_from_the_wheel(installed, outside):
 # Slow (about 50 s): the flight itself runs in the default suite from the checkout (test_flight_process.py); the
 # wheel's scene check, field build and episode above already prove the installed package whole.
 @pytest.mark.slow
+@pytest.mark.process
 def test_one_flight_of_the_main_job_runs_from_the_wheel(installed, outside):
     _run([str(installed / "hfmpc"), "fly", "--log", "run"], cwd=outside, timeout_s=240.0)
     summary = json.loads((outside / "run" / "summary.json").read_text())

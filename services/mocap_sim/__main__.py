@@ -1,6 +1,10 @@
 """`python -m hfmpc.services.mocap_sim [--udp HOST:PORT] [--initial X,Y,Z] [--hovering] [...] [shared flags]`: a simulated
 Crazyflie receiving CRTP setpoints over UDP (cflib's udp:// link) and a simulated motion capture publishing its
 pose on `hfmpc/<v>/mocap/pose` at 120 Hz. Status on `hfmpc/<v>/mocap_sim/status` at 1 Hz and on change.
+`--natnet HOST:PORT` streams the capture as an OptiTrack server instead (NatNet 3.1, unicast, command port PORT, data
+port `--natnet-data-port`), in the vehicle's motion-capture frame and rigid body of `--vehicles FILE` (default: body
+named as the vehicle, identity frame): a bridge (`python -m hfmpc.services.mocap --type optitrack`) then publishes
+the poses.
 `--link-log FILE.csv` records what reaches the simulated vehicle (hfmpc.services.mocap_sim.service.LinkEvent: external
 poses with the frame they carry, full-state setpoints), one line each, for bench/runtime.py.
 Bad flags: one line on stderr, exit 2. SIGINT/SIGTERM: exit 0.
@@ -18,12 +22,15 @@ from hfmpc.common.flags import parse_xyz
 from hfmpc.common.messages import encode, wall_clock_ns
 from hfmpc.common.runtime import RateLoop, ServiceContext, add_realtime_flag, service_flags
 from hfmpc.common.service_kit import StatusReporter, run_service
+from hfmpc.common.vehicles import FrameTransform, load_vehicles
 from hfmpc.services.mocap_sim.mocap import MocapConfig, MotionCapture
+from hfmpc.services.mocap_sim.natnet import NatNetServer, NatNetStream
 from hfmpc.services.mocap_sim.service import LinkEvent, VehicleSim
 from hfmpc.services.mocap_sim.simulator import SimConfig, Simulator
 from hfmpc.services.mocap_sim.udp import DatagramReceiver, parse_host_port
 
 LINK_LOG_HEADER = "kind,arrival_wall_ns,pose_seq,pose_stamp_ns"
+NATNET_DATA_PORT = 1511
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="no frames for DURATION s from START s after start-up (repeatable)")
     parser.add_argument("--seed", type=int, default=MocapConfig.seed)
     parser.add_argument("--link-log", metavar="FILE.csv", help="record what reaches the simulated vehicle")
+    parser.add_argument("--natnet", metavar="HOST:PORT",
+                        help="stream the capture over NatNet (an OptiTrack server's command port) instead of Zenoh")
+    parser.add_argument("--natnet-data-port", type=int, default=NATNET_DATA_PORT, metavar="PORT",
+                        help=f"the NatNet data port the clients listen on (default {NATNET_DATA_PORT})")
+    parser.add_argument("--vehicles", metavar="FILE", help="vehicles file: the rigid body and frame of --natnet")
     add_realtime_flag(parser, "mocap_sim")
     return parser
 
@@ -81,7 +93,8 @@ def write_link_events(out: TextIO, events: list[LinkEvent]) -> None:
 
 
 def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, period_s: float,
-          link_log: TextIO | None = None) -> None:
+          link_log: TextIO | None = None, natnet: NatNetStream | None = None) -> None:
+    """The simulation's loop: each mocap period a frame, published on the pose key or sent over `natnet`."""
     publisher = ctx.session.declare_publisher(ctx.key("pose"))
     try:
         loop = RateLoop(period_s, stop=ctx.stop)
@@ -90,7 +103,9 @@ def serve(ctx: ServiceContext, vsim: VehicleSim, receiver: DatagramReceiver, per
             datagrams = receiver.drain()
             now_s, now_wall_ns = time.monotonic(), wall_clock_ns()
             pose = vsim.tick(now_s, now_wall_ns, datagrams)
-            if pose is not None:
+            if natnet is not None:
+                natnet.send(pose, now_wall_ns)
+            elif pose is not None:
                 publisher.put(encode(pose))
             events = vsim.take_link_events()
             if link_log is not None:
@@ -112,6 +127,7 @@ class SimulatorSetup(NamedTuple):
     udp: tuple[str, int]
     start_s: float
     link_log: TextIO | None
+    natnet: NatNetStream | None
 
 
 def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> SimulatorSetup:
@@ -128,7 +144,23 @@ def _prepare(args: argparse.Namespace, closing: contextlib.ExitStack) -> Simulat
         except OSError as exc:
             raise InputError("--link-log", args.link_log, exc.strerror or str(exc)) from None
         link_log.write(LINK_LOG_HEADER + "\n")
-    return SimulatorSetup(simulator, initial.tolist(), mocap_config, udp, start_s, link_log)
+    natnet = None
+    if args.natnet:
+        natnet = _natnet_stream(args)
+        closing.callback(natnet.close)
+    return SimulatorSetup(simulator, initial.tolist(), mocap_config, udp, start_s, link_log, natnet)
+
+
+def _natnet_stream(args: argparse.Namespace) -> NatNetStream:
+    host, port = parse_host_port("--natnet", args.natnet)
+    if not 1 <= args.natnet_data_port <= 65535 or args.natnet_data_port == port:
+        raise InputError("--natnet-data-port", args.natnet_data_port,
+                         "must be a port in 1..65535 other than --natnet's")
+    body, transform = args.vehicle, FrameTransform()
+    if args.vehicles:
+        spec = load_vehicles(args.vehicles).get(args.vehicle)
+        body, transform = spec.rigid_body, spec.mocap_to_scene
+    return NatNetStream(NatNetServer(host, port, args.natnet_data_port, body), transform)
 
 
 def _serve(ctx: ServiceContext, args: argparse.Namespace, prepared: SimulatorSetup) -> None:
@@ -138,7 +170,9 @@ def _serve(ctx: ServiceContext, args: argparse.Namespace, prepared: SimulatorSet
         vsim = VehicleSim(prepared.simulator, MotionCapture(prepared.mocap), ctx.counters, prepared.start_s)
         ctx.log.info("simulated Crazyflie on udp://%s:%d at %s%s", *prepared.udp, prepared.initial_m,
                      " (hovering)" if args.hovering else "")
-        serve(ctx, vsim, receiver, prepared.mocap.period_s, prepared.link_log)
+        if prepared.natnet is not None:
+            ctx.log.info("capture streamed over NatNet as rigid body %r", prepared.natnet.server.body)
+        serve(ctx, vsim, receiver, prepared.mocap.period_s, prepared.link_log, prepared.natnet)
 
 
 def main(argv: list[str] | None = None) -> int:
