@@ -2,6 +2,8 @@
 what it refuses to restart."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 
 from hfmpc.common.errors import InputError
@@ -18,6 +20,7 @@ class FakeStack:
     """What the supervisor uses of hfmpc.services.stack.Stack: exits, restart, spares."""
 
     def __init__(self, names):
+        self.config = SimpleNamespace(services=tuple(names))
         self.procs = {name: FakeProc(i) for i, name in enumerate(names)}
         self.dead: dict[str, int] = {}
         self.spares: dict[str, FakeProc] = {}
