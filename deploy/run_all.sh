@@ -3,6 +3,8 @@
 # write DIR/flight.mcap and DIR/summary.json, exit 0 on success. Ctrl-C stops every process cleanly.
 #   deploy/run_all.sh [--scene SCENE] [--log DIR] [--timeout S] [--backend sim|radio] [--method hf|dijkstra]
 #                     [--profile mesh|router [--secrets DIR]] [--stay]
+#                     [--vehicles FILE] [--mocap sim|motioncapture --mocap-type T --mocap-host H]
+#   (motioncapture: poses from a motion-capture system through the bridge; docs/hardware.md)
 #   (router: every service a client of one usrpwd + ACL router; with --secrets over mutual TLS)
 # On first use it also builds the harmonic and Dijkstra fields of every shipped scene into fields/ (a few seconds).
 set -euo pipefail

@@ -7,6 +7,9 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/deploy/bootstrap.sh"
 cd "$root"
+# The suite starts hundreds of Python processes: let them cache their bytecode even where the environment says not
+# to (container images often set PYTHONDONTWRITEBYTECODE), rather than compile every module at every start.
+unset PYTHONDONTWRITEBYTECODE
 if [ "$#" -gt 0 ]; then
     exec "$root/.venv/bin/python" -m pytest "$@"
 fi

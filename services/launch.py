@@ -43,9 +43,10 @@ from hfmpc.services.supervisor import RestartPolicy, Supervisor
 
 START_TIMEOUT_S = 60.0      # per service: first start in a fresh clone compiles numba kernels into the cache
 TAKEOFF_TIMEOUT_S = 30.0    # streamer: first mocap pose, estimator, high-level take-off to the start
-# Services that need none of each other to come up (the bridge waits for its system by itself): started one after
-# the other without waiting, then awaited together.
-START_TOGETHER = ("validator", "mocap_sim", "mocap")
+# Services that need none of each other to come up (the validator fetches the map from the field in the
+# background, the bridge waits for its system by itself): started one after the other without waiting, then
+# awaited together. The streamer is not among them: its link to mocap_sim must be open when it connects.
+START_TOGETHER = ("field", "validator", "mocap_sim", "mocap")
 SETTLE_S = 1.0              # hover in the goal after the planner reports the mission complete
 # How often the supervisor looks at the services (it also wakes at once when one of them exits).
 SUPERVISION_POLL_S = 0.005

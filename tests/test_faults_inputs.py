@@ -5,7 +5,9 @@
 - Fuzzer: during a flight a test client publishes malformed and hostile payloads on every key the services
   subscribe to (pose, candidate, verdict, accepted, goal) and sends them as field queries: nothing crashes, every
   service counts them in its Status, the field service answers each query with an error, and the flight succeeds.
-Asserted from the recorded MCAP (and the field's replies)."""
+Asserted from the recorded MCAP (and the field's replies). The blackout flight is in the slow tier (`-m slow`,
+about 30 s): the planner's and the streamer's stale-pose rules are unit-tested (test_planner_node*.py,
+test_crazyflie_streamer.py), and the default tier flies a longer outage end to end (test_mocap_loss_flight.py)."""
 from __future__ import annotations
 
 import time
@@ -69,6 +71,7 @@ def _pose_gap(rec: Recording) -> tuple[int, int]:
     return int(capture[big[0]]), int(capture[big[0] + 1])
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_blackout_mid_flight_then_the_mission_completes(blackout):
     flight, rec = blackout
@@ -79,6 +82,7 @@ def test_blackout_mid_flight_then_the_mission_completes(blackout):
     assert plans[0] < last_pose_ns - 1e9 and plans[-1] > back_ns + 1e9, "the blackout was not mid-flight"
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_no_candidate_while_mocap_is_stale(blackout):
     flight, rec = blackout

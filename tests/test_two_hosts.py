@@ -6,7 +6,9 @@ uplink to the ground, crazyflie, mocap_sim, and a black-box recorder). The launc
 
 Mid-flight the uplink goes down: the vehicle side finishes its validated horizon and holds it at rest (asserted
 from the vehicle's own recording: its poses and the streamer's setpoints); up again, the mission resumes and
-reaches the goal (asserted from the ground's recording and summary). Needs root and `ip`; skipped otherwise."""
+reaches the goal (asserted from the ground's recording and summary). Needs root and `ip`; skipped otherwise.
+In the slow tier (`-m slow`, about 40 s): the suite's default tier flies the routed stack over mutual TLS on one
+host (test_router_flight.py); this is the deployment of two machines."""
 from __future__ import annotations
 
 import json
@@ -25,7 +27,7 @@ from fault_rig import (HORIZON_S, HOVER_SETTLE_S, HOVER_TOLERANCE_M, SETPOINT_GA
 from router_rig import make_secrets
 from hfmpc.services.stack_config import ROUTER_PREFIX, SERVICE_ORDER, RouterHost, Routing
 
-pytestmark = pytest.mark.process
+pytestmark = [pytest.mark.process, pytest.mark.slow]
 
 _TAG = os.getpid() % 10000
 GROUND_NS, VEHICLE_NS = f"hfmpc-ground-{_TAG}", f"hfmpc-vehicle-{_TAG}"

@@ -54,9 +54,18 @@ def test_the_package_comes_from_the_wheel(installed, outside):
     assert Path(where.strip()).is_relative_to(installed.parent), where
 
 
-def test_scene_check_field_build_and_sim_run_from_the_wheel(installed, outside):
+def test_scene_check_and_field_build_run_from_the_wheel(installed, outside):
     hfmpc = str(installed / "hfmpc")
     assert "structured3d" in _run([hfmpc, "scene", "check", "structured3d"], cwd=outside).stdout
+    _run([hfmpc, "field", "build", "arena", "--method", "harmonic", "--out", "arena.npz"], cwd=outside)
+    assert json.loads(_run([hfmpc, "field", "info", "arena.npz"], cwd=outside).stdout)["method"] == "harmonic"
+
+
+# Slow (about 45 s, most of it compiling the planner's kernels afresh for the installed copy): the episode itself
+# runs in the default suite from the checkout (test_episode.py).
+@pytest.mark.slow
+def test_an_episode_runs_from_the_wheel(installed, outside):
+    hfmpc = str(installed / "hfmpc")
     _run([hfmpc, "field", "build", "arena", "--method", "harmonic", "--out", "arena.npz"], cwd=outside)
     _run([hfmpc, "sim", "arena", "--method", "hf", "--field", "arena.npz", "--json", "episode.json"], cwd=outside)
     assert json.loads((outside / "episode.json").read_text())["outcome"] == "success"
