@@ -174,6 +174,10 @@ class Status(Message):
     fault: str = wire_field(Str(max_len=2000, allow_empty=True))    # "" when healthy
 
 
+# How the planner's Status.fault begins while it says why the last goal sent was refused (its state stays as it is).
+GOAL_REFUSED_FAULT = "goal refused: "
+
+
 @dataclass(frozen=True, eq=False)
 class DirectionQuery(Message):
     field_id: str = wire_field(Str(max_len=64))

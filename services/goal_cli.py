@@ -20,7 +20,8 @@ import zenoh
 from hfmpc.common.errors import InputError
 from hfmpc.common.flags import xyz_type
 from hfmpc.common.field_client import FieldClient, FieldQueryError
-from hfmpc.common.messages import FieldBuild, FieldBuilt, Goal, Status, decode, encode, wall_clock_ns
+from hfmpc.common.messages import (GOAL_REFUSED_FAULT, FieldBuild, FieldBuilt, Goal, Status, decode, encode,
+                                   wall_clock_ns)
 from hfmpc.common.runtime import service_flags, zenoh_config
 from hfmpc.common.topics import field_build_key, render, status_key, validate_id
 
@@ -63,6 +64,7 @@ class PlannerCounters:
 
     def __init__(self, session: zenoh.Session, vehicle: str):
         self.latest: dict[str, int] | None = None
+        self.fault = ""
         self._sub = session.declare_subscriber(status_key(vehicle, "planner"), self._on_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -71,6 +73,7 @@ class PlannerCounters:
         except InputError:
             return
         if status.service == "planner":
+            self.fault = status.fault
             self.latest = {name: int(status.counters.get(name, 0)) for name in PLANNER_COUNTERS}
 
 
@@ -104,7 +107,8 @@ def send(session: zenoh.Session, args: argparse.Namespace) -> int:
     if planner.latest["goals"] > before["goals"]:
         print(f"goal: the planner flies to {args.center.tolist()} r={args.radius:g} m", file=sys.stderr)
         return 0
-    print("goal: the planner refused the goal (see its log)", file=sys.stderr)
+    reason = planner.fault[len(GOAL_REFUSED_FAULT):] if planner.fault.startswith(GOAL_REFUSED_FAULT) else "see its log"
+    print(f"goal: the planner refused the goal: {reason}", file=sys.stderr)
     return 1
 
 

@@ -253,8 +253,10 @@ def test_goals_are_checked_before_they_are_followed(node, scene, field, directio
         with pytest.raises(InputError) as raised:
             node.on_goal(message, answer)
         assert raised.value.field == name and fragment in str(raised.value), raised.value
+        # the Status says why (what `hfmpc goal` prints), without changing the state
+        assert node.status == (node.health[0], f"goal refused: {raised.value}")
     assert counters.get("goals_rejected") == len(cases) and node.field_id == "arena-hf"
     assert np.array_equal(node.goal.center, scene.goal.center)
     node.on_goal(goal(new_center), info(new_center, 0.25))
     assert np.array_equal(node.goal.center, new_center) and node.field_id == "arena-b"
-    assert counters.get("goals") == 1
+    assert counters.get("goals") == 1 and node.status == node.health

@@ -104,7 +104,7 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
         ctx.declare_alive()
         loop = RateLoop(node.config.planner.period_s, stop=ctx.stop)
         status = StatusReporter(ctx, loop)
-        status.publish(*node.health)
+        status.publish(*node.status)
         while loop.wait():
             cycle_start_ns = wall_clock_ns()
             candidate = None
@@ -135,7 +135,7 @@ def serve(ctx: ServiceContext, node: PlannerNode, *, prepare: bool = True) -> No
                     ctx.log.exception("taking the validator's answer failed")
                 if prepare:
                     _prepare(ctx, node, fields.directions, cycle_start_ns + node.config.period_ns)
-            status.update(*node.health)
+            status.update(*node.status)
         status.publish("stopping")
     finally:
         publisher.undeclare()

@@ -55,7 +55,8 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.field_client import FieldQueryError, FieldTimeout
 from hfmpc.common.map_brake import is_braking_plan
 from hfmpc.common.map_state import MapState
-from hfmpc.common.messages import FieldBuild, FieldInfo, Goal, MapUpdate, Pose, Trajectory, Verdict, wall_clock_ns
+from hfmpc.common.messages import (GOAL_REFUSED_FAULT, FieldBuild, FieldInfo, Goal, MapUpdate, Pose, Trajectory, Verdict,
+                                   wall_clock_ns)
 from hfmpc.common.metrics import goal_dwell_end_s
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
 from hfmpc.common.reference import ExecutingReference, at_rest
@@ -136,6 +137,7 @@ class PlannerNode:
         self._seq = itertools.count()
         self.mission_complete = False
         self.health: tuple[str, str] = ("starting", "")      # (Status.state, Status.fault)
+        self.goal_refusal = ""      # why the last goal sent was refused, until a goal is taken
         self._prepared: PreparedPlan | None = None
         # (t0_ns, executing plan, goal) → the success rule's answer: the exact check costs milliseconds
         self._goal_checked: tuple[int, Trajectory, GoalRegion, bool] | None = None
@@ -153,15 +155,26 @@ class PlannerNode:
         try:
             region = self._checked_goal(goal, field_info)
             version = self._checked_version("goal.field_id", goal.field_id, field_info)
-        except InputError:
+        except InputError as exc:
             self._counters.increment("goals_rejected")
+            self.goal_refusal = str(exc)
             raise
+        self.goal_refusal = ""
         self._scene = dataclasses.replace(self._scene, goal=region)
         self._use_field(goal.field_id, field_info, version)
         if not self.mission_complete:
             self._counters.increment("goals_abandoned")     # the goal flown so far, never reached
         self.mission_complete = False
         self._counters.increment("goals")
+
+    @property
+    def status(self) -> tuple[str, str]:
+        """(Status.state, Status.fault): the health, or while it is fine, why the last goal was refused (what the
+        operator's `hfmpc goal` prints)."""
+        state, fault = self.health
+        if not fault and self.goal_refusal:
+            return state, f"{GOAL_REFUSED_FAULT}{self.goal_refusal}"
+        return state, fault
 
     def _checked_goal(self, goal: Goal, field_info: FieldInfo | None) -> GoalRegion:
         region = checked_goal(self.planning_scene, goal)
