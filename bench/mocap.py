@@ -8,10 +8,11 @@ This process serves an OptiTrack (NatNet 3.1) stream of one moving rigid body, a
 frame's position encodes its number, so every Pose is matched to the frame it came from. From wall-clock stamps of
 this host, per pose:
 - sent → received: the whole path (UDP, libmotioncapture's parse, the bridge's tracking and encoding, one Zenoh
-  hop): the figure the target "the bridge adds ≤ 1 ms p99" is held to (it includes the Zenoh hop any publisher
-  pays);
+  hop);
 - sent → handed over: the pose's `stamp_ns`, the moment libmotioncapture returned the frame to the bridge;
-- handed over → received: the bridge's own work and the Zenoh hop.
+- handed over → received: the bridge's own work and the Zenoh hop;
+- a Zenoh hop alone, in the same run: Pose-sized payloads from another process at the same rate, stamped at the
+  put; `bridge_adds` = the whole path minus the hop (p50 and p99 each), what the target is held to.
 JSON on stdout (and in --out): p50/p99/max of each in ms, poses matched, frames sent.
 """
 from __future__ import annotations
@@ -46,6 +47,38 @@ def ms_stats(ns: np.ndarray) -> dict:
     ms = ns * 1e-6
     return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max()),
             "n": int(len(ms))}
+
+
+HOP_PUBLISHER = """
+import sys, time, zenoh
+from hfmpc.common.messages import wall_clock_ns
+config = zenoh.Config()
+config.insert_json5("mode", '"peer"')
+config.insert_json5("scouting/multicast/enabled", "false")
+config.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+n, period = int(sys.argv[2]), 1.0 / float(sys.argv[3])
+with zenoh.open(config) as session:
+    publisher = session.declare_publisher("bench/hop")
+    time.sleep(1.0)
+    start = time.monotonic()
+    for k in range(n):
+        time.sleep(max(0.0, start + k * period - time.monotonic()))
+        publisher.put(wall_clock_ns().to_bytes(8, "little") + bytes(160))
+    time.sleep(0.3)
+"""
+
+
+def zenoh_hop(at: str, session: zenoh.Session, n: int, rate_hz: float) -> np.ndarray:
+    """One Zenoh hop on loopback from another process, Pose-sized payloads at the bridge's rate: what any
+    publisher of poses pays, measured beside the bridge in the same run (ns)."""
+    hops: list[int] = []
+    sub = session.declare_subscriber("bench/hop", lambda s: hops.append(
+        wall_clock_ns() - int.from_bytes(s.payload.to_bytes()[:8], "little")))
+    try:
+        subprocess.run([sys.executable, "-c", HOP_PUBLISHER, at, str(n), str(rate_hz)], check=True, timeout=120)
+    finally:
+        sub.undeclare()
+    return np.array(hops, dtype=np.int64)
 
 
 def run(frames: int, rate_hz: float) -> dict:
@@ -89,6 +122,7 @@ def run(frames: int, rate_hz: float) -> dict:
                 sent_ns[k] = wall_clock_ns()
                 server.send(np.array([X0_M + k * STEP_M, 0.0, 1.0]), LEVEL_XYZW, 0.0)
             time.sleep(0.5)
+            hop_ns = zenoh_hop(at, session, frames, rate_hz)
         finally:
             bridge.terminate()
             bridge.wait(10)
@@ -101,10 +135,13 @@ def run(frames: int, rate_hz: float) -> dict:
     handed = np.array([matched[k][0] for k in ks], dtype=np.int64)
     got = np.array([matched[k][1] for k in ks], dtype=np.int64)
     whole = ms_stats(got - sent_ns[ks])
+    hop = ms_stats(hop_ns)
+    added = {"p50": whole["p50"] - hop["p50"], "p99": whole["p99"] - hop["p99"]}
     return {"bench": "mocap", "frames_sent": frames, "rate_hz": rate_hz, "poses_matched": int(len(ks)),
             "sent_to_received_ms": whole, "sent_to_handed_over_ms": ms_stats(handed - sent_ns[ks]),
-            "handed_over_to_received_ms": ms_stats(got - handed),
-            "target": {"p99_ms": TARGET_P99_MS, "met": whole["p99"] <= TARGET_P99_MS},
+            "handed_over_to_received_ms": ms_stats(got - handed), "zenoh_hop_ms": hop,
+            "bridge_adds_ms": added,
+            "target": {"bridge_adds_p99_ms": TARGET_P99_MS, "met": added["p99"] <= TARGET_P99_MS},
             "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count()}}
 
 

@@ -35,6 +35,16 @@ _TRANSFORM_KEYS = ("translation_m", "rotation_xyzw")
 _UNIT_TOLERANCE = 1e-3
 
 
+def quaternion_product(a_xyzw: np.ndarray, b_xyzw: np.ndarray) -> np.ndarray:
+    """a ⊗ b (x, y, z, w): the rotation b, then a."""
+    ax, ay, az, aw = a_xyzw
+    bx, by, bz, bw = b_xyzw
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
 @dataclass(frozen=True, eq=False)
 class FrameTransform:
     """Motion-capture frame → scene frame: p ↦ R p + t, orientation q ↦ R q."""
@@ -49,25 +59,33 @@ class FrameTransform:
             raise InputError("rotation_xyzw", q.tolist(), f"must be a unit quaternion (norm {norm:.4f})")
         object.__setattr__(self, "translation_m", t)
         object.__setattr__(self, "rotation_xyzw", q / norm)
-        object.__setattr__(self, "_rotation", Rotation.from_quat(q / norm))
         object.__setattr__(self, "_matrix", Rotation.from_quat(q / norm).as_matrix())
+        object.__setattr__(self, "_identity", not t.any() and bool(np.allclose(q / norm, [0.0, 0.0, 0.0, 1.0],
+                                                                              rtol=0.0, atol=1e-12)))
 
     @property
     def is_identity(self) -> bool:
-        return not self.translation_m.any() and bool(np.allclose(self.rotation_xyzw, [0.0, 0.0, 0.0, 1.0]))
+        return self._identity
 
     def position(self, p_mocap: np.ndarray) -> np.ndarray:
+        if self._identity:
+            return p_mocap
         return self._matrix @ p_mocap + self.translation_m
 
     def orientation(self, q_mocap_xyzw: np.ndarray) -> np.ndarray:
-        return (self._rotation * Rotation.from_quat(q_mocap_xyzw)).as_quat()
+        """R q as a unit quaternion (x, y, z, w): the Hamilton product written out, since the bridge does it for
+        every frame and scipy's Rotation costs ~50 µs a call (bench/mocap.py); tests compare it with scipy's."""
+        if self._identity:
+            return q_mocap_xyzw
+        return quaternion_product(self.rotation_xyzw, np.asarray(q_mocap_xyzw, dtype=np.float64))
 
     def position_in_mocap(self, p_scene: np.ndarray) -> np.ndarray:
         """The inverse map: where the motion-capture system sees a scene point."""
         return self._matrix.T @ (np.asarray(p_scene, dtype=np.float64) - self.translation_m)
 
     def orientation_in_mocap(self, q_scene_xyzw: np.ndarray) -> np.ndarray:
-        return (self._rotation.inv() * Rotation.from_quat(q_scene_xyzw)).as_quat()
+        x, y, z, w = self.rotation_xyzw
+        return quaternion_product(np.array([-x, -y, -z, w]), np.asarray(q_scene_xyzw, dtype=np.float64))
 
 
 @dataclass(frozen=True, eq=False)

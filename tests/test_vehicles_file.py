@@ -113,3 +113,16 @@ def test_an_unreadable_file_is_named(tmp_path):
     (tmp_path / "bin.toml").write_bytes(b"\xff\xfe")
     with pytest.raises(InputError, match="not UTF-8"):
         load_vehicles(tmp_path / "bin.toml")
+
+
+def test_the_quaternion_product_agrees_with_scipy():
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        a, b = Rotation.random(random_state=rng), Rotation.random(random_state=rng)
+        t = FrameTransform(rotation_xyzw=a.as_quat())
+        got = t.orientation(b.as_quat())
+        want = (a * b).as_quat()
+        assert min(np.abs(got - want).max(), np.abs(got + want).max()) < 1e-12      # q and -q: one rotation
+        back = t.orientation_in_mocap(got)
+        assert min(np.abs(back - b.as_quat()).max(), np.abs(back + b.as_quat()).max()) < 1e-12

@@ -85,17 +85,19 @@ class BodyTracker:
         `orientation_wxyz` are what the system reported in its own frame; None: the body is not in the frame."""
         if position is None or orientation_wxyz is None:
             return None, "tracking_lost"
-        p_mocap = np.asarray(position, dtype=np.float64).reshape(-1)
-        q_wxyz = np.asarray(orientation_wxyz, dtype=np.float64).reshape(-1)
-        if p_mocap.shape != (3,) or q_wxyz.shape != (4,) or not (np.isfinite(p_mocap).all()
-                                                               and np.isfinite(q_wxyz).all()):
+        # Plain floats until the pose is built: a frame is 7 numbers, and numpy's per-call cost on them is most
+        # of the bridge's latency (bench/mocap.py).
+        p_mocap = np.asarray(position, dtype=np.float64).ravel().tolist()
+        q_wxyz = np.asarray(orientation_wxyz, dtype=np.float64).ravel().tolist()
+        if len(p_mocap) != 3 or len(q_wxyz) != 4 or not all(map(math.isfinite, p_mocap + q_wxyz)):
             return None, "tracking_lost"
-        norm = float(np.linalg.norm(q_wxyz))
+        norm = math.hypot(*q_wxyz)
         if abs(norm - 1.0) > _UNIT_TOLERANCE:
             return None, "bad_orientation"
         capture_ns = int(arrival_ns) - self._latency_ns
-        p = self.transform.position(p_mocap)
-        q = self.transform.orientation(np.array([q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]]) / norm)
+        w, x, y, z = (c / norm for c in q_wxyz)
+        p = self.transform.position(np.array(p_mocap))
+        q = self.transform.orientation(np.array([x, y, z, w]))
         last_ns = self._last_ns
         if last_ns is not None and capture_ns <= last_ns:
             return None, "non_monotone"
@@ -104,7 +106,7 @@ class BodyTracker:
             return None, "awaiting_velocity"
         dt_s = (capture_ns - last_ns) * 1e-9
         d = (p - self._last_p) / dt_s
-        if self._v is None and float(np.linalg.norm(d)) > self.config.max_speed_mps:
+        if self._v is None and math.hypot(*d) > self.config.max_speed_mps:
             self._restart(capture_ns, p)        # one of the two frames is a glitch: start again from this one
             return None, "teleport"
         v = d if self._v is None else self._v + filter_gain(dt_s, self.config.velocity_tau_s) * (d - self._v)
