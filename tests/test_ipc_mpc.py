@@ -13,7 +13,8 @@ from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
 from hfmpc.common.scene import load_scene
 from hfmpc.services.planner.ipc import mpc as mpc_module
-from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.ipc.config import IPC_WEIGHTS, IpcConfig
 from hfmpc.services.planner.ipc.episode import IpcController, plan_corridors
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -62,6 +63,49 @@ def test_objective_matches_the_rollout_cost(arena_plan):
     ref = [mpc_module._COST_SCALE * reference_cost(x0, j, ref_pos, ref_vel, prev, config) for j in jerk_sets]
     # Equal up to the constant the QP drops: compare differences.
     np.testing.assert_allclose(np.diff(qp), np.diff(ref), rtol=1e-9, atol=1e-9)
+
+
+def ipc_reference_cost(x0, jerks, ref_pos, ref_vel, c: IpcConfig) -> float:
+    """IPC's own objective built as IPC/include/mpc.cpp builds it: Q̄ = blkdiag(Q, ..., Q, F) over the stacked
+    states, R̄_con the jerk band (R at the ends, 2R inside, −2R below the diagonal), H = C'Q̄C + R̄_con, read by
+    OSQP through its upper triangle (hence the band's lower blocks never count)."""
+    n = len(jerks)
+    states = rollout(x0, jerks, c.dt_s)
+    q = np.diag([IPC_WEIGHTS["R_p"]] * 3 + [0.0] * 6)
+    f = np.diag([IPC_WEIGHTS["R_pN"]] * 3 + [IPC_WEIGHTS["R_vN"]] * 3 + [IPC_WEIGHTS["R_aN"]] * 3)
+    total = 0.0
+    for k in range(1, n + 1):
+        x_ref = np.concatenate([ref_pos[k - 1], ref_vel[k - 1], np.zeros(3)])
+        e = states[k] - x_ref
+        total += e @ (f if k == n else q) @ e
+    band = np.zeros((n, n))
+    r = IPC_WEIGHTS["R_u_con"]
+    for i in range(n):
+        band[i, i] = r if i in (0, n - 1) else 2 * r
+        if i:
+            band[i, i - 1] = -2 * r
+    upper = np.triu(band)
+    seen = upper + upper.T - np.diag(np.diag(upper))         # what OSQP takes the Hessian to be
+    j = np.asarray(jerks)
+    return float(total + sum(j[:, a] @ seen @ j[:, a] for a in range(3)))
+
+
+def test_ipcs_own_objective_is_the_one_ipcs_code_solves(arena_plan):
+    _, plan = arena_plan
+    config = IpcConfig.ipc_own()
+    assert (config.design, config.osqp_max_iter) == ("ipc", 4000)
+    mpc = mpc_module.IpcMpc(config, LIMITS, plan.corridors)
+    rng = np.random.default_rng(4)
+    x0, ref_pos, ref_vel, prev, assignment = instance(plan, config, rng)
+    p_upper, q, _, _ = mpc.problem(x0, ref_pos, ref_vel, prev, assignment)
+    p_full = (p_upper + p_upper.T).toarray() - np.diag(p_upper.diagonal())
+    jerk_sets = [rng.normal(scale=2.0, size=(config.horizon_stages, 3)) for _ in range(4)]
+    qp = [0.5 * j.ravel() @ p_full @ j.ravel() + q @ j.ravel() for j in jerk_sets]
+    scale = PlannerConfig().q_par / IPC_WEIGHTS["R_p"]
+    ref = [scale * ipc_reference_cost(x0, j, ref_pos, ref_vel, config) for j in jerk_sets]
+    np.testing.assert_allclose(np.diff(qp), np.diff(ref), rtol=1e-9, atol=1e-9)
+    with pytest.raises(InputError, match="design"):
+        IpcConfig(design="paper")
 
 
 def test_optimum_matches_scipy_on_a_small_instance(arena_plan):

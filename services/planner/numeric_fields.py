@@ -9,9 +9,13 @@ from dataclasses import fields
 from hfmpc.common.errors import InputError
 
 
-def normalise_numeric_fields(config: object, *, integers: tuple[str, ...], nonnegative: tuple[str, ...]) -> None:
-    """Raises InputError naming the first bad field; `config` is a frozen dataclass, set in place."""
+def normalise_numeric_fields(config: object, *, integers: tuple[str, ...], nonnegative: tuple[str, ...],
+                             others: tuple[str, ...] = ()) -> None:
+    """Raises InputError naming the first bad field; `config` is a frozen dataclass, set in place. Fields in
+    `others` are not numbers and are checked by the caller."""
     for f in fields(config):
+        if f.name in others:
+            continue
         value = getattr(config, f.name)
         if f.name in integers:
             if isinstance(value, bool) or not isinstance(value, numbers.Integral):

@@ -8,11 +8,28 @@ from hfmpc.common.errors import InputError
 from hfmpc.services.planner.numeric_fields import normalise_numeric_fields
 
 _INTEGER_FIELDS = ("horizon_stages", "osqp_max_iter")
+DESIGNS = ("adapted", "ipc")
+# IPC's own MPC (hku-mars/IPC, IPC/config/param.yaml and IPC/include/mpc.cpp): position error weight R_p on every
+# stage, terminal R_pN, R_vN, R_aN on the last (the terminal block replaces the stage block there), no velocity,
+# acceleration or jerk weight on the stages (R_v = R_a = R_u = 0), and R_u_con = 0.2 on the jerks. mpc.cpp builds
+# R_u_con as a jerk-difference band (2R on the diagonal, −2R below it; R at both ends) and hands the Hessian to
+# OSQP, which reads only its upper triangle: what IPC solves is the diagonal alone, 0.2·(1, 2, ..., 2, 1) per
+# axis, with no difference coupling. That is what `design = "ipc"` solves too.
+IPC_WEIGHTS = {"R_p": 1000.0, "R_pN": 2000.0, "R_vN": 1000.0, "R_aN": 1000.0, "R_u_con": 0.2}
+# IPC's reference (IPC/src/planner.cpp): the A* path resampled every path_dis = 0.05 m, the stage-k reference
+# ref_dis = 6 samples beyond stage k − 1's (the first at the path point nearest the vehicle), its velocity the
+# difference of consecutive references over the 0.1 s step: 0.3 m a stage, 3 m/s, whatever the vehicle's limits.
+IPC_REFERENCE_SPACING_M = 6 * 0.05
+IPC_OSQP_MAX_ITER = 4000        # IPC runs OSQP (through osqp-eigen) at its default iteration cap
 _NONNEGATIVE_FIELDS = ("q_a", "q_j", "q_dj", "astar_margin_m", "los_margin_m", "corridor_shrink_m")
 
 
 @dataclass(frozen=True)
 class IpcConfig:
+    # "adapted": the weights, reference and numerics below (ours). "ipc": IPC's own cost (IPC_WEIGHTS) and
+    # reference (IPC_REFERENCE_SPACING_M), OSQP at HF-MPC's tolerance (the cost scaled to HF-MPC's magnitude,
+    # the same eps_abs), the same corridors, limits and front end.
+    design: str = "adapted"
     # IPC's backend: linear jerk MPC with a 0.10 s prediction step, N = 15, re-solved at 100 Hz.
     dt_s: float = 0.1
     horizon_stages: int = 15
@@ -56,13 +73,20 @@ class IpcConfig:
     osqp_max_iter: int = 400
 
     def __post_init__(self) -> None:
-        normalise_numeric_fields(self, integers=_INTEGER_FIELDS, nonnegative=_NONNEGATIVE_FIELDS)
+        if self.design not in DESIGNS:
+            raise InputError("design", self.design, f"must be one of {', '.join(DESIGNS)}")
+        normalise_numeric_fields(self, integers=_INTEGER_FIELDS, nonnegative=_NONNEGATIVE_FIELDS, others=("design",))
         ticks = self.dt_s * self.rate_hz
         if abs(ticks - round(ticks)) > 1e-9 or round(ticks) < 1:
             raise InputError("rate_hz", self.rate_hz, f"one stage (dt_s = {self.dt_s} s) must be a whole number "
                                                        "of solve periods")
         if self.limit_margin_fraction >= 0.5:
             raise InputError("limit_margin_fraction", self.limit_margin_fraction, "must be < 0.5")
+
+    @classmethod
+    def ipc_own(cls, **changes) -> IpcConfig:
+        """IPC's own MPC design (`design = "ipc"`) with its solver's iteration cap (OSQP's default, 4000)."""
+        return cls(**{"design": "ipc", "osqp_max_iter": IPC_OSQP_MAX_ITER, **changes})
 
     @property
     def period_s(self) -> float:

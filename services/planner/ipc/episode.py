@@ -27,7 +27,7 @@ from hfmpc.common.scene import Scene, Vehicle
 from hfmpc.common.trajectory import Segments
 from hfmpc.services.planner.episode import CycleLog, EpisodeResult, checked_start, episode_report
 from hfmpc.services.planner.ipc.astar import astar_route
-from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.ipc.config import IPC_REFERENCE_SPACING_M, IpcConfig
 from hfmpc.services.planner.ipc.corridor import Corridor, build_corridors
 from hfmpc.services.planner.ipc.mpc import IpcMpc, MpcSolution
 from hfmpc.services.planner.ipc.simplify import route_polyline, shortcut, split_long
@@ -162,17 +162,26 @@ class IpcController:
         p = x[0:3]
         self.s_done = max(self.s_done, ref.project(p, range(self.current, min(self.current + 2, len(corridors)))))
         seg_now = ref.segment_of(np.array([self.s_done]))[0]
-        v_along = max(0.0, float(x[3:6] @ ref.tangents[seg_now]))
-        s = ref.ahead(self.s_done, n, self.config.dt_s, v_along, self.config.reference_ramp_mps2)
-        seg = ref.segment_of(s[1:])
+        if self.config.design == "ipc":
+            # IPC's reference: the nearest path point for stage 1, then a fixed spacing along the path; the
+            # velocities are the differences over the step (from the vehicle's position for stage 1).
+            s_stages = np.minimum(self.s_done + IPC_REFERENCE_SPACING_M * np.arange(n), ref.total_m)
+        else:
+            v_along = max(0.0, float(x[3:6] @ ref.tangents[seg_now]))
+            s_stages = ref.ahead(self.s_done, n, self.config.dt_s, v_along, self.config.reference_ramp_mps2)[1:]
+        seg = ref.segment_of(s_stages)
         if self.current + 1 < len(corridors) and seg[0] > self.current and corridors[self.current + 1].contains(p):
             self.current += 1
         assignment = np.empty(n, dtype=np.int64)
         assignment[0] = self.current
         for k in range(1, n):
             assignment[k] = min(max(seg[k], assignment[k - 1]), assignment[k - 1] + 1)
-        ref_vel = np.diff(s)[:, None] / self.config.dt_s * ref.tangents[seg]
-        ref_pos = ref.point(s[1:])
+        ref_pos = ref.point(s_stages)
+        if self.config.design == "ipc":
+            ref_vel = np.diff(np.vstack([p, ref_pos]), axis=0) / self.config.dt_s
+        else:
+            ref_speed = np.diff(np.concatenate([[self.s_done], s_stages])) / self.config.dt_s
+            ref_vel = ref_speed[:, None] * ref.tangents[seg]
         solution = self.mpc.solve(x, ref_pos, ref_vel, applied_jerk, assignment)
         if not solution.ok and np.any(assignment != self.current):
             # Entering the next corridors in time may be impossible (e.g. a sharp turn taken fast): stay in the

@@ -5,9 +5,13 @@ free response of x0 plus a linear map of the jerks (`hfmpc.common.dynamics`), so
 flies. The cost is constant in the jerks (P fixed); each solve changes q (x0 and the references), the bounds and,
 only when the stage → corridor assignment changes, A's values — all in place on a pattern fixed at construction.
 
-Objective: Σ_k w_k (q_p ‖p_k − r_k‖² + q_v ‖v_k − ṙ_k‖²) + q_a ‖a_k‖² + q_j ‖j_k‖² + q_dj ‖j_k − j_{k−1}‖², with
-w_N = terminal_factor. Constraints, on every Bézier control point that the jerks move (those fixed by x0 alone
-are left out, as in the HF QP):
+Objective: Σ_k wp_k ‖p_k − r_k‖² + wv_k ‖v_k − ṙ_k‖² + wa_k ‖a_k‖² + wj_k ‖j_k‖² + q_dj ‖j_k − j_{k−1}‖². The
+adapted design: wp = q_p, wv = q_v (both × terminal_factor at stage N), wa = q_a, wj = q_j, cost scaled by
+_COST_SCALE. IPC's own (IpcConfig.design = "ipc", hfmpc.services.planner.ipc.config.IPC_WEIGHTS): wp = R_p
+(R_pN at N), wv and wa only at N (R_vN, R_aN), wj = R_u_con·(1, 2, ..., 2, 1), no jerk change, the cost scaled
+to HF-MPC's magnitude (its largest stage weight).
+Constraints, on every Bézier control point that the jerks move (those fixed by x0 alone are left out, as in the
+HF QP):
 - the 4 position control points of stage k inside stage k's corridor (F row slots per point; a consecutive pair
   of stages in corridors c and c + 1 share a point, which therefore lies in their overlap);
 - velocity control points, end accelerations and jerks inside the inscribed polytopes of the v/a/j balls.
@@ -26,7 +30,8 @@ import scipy.sparse as sp
 from hfmpc.common.dynamics import discrete_matrices, rollout, stage_control_points
 from hfmpc.common.errors import InputError
 from hfmpc.common.limits import VehicleLimits
-from hfmpc.services.planner.ipc.config import IpcConfig
+from hfmpc.services.planner.config import PlannerConfig
+from hfmpc.services.planner.ipc.config import IPC_WEIGHTS, IpcConfig
 from hfmpc.services.planner.ipc.corridor import Corridor
 from hfmpc.services.planner.polytope import inscribed_ball_polytope
 
@@ -66,10 +71,13 @@ class IpcMpc:
         self._rows()
         self._cost()
         self._assignment = None
+        # IPC's own solver runs OSQP's defaults, Ruiz scaling among them (its cost is far from unit scale: a
+        # position weight 5000 times its jerk weight); the adapted design's rows are unit-scaled already.
         self._solver = osqp.OSQP()
         self._solver.setup(self._p_upper, np.zeros(3 * n), self._a_matrix, np.full(self.n_rows, -np.inf),
                            np.full(self.n_rows, np.inf), warm_starting=True, polishing=False, verbose=False,
-                           scaling=0, rho=config.osqp_rho, eps_abs=config.osqp_eps_abs, eps_rel=0.0,
+                           scaling=10 if config.design == "ipc" else 0, rho=config.osqp_rho,
+                           eps_abs=config.osqp_eps_abs, eps_rel=0.0,
                            max_iter=config.osqp_max_iter, check_termination=10, adaptive_rho=True)
 
     # -- structure ---------------------------------------------------------------------------------------------
@@ -183,15 +191,30 @@ class IpcMpc:
         return values[self._perm]
 
     def _cost(self) -> None:
+        """Per-stage weights of the position, velocity and acceleration terms and of the jerks (stages 1..N),
+        and of the jerk change, by design (IpcConfig.design)."""
         c, n = self.config, self.n_stages
-        w = np.ones(n)
-        w[-1] = c.terminal_factor
+        if c.design == "ipc":
+            last = np.eye(n)[-1]
+            self._wp = IPC_WEIGHTS["R_p"] * (1.0 - last) + IPC_WEIGHTS["R_pN"] * last
+            self._wv, self._wa = IPC_WEIGHTS["R_vN"] * last, IPC_WEIGHTS["R_aN"] * last
+            wj = np.full(n, 2.0 * IPC_WEIGHTS["R_u_con"])
+            wj[[0, -1]] = IPC_WEIGHTS["R_u_con"]
+            # A minimiser does not change with the cost's scale, OSQP's termination does: scaled so that its
+            # largest stage weight is HF-MPC's (q∥), the same eps_abs asks the same relative accuracy of both.
+            self._q_dj, self._cost_scale = 0.0, PlannerConfig().q_par / IPC_WEIGHTS["R_p"]
+        else:
+            w = np.ones(n)
+            w[-1] = c.terminal_factor
+            self._wp, self._wv, self._wa = c.q_p * w, c.q_v * w, np.full(n, c.q_a)
+            wj = np.full(n, c.q_j)
+            self._q_dj, self._cost_scale = c.q_dj, _COST_SCALE
         tp, tv, ta = (self._state_map[1:, i, :] for i in range(3))           # (N, N): stage k+1 row k
         diff = np.eye(n) - np.eye(n, k=-1)
-        h1 = (c.q_p * tp.T @ (w[:, None] * tp) + c.q_v * tv.T @ (w[:, None] * tv) + c.q_a * ta.T @ ta
-              + c.q_j * np.eye(n) + c.q_dj * diff.T @ diff)
-        self._w, self._tp, self._tv, self._ta = w, tp, tv, ta
-        self._p_upper = sp.triu(sp.kron(sp.csc_matrix(2.0 * _COST_SCALE * h1), sp.eye(3)), format="csc")
+        h1 = (tp.T @ (self._wp[:, None] * tp) + tv.T @ (self._wv[:, None] * tv) + ta.T @ (self._wa[:, None] * ta)
+              + np.diag(wj) + self._q_dj * diff.T @ diff)
+        self._tp, self._tv, self._ta = tp, tv, ta
+        self._p_upper = sp.triu(sp.kron(sp.csc_matrix(2.0 * self._cost_scale * h1), sp.eye(3)), format="csc")
 
     # -- one solve ---------------------------------------------------------------------------------------------
 
@@ -225,7 +248,7 @@ class IpcMpc:
         return self._p_upper.copy(), q, a_matrix, upper
 
     def _data(self, x0, ref_pos, ref_vel, previous_jerk, assignment):
-        n, c = self.n_stages, self.config
+        n = self.n_stages
         x0 = _finite("x0", x0, (9,))
         ref_pos, ref_vel = _finite("ref_pos", ref_pos, (n, 3)), _finite("ref_vel", ref_vel, (n, 3))
         previous_jerk = _finite("previous_jerk", previous_jerk, (3,))
@@ -234,11 +257,12 @@ class IpcMpc:
                 or np.any(assignment >= len(self.corridors))):
             raise InputError("assignment", assignment, f"must be {n} corridor indices in 0..{len(self.corridors) - 1}")
         free = self._free @ x0                                                 # (N+1, 9)
-        grad = 2.0 * (c.q_p * self._tp.T @ (self._w[:, None] * (free[1:, 0:3] - ref_pos))
-                      + c.q_v * self._tv.T @ (self._w[:, None] * (free[1:, 3:6] - ref_vel))
-                      + c.q_a * self._ta.T @ free[1:, 6:9])
-        grad[0] -= 2.0 * c.q_dj * previous_jerk
-        return x0, _COST_SCALE * grad.reshape(-1), self._upper_bounds(free, assignment), assignment.astype(np.int64)
+        grad = 2.0 * (self._tp.T @ (self._wp[:, None] * (free[1:, 0:3] - ref_pos))
+                      + self._tv.T @ (self._wv[:, None] * (free[1:, 3:6] - ref_vel))
+                      + self._ta.T @ (self._wa[:, None] * free[1:, 6:9]))
+        grad[0] -= 2.0 * self._q_dj * previous_jerk
+        return (x0, self._cost_scale * grad.reshape(-1), self._upper_bounds(free, assignment),
+                assignment.astype(np.int64))
 
     def _upper_bounds(self, free: np.ndarray, assignment: np.ndarray) -> np.ndarray:
         n, c = self.n_stages, self.config
