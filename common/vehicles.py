@@ -17,7 +17,6 @@ Every error is an InputError naming the dotted key (`vehicles.cf1.uri`) and the 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.toml_files import read_toml
 from hfmpc.common.topics import validate_vehicle
 
 SCHEMA = 1
@@ -112,14 +112,7 @@ class VehiclesFile:
 
 def load_vehicles(path: str | Path) -> VehiclesFile:
     source = Path(path)
-    try:
-        data = tomllib.loads(source.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError("vehicles", str(source), f"cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise InputError("vehicles", str(source), f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError("vehicles", str(source), f"malformed TOML: {exc}") from None
+    data = read_toml(source, "vehicles")
     _only(data, ("schema", "vehicles"), "")
     schema = data.get("schema")
     if isinstance(schema, bool) or schema != SCHEMA:

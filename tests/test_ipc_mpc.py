@@ -50,19 +50,24 @@ def instance(plan, config, rng):
     return x0, ref_pos, rng.normal(scale=0.5, size=(n, 3)), rng.normal(size=3), np.zeros(n, dtype=np.int64)
 
 
-def test_objective_matches_the_rollout_cost(arena_plan):
-    _, plan = arena_plan
-    config = IpcConfig()
+def assert_objective_is(plan, config, seed, cost) -> None:
+    """The QP's objective ½ jᵀPj + qᵀj equals `cost(x0, jerks, ref_pos, ref_vel, previous_jerk)` on random jerks,
+    up to the constant the QP drops (so differences are compared)."""
     mpc = mpc_module.IpcMpc(config, LIMITS, plan.corridors)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     x0, ref_pos, ref_vel, prev, assignment = instance(plan, config, rng)
     p_upper, q, _, _ = mpc.problem(x0, ref_pos, ref_vel, prev, assignment)
     p_full = (p_upper + p_upper.T).toarray() - np.diag(p_upper.diagonal())
     jerk_sets = [rng.normal(scale=2.0, size=(config.horizon_stages, 3)) for _ in range(4)]
     qp = [0.5 * j.ravel() @ p_full @ j.ravel() + q @ j.ravel() for j in jerk_sets]
-    ref = [mpc_module._COST_SCALE * reference_cost(x0, j, ref_pos, ref_vel, prev, config) for j in jerk_sets]
-    # Equal up to the constant the QP drops: compare differences.
+    ref = [cost(x0, j, ref_pos, ref_vel, prev) for j in jerk_sets]
     np.testing.assert_allclose(np.diff(qp), np.diff(ref), rtol=1e-9, atol=1e-9)
+
+
+def test_objective_matches_the_rollout_cost(arena_plan):
+    config = IpcConfig()
+    assert_objective_is(arena_plan[1], config, 0, lambda x0, j, rp, rv, prev: mpc_module._COST_SCALE
+                        * reference_cost(x0, j, rp, rv, prev, config))
 
 
 def ipc_reference_cost(x0, jerks, ref_pos, ref_vel, c: IpcConfig) -> float:
@@ -91,19 +96,11 @@ def ipc_reference_cost(x0, jerks, ref_pos, ref_vel, c: IpcConfig) -> float:
 
 
 def test_ipcs_own_objective_is_the_one_ipcs_code_solves(arena_plan):
-    _, plan = arena_plan
     config = IpcConfig.ipc_own()
     assert (config.design, config.osqp_max_iter) == ("ipc", 4000)
-    mpc = mpc_module.IpcMpc(config, LIMITS, plan.corridors)
-    rng = np.random.default_rng(4)
-    x0, ref_pos, ref_vel, prev, assignment = instance(plan, config, rng)
-    p_upper, q, _, _ = mpc.problem(x0, ref_pos, ref_vel, prev, assignment)
-    p_full = (p_upper + p_upper.T).toarray() - np.diag(p_upper.diagonal())
-    jerk_sets = [rng.normal(scale=2.0, size=(config.horizon_stages, 3)) for _ in range(4)]
-    qp = [0.5 * j.ravel() @ p_full @ j.ravel() + q @ j.ravel() for j in jerk_sets]
     scale = PlannerConfig().q_par / IPC_WEIGHTS["R_p"]
-    ref = [scale * ipc_reference_cost(x0, j, ref_pos, ref_vel, config) for j in jerk_sets]
-    np.testing.assert_allclose(np.diff(qp), np.diff(ref), rtol=1e-9, atol=1e-9)
+    assert_objective_is(arena_plan[1], config, 4, lambda x0, j, rp, rv, _prev: scale
+                        * ipc_reference_cost(x0, j, rp, rv, config))
     with pytest.raises(InputError, match="design"):
         IpcConfig(design="paper")
 

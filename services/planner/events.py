@@ -23,13 +23,13 @@ in time order (the file's order among equal times). Every problem is an InputErr
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hfmpc.common.errors import InputError
+from hfmpc.common.toml_files import read_toml
 
 SCHEMA = 1
 DEFAULT_FIELD_DELAY_S = 1.0
@@ -68,12 +68,7 @@ class Events:
 
 def load_events(path: str | Path) -> Events:
     source = Path(path)
-    try:
-        doc = tomllib.loads(source.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError("--events", str(source), f"cannot be read ({exc.strerror})") from None
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise InputError("--events", str(source), f"not a TOML file: {exc}") from None
+    doc = read_toml(source, "--events")
     unknown = sorted(set(doc) - {"schema", "field_delay_s", "event"})
     if unknown:
         raise InputError(unknown[0], doc[unknown[0]], "unknown key (known: schema, field_delay_s, event)")
