@@ -1,6 +1,8 @@
 """The planner core: initial state, nominal shift, obstacle half-spaces (against hfmpc.common.geometry and a sampled
 reference), input validation, a property test of every solved plan in continuous time, and closed loops of
 plan → commit 2 stages with analytic direction fields (free space, walls, goal)."""
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
@@ -380,7 +382,8 @@ def test_a_start_resting_on_an_inflated_boundary_is_infeasible_until_unstuck():
     wall = ((10.0, -3.0, 0.0), (10.5, 3.0, 3.0))
     scene = make_scene(obstacles=[wall])
     core = PlannerCore(CONFIG, LIMITS, scene)
-    x0 = np.r_[10.0 - R - 0.0004, 0.0, 1.5, 0, 0, 0, 0, 0, 0]      # 0.4 mm beyond r, inside the 1 mm margin
+    beyond_m = 0.0004                                               # beyond r, inside the 1 mm margin
+    x0 = np.r_[10.0 - R - beyond_m, 0.0, 1.5, 0, 0, 0, 0, 0, 0]
     away = constant(np.array([-0.6, 0.8, 0.0]))
     assert not core.plan(x0, None, None, away).ok
     result = core.plan(x0, None, None, away, unstick=True)
@@ -388,5 +391,29 @@ def test_a_start_resting_on_an_inflated_boundary_is_infeasible_until_unstuck():
     states = rollout(x0, result.jerks, CONFIG.dt_s)
     samples = dense(states[:-1], result.jerks)
     gaps = box_distances(samples[:, 0:3], scene.obstacles_lo, scene.obstacles_hi)[:, 0]
-    assert gaps.min() >= R + 0.0004 - 5 * CONFIG.position_margin_m      # no deeper than the loosening allows
+    assert gaps.min() >= R + beyond_m - 5 * CONFIG.position_margin_m      # no deeper than the loosening allows
     assert samples[-1, 0] < x0[0]                                         # and away from the wall
+
+
+def test_a_start_held_against_a_wall_that_appeared_is_unstuck():
+    """Measured in a process-level flight (tests/test_map_flight.py): a wall appeared across the arena's north
+    corridor, the vehicle came to rest 0.9 mm short of its inflated face, and from there every plan on the new
+    map's field failed, unstuck or not, for a minute: the start met the tightened plane all but exactly (OSQP ended
+    inaccurate at its cap). Loosening the planes it all but meets too frees it."""
+    from hfmpc.common.resources import shipped_scene
+    from hfmpc.common.scene import load_scene
+    from hfmpc.services.field.build import build_field
+    arena = load_scene(shipped_scene("arena"))
+    lo, hi = np.array([-1.53563879, 0.94726134, 0.0]), np.array([-0.73563879, 1.04726134, 1.20873216])
+    scene = dataclasses.replace(arena, obstacle_names=(*arena.obstacle_names, "wall"),
+                                obstacles_lo=np.vstack([arena.obstacles_lo, lo]),
+                                obstacles_hi=np.vstack([arena.obstacles_hi, hi]))
+    field = build_field(scene, "harmonic")
+    core = PlannerCore(CONFIG, LIMITS, scene)
+    x0 = np.r_[-1.0699, 0.7961, 0.999, 0, 0, 0, 0, 0, 0]
+    assert not core.plan(x0, None, None, field.directions).ok
+    result = core.plan(x0, None, None, field.directions, unstick=True)
+    assert result.ok, result.status
+    samples = dense(rollout(x0, result.jerks, CONFIG.dt_s)[:-1], result.jerks)
+    gaps = box_distances(samples[:, 0:3], scene.obstacles_lo, scene.obstacles_hi).min(axis=1)
+    assert gaps.min() >= R + 0.0009 - 5 * CONFIG.position_margin_m

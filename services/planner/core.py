@@ -171,8 +171,9 @@ class PlannerCore:
         infeasible and the vehicle would stay. (In flight, a start pressed against a plane is the previous
         solution's, within OSQP's eps of it: those solve as they are, which is why this is asked for only after
         failed solves.) For the boxes the start is that close to, no plane may ask more than the start itself
-        satisfies where it breaks the tightened plane, with START_SLACK_MARGINS margins of room: plans may barely go
-        deeper along a plane's normal than where they start, and the validator still certifies what they do."""
+        satisfies where it breaks (or all but meets) the tightened plane, with START_SLACK_MARGINS margins of room:
+        plans may barely go deeper along a plane's normal than where they start, and the validator still certifies
+        what they do."""
         # Measured on a start at rest on a wall's boundary: planes through it left OSQP at its iteration cap;
         # five margins of room solve in the usual ~40 iterations.
         slack_m = START_SLACK_MARGINS * self.config.position_margin_m
@@ -181,7 +182,9 @@ class PlannerCore:
             return offsets
         near = box_distances(x0[None, 0:3], self.obstacles_lo, self.obstacles_hi)[0] <= self.inflation_m + slack_m
         start_side = np.einsum("nkd,d->nk", halfspaces.normals, x0[0:3])
-        tight = start_side < offsets + self.config.position_margin_m      # the start breaks the tightened plane
+        # the start breaks the tightened plane, or meets it with less than the room: at rest on the plane
+        # itself the QP's row holds only with equality, which OSQP does not reach within its cap
+        tight = start_side < offsets + self.config.position_margin_m + slack_m
         slots = halfspaces.active & near[np.maximum(halfspaces.obstacle, 0)] & tight
         offsets[slots] = np.minimum(offsets[slots], start_side[slots] - slack_m)
         return offsets
