@@ -40,7 +40,7 @@ from hfmpc.common.mcap_log import messages_on
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import Goal, MapUpdate, Setpoint, Status, Trajectory, Verdict
 from hfmpc.common.pose_gate import PoseGate, PoseGateConfig
-from hfmpc.common.metrics import goal_dwell_end_s, min_clearance_m, path_length_m
+from hfmpc.common.metrics import SuccessRule, goal_dwell_end_s, min_clearance_m, path_length_m
 from hfmpc.common.reference import plan_tail, reference_of
 from hfmpc.common.scene import Scene, reachable_goal
 from hfmpc.common.topics import MAP_UPDATE_KEY, render, status_key
@@ -111,8 +111,11 @@ def flight_summary(path, scene: Scene, vehicle: str = "cf1") -> dict:
 
     reference = reference_of(plans.messages, int(plans.messages[0].epoch_ns))
     t_first = int(min(p.t0_ns for p in plans.messages))
-    # The span ends where the last plan's braking tail comes to rest: a mission may end by braking into the goal.
-    t_last = int(max(p.t0_ns + round((p.stages * p.dt_s + plan_tail(p).duration_s) * 1e9) for p in plans.messages))
+    # The span ends where the last plan's braking tail comes to rest, and the dwell of the success rule later: a
+    # mission may end by braking into the goal, and the streamer then holds there (the launcher hovers for
+    # SETTLE_S before it lands), which is the dwell.
+    t_last = int(max(p.t0_ns + round((p.stages * p.dt_s + plan_tail(p).duration_s) * 1e9) for p in plans.messages)
+                 + round((SuccessRule().dwell_s + DWELL_MARGIN_S) * 1e9))
     ref_traj = reference.segments(reference.seconds(t_first), reference.seconds(t_last))
 
     streamed = (pose_log.capture_ns >= t_first) & (pose_log.capture_ns <= t_last)
@@ -217,6 +220,7 @@ def _goal_rows(path, vehicle: str, gate: InboundGate, scene: Scene, reference, t
 
 
 LANDING_COUNTERS = ("landings_column", "landings_leg", "landing_holds", "mocap_losses")
+DWELL_MARGIN_S = 0.05       # beyond the success rule's dwell, so that a dwell ending at the span's end is seen
 _ON_FLOOR_M = 0.02
 
 
