@@ -7,7 +7,7 @@
   service counts them in its Status, the field service answers each query with an error, and the flight succeeds.
 Asserted from the recorded MCAP (and the field's replies). The blackout flight is in the slow tier (`-m slow`,
 about 30 s): the planner's and the streamer's stale-pose rules are unit-tested (test_planner_node*.py,
-test_crazyflie_streamer.py), and the default tier flies a longer outage end to end (test_mocap_loss_flight.py)."""
+test_crazyflie_streamer.py); a longer outage flown end to end is there too (test_mocap_loss_flight.py)."""
 from __future__ import annotations
 
 import time

@@ -3,7 +3,9 @@ supervisor) in which mocap_sim loses every frame for 2 s mid-flight (`--blackout
 stale for 1 s the streamer stops taking plans, flies the last certified plan and its braking tail to rest and
 certifies the landing there: straight down a clear column (then it exits with EXIT_LANDED and the supervisor ends
 the mission without restarting it), or, above an obstacle, it holds, says why, and resumes when the poses return.
-Never a blind descent onto an obstacle. Asserted from the recorded MCAP."""
+Never a blind descent onto an obstacle. Asserted from the recorded MCAP. In the slow tier (`-m slow`, about 25 s):
+the streamer's loss, settling and landing certification are unit-tested (test_crazyflie_streamer.py,
+test_crazyflie_landing.py, test_landing.py), and the default tier's flights keep the suite inside its budget."""
 from __future__ import annotations
 
 import numpy as np
@@ -41,6 +43,7 @@ def _gap(rec: Recording) -> tuple[int, int]:
     return int(capture[k]), int(capture[k + 1])
 
 
+@pytest.mark.slow
 @pytest.mark.process
 def test_a_two_second_mocap_outage_ends_in_a_certified_landing_or_a_hold(outage):
     flight, rec = outage
