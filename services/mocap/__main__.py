@@ -24,8 +24,6 @@ import threading
 import time
 from typing import NamedTuple
 
-import zenoh
-
 from hfmpc.common.counters import Counters
 from hfmpc.common.errors import InputError
 from hfmpc.common.messages import encode
@@ -169,31 +167,24 @@ def _serve(ctx: ServiceContext, _args: argparse.Namespace, setup: BridgeSetup) -
     channels = {v: VehicleChannel(ctx, v) for v in setup.vehicles}
     reader = FrameReader(setup, channels, ctx.stop)
     declared = False
-    try:
-        while not ctx.stop.wait(0.05):
-            connected = reader.connected.is_set()
-            if connected and not declared:
-                for channel in channels.values():
-                    channel.ctx.declare_alive()
-                declared = True
-                ctx.log.info("connected to the %s system: %s", setup.system_type,
-                             ", ".join(f"{v.vehicle} = body {v.rigid_body!r}" for v in setup.vehicles.values()))
+    # Publishers and tokens go with the session, which run_service closes after this returns.
+    while not ctx.stop.wait(0.05):
+        connected = reader.connected.is_set()
+        if connected and not declared:
             for channel in channels.values():
-                channel.report(connected, reader.last_frame_s, setup.system_type)
-        if reader.failure:
-            print(f"mocap: error: {reader.failure}", file=sys.stderr)
-            return EXIT_FAILED
-        if not reader.finish(READER_JOIN_S):
-            _BLOCKED_READERS.append(reader)
+                channel.ctx.declare_alive()
+            declared = True
+            ctx.log.info("connected to the %s system: %s", setup.system_type,
+                         ", ".join(f"{v.vehicle} = body {v.rigid_body!r}" for v in setup.vehicles.values()))
         for channel in channels.values():
-            channel.status.publish("stopping")
-    finally:
-        for channel in channels.values():
-            with contextlib.suppress(zenoh.ZError):
-                channel.publisher.undeclare()
-            if channel.ctx is not ctx and channel.ctx._alive_token is not None:
-                with contextlib.suppress(zenoh.ZError):
-                    channel.ctx._alive_token.undeclare()
+            channel.report(connected, reader.last_frame_s, setup.system_type)
+    if reader.failure:
+        print(f"mocap: error: {reader.failure}", file=sys.stderr)
+        return EXIT_FAILED
+    if not reader.finish(READER_JOIN_S):
+        _BLOCKED_READERS.append(reader)
+    for channel in channels.values():
+        channel.status.publish("stopping")
     return 0
 
 
